@@ -156,7 +156,7 @@ def guard(t, dt, x_old, x_new, status, tfail):
 def guarded_step(net: Network, t, x: State, dt, status, tfail, plant: str = "model"):
     """One :func:`rk4_step` (or plant step) with :func:`guard`; returns ``(x_next, tau(t, x), status, tfail)``.
 
-    Shared by ``_rollout`` and :mod:`netpbc.sweep`.
+    Shared by ``_rollout`` and :mod:`netpbc.montecarlo`.
     """
     if plant == "model":
         x_new, tau = rk4_step(net, t, x, dt)
@@ -261,16 +261,20 @@ def _rollout_linear(net: Network, x0: State, t0, dt, num_steps: int, save_every:
     return _finish(net, xs, taus, Ss, sts, linear.unflatten(zT, x0), t0 + k * dt, status, tfail)
 
 
-def _adaptive(net: Network, x0: State, t0, dt, num_steps: int, save_every: int, method: str, rtol, atol, max_steps: int):
-    """Adaptive rollout (:mod:`netpbc.adaptive`) with the outputs of :func:`_rollout`."""
+def _adaptive(net: Network, x0: State, t0, dt, num_steps: int, save_every: int, method: str, rtol, atol, max_steps: int,
+              per_sample: bool = False):
+    """Adaptive rollout (:mod:`netpbc.adaptive`): the outputs of :func:`_rollout` plus ``ok (B,)``.
+
+    Asynchronous (nothing here waits for the solve), so :func:`_split_batch` runs the parts of
+    a batch concurrently; the per-sample re-solve of a failed shared solve is decided after the
+    parts are joined (:func:`simulate`).
+    """
     from .adaptive import rollout_adaptive
 
     n_saves = num_steps // save_every
     h = dt * save_every
-    ys, ok, _ = rollout_adaptive(net, x0, t0, h, n_saves, method, rtol, atol, max_steps)
-    if is_concrete(ok) and not bool(np.all(np.asarray(ok))):
-        ys, ok, _ = rollout_adaptive(net, x0, t0, h, n_saves, method, rtol, atol, max_steps, per_sample=True)
-    return _saved_outputs(net, ys, ok, t0, h)
+    ys, ok, _ = rollout_adaptive(net, x0, t0, h, n_saves, method, rtol, atol, max_steps, per_sample=per_sample)
+    return _saved_outputs(net, ys, ok, t0, h) + (ok,)
 
 
 @jax.jit
@@ -403,7 +407,10 @@ def simulate(
         linear: None (auto), True or False: use the transition-matrix rollout of ``"rk4"``.
         workers: threads the batch is split over (default: one per core for batches of at
             least 128 samples; JAX runs the compiled rollout of each part on its own core).
-            Every sample's result is independent of the split.
+            Every sample's result is independent of the split (adaptive methods: to their
+            tolerance, as the shared step size depends on the part's samples). They run the
+            parts concurrently only with ``EQX_ON_ERROR=nan`` in the environment
+            (:mod:`netpbc.adaptive`).
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
@@ -461,7 +468,16 @@ def simulate(
                 raise ValueError(msg)
             warnings.warn(msg, stacklevel=2)
     run = _runner(net, method, plant, linear, int(num_steps), int(save_every), rtol, atol, int(max_steps))
-    xs, taus, Ss, status, tfail = _split_batch(run, x0, jnp.asarray(t0, dtype), dt_arr, workers)
+    out = _split_batch(run, x0, jnp.asarray(t0, dtype), dt_arr, workers)
+    if method in SOLVERS:
+        *out, ok = out
+        if is_concrete(ok) and not bool(np.all(np.asarray(ok))):
+            # a shared solve failed (a divergent sample, or max_steps): solve sample by sample,
+            # so the failure stays with the samples that caused it
+            run = _runner(net, method, plant, linear, int(num_steps), int(save_every), rtol, atol, int(max_steps),
+                          per_sample=True)
+            *out, _ = _split_batch(run, x0, jnp.asarray(t0, dtype), dt_arr, workers)
+    xs, taus, Ss, status, tfail = out
     T = num_steps // save_every + 1
     t = jnp.asarray(t0, dtype) + jnp.arange(T, dtype=dtype) * save_every * dt_arr
     return Trajectory(
@@ -478,13 +494,15 @@ def simulate(
 
 
 def _runner(net: Network, method: str, plant: str, linear: bool | None, num_steps: int, save_every: int,
-            rtol, atol, max_steps: int):
-    """The rollout function ``(x0, t0, dt) -> outputs`` for the chosen method."""
+            rtol, atol, max_steps: int, per_sample: bool = False):
+    """The rollout function ``(x0, t0, dt) -> outputs`` for the chosen method (adaptive methods
+    append ``ok (B,)``, the success of each sample's solve)."""
     from . import linear as lin
     from .reference import Constant
 
     if method in ("tsit5", "dopri5", "dopri8"):
-        return lambda x0, t0, dt: _adaptive(net, x0, t0, dt, num_steps, save_every, method, rtol, atol, max_steps)
+        return lambda x0, t0, dt: _adaptive(net, x0, t0, dt, num_steps, save_every, method, rtol, atol, max_steps,
+                                            per_sample)
     if method == "exact":
         return lambda x0, t0, dt: _rollout_linear(net, x0, t0, dt * save_every, num_steps // save_every, 1, "exact")
     if linear is None:
