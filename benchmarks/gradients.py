@@ -230,8 +230,9 @@ def markdown(args, steps, rows, seconds):
                      "XLA forward temp + out (MiB)", "XLA gradient temp + out (MiB)", "XLA temp ratio",
                      "XLA (temp + out) ratio"], m_rows, "rrrrrrrrr"),
         "",
-        "The RSS differences resolve nothing here: the baseline process (imports, network, initial conditions) already "
-        "peaks above what a forward or gradient run adds on top of the allocator's retained pages, so they read +0. "
+        "The RSS differences resolve nothing here: the baseline process (imports, scenario, network, initial conditions) "
+        "peaks at or above the peak of the processes that go on to run a forward or a gradient pass, so they read +0 "
+        "(ru_maxrss is a high-water mark). "
         "The extra-memory target is therefore judged on XLA's own accounting of the two compiled programs: "
         "temporaries + outputs, the memory a call allocates beyond its arguments.",
         "",

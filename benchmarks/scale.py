@@ -200,7 +200,7 @@ def profile_child(kind: str, N: int) -> dict:
         bw.append(3 * 8 * 2**24 / (time.perf_counter() - t0) / 1e9)
     return {"kind": kind, "N": N, "E": net.num_edges, "flop_per_agent": float(cost.get("flops", 0)) / N,
             "bytes_per_agent": float(cost.get("bytes accessed", 0)) / N, "kernels": kernels,
-            "scatters": entry.count(" scatter("), "gathers": entry.count(" gather("),
+            "scatters": len(re.findall(r"= \S+ scatter\(", hlo)), "gathers": len(re.findall(r"= \S+ gather\(", hlo)),
             "ns_per_agent_step": min(t) / N * 1e9, "bandwidth_gbs": max(bw)}
 
 
@@ -222,7 +222,7 @@ def main(argv=None) -> int:
     ap.add_argument("--kinds", default="ring,random")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--big-steps", type=int, default=300, help="steps at N >= 10^6 (default 300: one call of 1000 steps "
+    ap.add_argument("--big-steps", type=int, default=100, help="steps at N >= 10^6 (default 100: one call of 1000 steps "
                     "on the random graph takes 4 min here; the per-step cost is constant along the scan; 0: --steps)")
     ap.add_argument("--dense-max-gb", type=float, default=1.0, help="largest dense incidence matrix to build (GB)")
     ap.add_argument("--dense-budget", type=float, default=3.0, help="seconds of dense steps per run (fewer steps at large N)")
@@ -346,7 +346,7 @@ def markdown(args, res, summary, sizes, kinds, seconds, profiles=()):
     if good:
         lines += ["", "Profile of one sparse RK4 step (`jax.jit(netpbc.simulation.rk4_step)` alone, XLA `cost_analysis()` of "
                   "the compiled step, best of 20 calls; streaming bandwidth: `a + b` on two 2^24-element float64 arrays):", "",
-                  bench.table(["graph", "N", "kernels (scatters, gathers)", "bytes per agent-step", "flop per agent-step",
+                  bench.table(["graph", "N", "kernels (scatter, gather ops in them)", "bytes per agent-step", "flop per agent-step",
                                "ns per agent-step", "bandwidth (GB/s)", "bytes / bandwidth (ns per agent-step)"],
                               [[p["kind"], f"{p['N']:,}", f"{p['kernels']} ({p['scatters']}, {p['gathers']})",
                                 f"{p['bytes_per_agent']:.0f}", f"{p['flop_per_agent']:.0f}", f"{p['ns_per_agent_step']:.1f}",
