@@ -157,6 +157,21 @@ def load_json(name: str) -> dict | None:
     return json.loads(p.read_text()) if p.exists() else None
 
 
+# ---------------------------------------------------------------------- command line
+
+
+def add_output_args(ap, quick_help: str = "smoke run: small sizes, seconds", child: bool = False) -> None:
+    """``--quick``, ``--no-write``, ``--write`` (and the hidden ``--child`` of scripts that time
+    fresh subprocesses): the flags every issue-6 script shares."""
+    import argparse
+
+    ap.add_argument("--quick", action="store_true", help=quick_help)
+    ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
+    ap.add_argument("--write", action="store_true", help="with --quick: write RESULTS.md anyway")
+    if child:
+        ap.add_argument("--child", help=argparse.SUPPRESS)
+
+
 # ---------------------------------------------------------------------- formatting
 
 

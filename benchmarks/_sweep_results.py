@@ -8,8 +8,6 @@ replaces only its own block and leaves everything else as it was.
 
 from __future__ import annotations
 
-import os
-import platform
 import re
 import time
 from pathlib import Path
@@ -20,20 +18,9 @@ ORDER = ("memory", "cores")
 
 
 def machine() -> str:
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        cores = os.cpu_count()
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cores} cores ({cpu}), load average {load} at {time.strftime('%Y-%m-%d %H:%M')}"
+    import _bench
+
+    return f"{_bench.cores()} cores ({_bench.cpu_model()}), load average {_bench.load()} at {time.strftime('%Y-%m-%d %H:%M')}"
 
 
 def write_block(name: str, markdown: str, path: Path = RESULTS) -> Path:

@@ -106,10 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--save-every", default="10,100", help="comma list of save_every values")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-subprocess", action="store_true", help="skip the ru_maxrss subprocesses")
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
-    ap.add_argument("--write", action="store_true", help="with --quick: write RESULTS.md anyway")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
+    bench.add_output_args(ap, child=True)
     args = ap.parse_args(argv)
     if args.child:
         mode, B, tf, dt, se, tau0, reps = args.child.split(",")

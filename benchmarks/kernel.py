@@ -281,9 +281,7 @@ def main(argv=None) -> int:
                     help="steps the plain JAX baselines run (the per-step rate is constant along a scan; default 2000)")
     ap.add_argument("--one-core-sparse", action="store_true", help="also time the sparse path with workers=1 (~1 min)")
     ap.add_argument("--no-one-core", action="store_true")
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
-    ap.add_argument("--write", action="store_true", help="with --quick: write RESULTS.md anyway")
+    bench.add_output_args(ap)
     args = ap.parse_args(argv)
     if args.quick:
         args.samples, args.t_final, args.repeats, args.budget, args.no_one_core = 512, 0.5, 1, 1.0, True

@@ -83,10 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
-    ap.add_argument("--write", action="store_true", help="with --quick: write RESULTS.md anyway")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
+    bench.add_output_args(ap, child=True)
     args = ap.parse_args(argv)
     if args.child:
         mk, plant, B, steps, reps, path = args.child.split(",")

@@ -860,9 +860,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-profile", dest="profile", action="store_false", help="skip the profiles of netpbc's winners")
     ap.add_argument("--profile-law", default="artificial_spring", help="point-mass law whose winner is profiled")
-    ap.add_argument("--quick", action="store_true", help="smoke run: 1 s horizon, small batches, one law")
-    ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
-    ap.add_argument("--write", action="store_true", help="with --quick: write RESULTS.md anyway")
+    bench.add_output_args(ap, "smoke run: 1 s horizon, small batches, one law")
     args = ap.parse_args(argv)
     if args.quick:
         args.samples, args.arm_samples, args.arm_ref, args.t_final = 64, 16, 4, 1.0

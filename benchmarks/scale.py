@@ -228,10 +228,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dense-budget", type=float, default=3.0, help="seconds of dense steps per run (fewer steps at large N)")
     ap.add_argument("--no-dense", action="store_true")
     ap.add_argument("--no-profile", action="store_true", help="skip the one-step profiles at the two largest N")
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md alone")
-    ap.add_argument("--write", action="store_true", help="with --quick: write RESULTS.md anyway")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
+    bench.add_output_args(ap, child=True)
     args = ap.parse_args(argv)
     if args.child:
         kind, N, steps, impl, reps, budget = args.child.split(",")

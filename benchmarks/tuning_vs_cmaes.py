@@ -24,8 +24,6 @@ Writes the Markdown table between ``<!-- tuning:start -->`` and ``<!-- tuning:en
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import re
 import sys
 import time
@@ -42,20 +40,9 @@ START, END = "<!-- tuning:start -->", "<!-- tuning:end -->"
 
 
 def machine() -> str:
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        cores = os.cpu_count()
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    return f"{cores} cores ({cpu}), load average {load}, {time.strftime('%Y-%m-%d %H:%M')}"
+    import _bench
+
+    return f"{_bench.cores()} cores ({_bench.cpu_model()}), load average {_bench.load()}, {time.strftime('%Y-%m-%d %H:%M')}"
 
 
 def write_section(markdown: str, path: Path = RESULTS) -> None:

@@ -130,6 +130,18 @@ def default_optimizer(learning_rate: float = 0.2, stochastic: bool = False):
     return _DEFAULT_OPTIMIZERS[key]
 
 
+def _check_problem(net, params, objective, effort_weight, t_final, dt, save_every):
+    """Validate what :func:`cost_and_grad` and :func:`tune` share (before tracing);
+    returns ``(params, objective, effort weight, num_steps, save_every)``."""
+    if not isinstance(net, Network):
+        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
+    params = _check_params(net, params)
+    objective = check_objective(objective)
+    w = check_effort_weight(effort_weight)
+    num_steps = horizon_steps(t_final, dt)
+    return params, objective, w, num_steps, check_save_every(save_every, num_steps)
+
+
 def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None = None, t_final: float = 5.0,
                   dt: float = 1e-3, objective: str | Callable = "storage", effort_weight: float = 1e-3, *,
                   tau0: Any = None, zeta0: Any = None, save_every: int = 1) -> tuple[float, dict[str, np.ndarray]]:
@@ -139,13 +151,8 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
     compilation per problem shape, whatever the gain values). Same arguments as :func:`tuning.cost`;
     ``params`` (default all gains) selects the gradient's entries.
     """
-    if not isinstance(net, Network):
-        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
-    params = _check_params(net, params)
-    objective = check_objective(objective)
-    w = check_effort_weight(effort_weight)
-    num_steps = horizon_steps(t_final, dt)
-    save_every = check_save_every(save_every, num_steps)
+    params, objective, w, num_steps, save_every = _check_problem(net, params, objective, effort_weight, t_final, dt,
+                                                                 save_every)
     q0, v0, zeta0 = flatten_batch(net, q0, v0, zeta0)
     dtype = q0.dtype
     gains = {k: jnp.asarray(net.controller.gains[k], dtype) for k in params}
@@ -547,13 +554,8 @@ def tune(
             or a checkpoint of a different problem.
     """
     # ------------------------------------------------------------ validate (before tracing)
-    if not isinstance(net, Network):
-        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
-    params = _check_params(net, params)
-    objective = check_objective(objective)
-    w = check_effort_weight(effort_weight)
-    num_steps = horizon_steps(t_final, dt)
-    save_every = check_save_every(save_every, num_steps)
+    params, objective, w, num_steps, save_every = _check_problem(net, params, objective, effort_weight, t_final, dt,
+                                                                 save_every)
     for name, val, lo in (("steps", steps, 0), ("max_failures", max_failures, 1), ("checkpoint_every", checkpoint_every, 1), ("seed", seed, None)):
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or (lo is not None and val < lo):
             raise ValueError(f"{name} must be an integer{'' if lo is None else f' >= {lo}'}, got {val!r}.")
