@@ -33,8 +33,8 @@ Methods (peers written here, in the most natural way for each):
 * ``diffrax``: ``diffeqsolve`` with ``PIDController(rtol, atol)``, ``dt0=None``,
   ``SaveAt(ts=...)``, jitted; *batched*: the whole batch as one system ``(nx, B)`` (one shared
   step size) and *vmapped*: ``jax.vmap`` of a per-trajectory solve; Tsit5 and Dopri8.
-* ``netpbc``: ``npc.simulate`` with ``method="exact"``, ``"rk4"``, ``"tsit5"`` (arms: ``"tsit5"``,
-  ``"rk4"``; ``--netpbc-methods`` adds ``"dopri5"``, ``"dopri8"``), default ``workers``
+* ``netpbc``: ``npc.simulate`` with ``method="exact"``, ``"rk4"``, ``"tsit5"`` (arms: ``"tsit5"``;
+  ``--netpbc-methods`` selects others, e.g. ``"rk4,dopri5,dopri8"``), default ``workers``
   (all cores), ``check_dt="off"``; the winner is also timed on one core (``workers=1``).
 
 Wall times exclude compilation (the "first call" column has it); each is the best of up to 3 calls.
@@ -645,7 +645,7 @@ def run_case(case: Case, feats, args, log):
         for meth in feats["methods"]:
             if meth == "exact" and case.kind != "linear":
                 continue
-            wanted = args.netpbc_methods or (["exact", "rk4", "tsit5"] if case.kind == "linear" else ["tsit5", "rk4"])
+            wanted = args.netpbc_methods or (["exact", "rk4", "tsit5"] if case.kind == "linear" else ["tsit5"])
             if meth not in wanted:
                 continue
             methods.append(netpbc_method(case, meth, feats))
@@ -840,8 +840,9 @@ def main(argv=None) -> int:
     ap.add_argument("--laws", default=",".join(POINT_LAWS), help="comma list of point-mass laws and/or 'arms' (default: "
                     "the four laws; `--laws arms` writes its own section, so the two runs each stay under 5 min)")
     ap.add_argument("--peers", default="scipy,control,numpy,diffrax,netpbc")
-    ap.add_argument("--netpbc-methods", default="", help="comma list (default: exact, rk4, tsit5 on point masses; tsit5, "
-                    "rk4 on arms; dopri5 and dopri8 were never netpbc's fastest here)")
+    ap.add_argument("--netpbc-methods", default="", help="comma list (default: exact, rk4, tsit5 on point masses; tsit5 "
+                    "on arms, where rk4 at dt = 1e-3 was 1.8x slower and costs 90 s to time; dopri5 and dopri8 were never "
+                    "netpbc's fastest here)")
     ap.add_argument("--diffrax-solvers", default="", help="comma list (default: tsit5, dopri8 on point masses; tsit5 on "
                     "arms, where Dopri8 was 2.8x slower than Tsit5)")
     ap.add_argument("--diffrax-vmapped", default="tsit5", help="solvers also run vmapped (default tsit5; Dopri8 vmapped "
