@@ -111,7 +111,18 @@ class Network(eqx.Module):
 
     # ------------------------------------------------------------------ dynamics
     def vector_field(self, t, x: State) -> tuple[State, jax.Array]:
-        """Closed-loop rates and torque: ``(dx/dt, tau (N, n, B))`` for the model plant."""
+        """Closed-loop rates and torque: ``(dx/dt, tau (N, n, B))`` for the model plant.
+
+        Computed-torque laws (:meth:`Controller.computed_torque`) evaluate law and plant in one
+        pass over each agent's model, the other laws the torque and then the model's forward
+        dynamics.
+        """
+        ct = self.controller.computed_torque(self, t, x.q, x.v, x.zeta)
+        if ct is not None:
+            a_r, w, f, zeta_dot = ct
+            tau, a = agent_map(self, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
+                                x.q, x.v, a_r, w, f)
+            return State(x.v, a, zeta_dot), tau
         tau, zeta_dot = self.controller.closed_loop(self, t, x.q, x.v, x.zeta)
         a = agent_map(self, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
         return State(x.v, a, zeta_dot), tau

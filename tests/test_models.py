@@ -137,6 +137,34 @@ def test_two_link_arm_closed_forms():
         np.testing.assert_allclose(out["FD"][:, s], fd, rtol=1e-11, atol=1e-11)
 
 
+def test_computed_torque_dynamics_is_torque_then_forward_dynamics():
+    """``computed_torque_dynamics``: ``tau = M a_r + C w + g + f`` and ``a = M^-1 (tau + f_passive - C v - g)``
+    against Spong's formulas in numpy (TwoLinkArm) and with a passive force (a damped pendulum
+    from a Lagrangian)."""
+    arm = npc.models.TwoLinkArm(**{k: v[0] if np.ndim(v) else v for k, v in ARM_PARAMS.items()})
+    ref = SpongArms(1, **{k: np.atleast_1d(v)[:1] for k, v in ARM_PARAMS.items()})
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        q, v, ar, w, f = (rng.uniform(-1, 1, 2) for _ in range(5))
+        tau, a = jax.jit(lambda *x: arm.computed_torque_dynamics(*x))(q, v, ar, w, f)
+        M, C, g = ref.M(q[None])[0], ref.C(q[None], v[None])[0], ref.g_vec(q[None])[0]
+        tau_ref = M @ ar + C @ w + g + f
+        np.testing.assert_allclose(np.asarray(tau), tau_ref, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(np.asarray(a), np.linalg.solve(M, tau_ref - C @ v - g), rtol=1e-12, atol=1e-12)
+
+    class Damped(npc.models.Pendulum):
+        def passive(self, q, v):
+            return -0.7 * v
+
+    pen = Damped(mass=1.3, length=0.8)
+    q, v, ar, w, f = (np.array([x]) for x in (0.4, -1.1, 0.3, 0.9, -0.2))
+    tau, a = pen.computed_torque_dynamics(q, v, ar, w, f)
+    m = 1.3 * 0.8**2  # M = m l^2, C = 0, g = m g l sin q
+    tau_ref = m * ar + 1.3 * 9.81 * 0.8 * np.sin(q) + f
+    np.testing.assert_allclose(np.asarray(tau), tau_ref, rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(a), (tau_ref - 0.7 * v - 1.3 * 9.81 * 0.8 * np.sin(q)) / m, rtol=1e-13)
+
+
 def test_pendulum_and_point_mass_closed_forms():
     """Pendulum ``M = m l^2``, ``C = 0``, ``g = m g l sin q`` (q = 0 hangs down); PointMass ``m I``."""
     pend = npc.models.Pendulum(**PEND_PARAMS)

@@ -30,6 +30,10 @@ class BacksteppingSync(SlotineLiSync):
         _, Aqt, vr, s, vr_dot = self._errors(net, t, q, v)
         return inverse_dynamics(net, q, v, vr_dot, vr) - node(self.K) * s - Aqt, None
 
+    def computed_torque(self, net, t, q, v, zeta):
+        _, Aqt, vr, s, vr_dot = self._errors(net, t, q, v)
+        return vr_dot, vr, -node(self.K) * s - Aqt, None
+
     def storage(self, net, t, q, v, zeta):
         qt, Aqt, _, s, _ = self._errors(net, t, q, v)
         return 0.5 * (qt * Aqt).reshape(-1, q.shape[-1]).sum(0) + kinetic_form(net, q, s)

@@ -114,6 +114,12 @@ class Controller(eqx.Module):
         """``(tau (N, n, B), dzeta/dt (E, n, B) or None)`` at time ``t``."""
         raise NotImplementedError
 
+    def computed_torque(self, net: "Network", t, q, v, zeta):
+        """``(a_r, w, f, dzeta/dt)`` when the law is ``tau = M a_r + C(q, v) w + g + f``
+        (all ``(N, n, B)``), else None. :meth:`Network.vector_field` then evaluates the law and
+        the plant in one pass over each agent's model (:meth:`Model.computed_torque_dynamics`)."""
+        return None
+
     def storage(self, net: "Network", t, q, v, zeta) -> jax.Array:
         """The law's storage function ``S``, ``(B,)``."""
         raise NotImplementedError
@@ -164,7 +170,8 @@ def reference_terms(net: "Network", t) -> tuple[jax.Array, jax.Array, jax.Array]
 def agent_map(net: "Network", fn, *arrays: jax.Array) -> jax.Array:
     """Apply a one-agent function ``fn(model, *xs)`` to ``(N, n, B)`` arrays.
 
-    The model is vmapped over agents (per-agent parameters) and the batch (last axis).
+    The model is vmapped over agents (per-agent parameters) and the batch (last axis); ``fn``
+    may return a tuple of ``(n,)`` arrays (each mapped alike).
     """
     model = net.model.broadcast_agents(net.num_agents)
     k = len(arrays)

@@ -64,6 +64,10 @@ class SlotineLiSync(Controller):
         _, _, vr, s, vr_dot = self._errors(net, t, q, v)
         return inverse_dynamics(net, q, v, vr_dot, vr) - node(self.K) * s, None
 
+    def computed_torque(self, net, t, q, v, zeta):
+        _, _, vr, s, vr_dot = self._errors(net, t, q, v)
+        return vr_dot, vr, -node(self.K) * s, None
+
     def storage(self, net, t, q, v, zeta):
         _, _, _, s, _ = self._errors(net, t, q, v)
         return kinetic_form(net, q, s)

@@ -78,6 +78,20 @@ class Model(eqx.Module):
         rhs = tau + self.passive(q, v) - self.bias(q, v)
         return solve_spd(self.mass(q), rhs)
 
+    def computed_torque_dynamics(self, q: jax.Array, v: jax.Array, a_r: jax.Array, w: jax.Array,
+                                 f: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(tau, a)`` for ``tau = M(q) a_r + C(q, v) w + g(q) + f`` applied to this agent.
+
+        ``a = M^{-1}(tau + f_passive - C v - g) = a_r + M^{-1}(C(q, v)(w - v) + f_passive + f)``:
+        the same acceleration as :meth:`forward_dynamics` of that torque, with ``g`` and ``M a_r``
+        cancelled exactly instead of computed twice (``C`` is linear in its vector argument).
+        All ``(n,)``; ``f`` is the law's feedback (N or N m per dof).
+        """
+        M = self.mass(q)
+        tau = M @ a_r + self.coriolis_times(q, v, w) + self.gravity(q) + f
+        a = a_r + solve_spd(M, self.coriolis_times(q, v, w - v) + self.passive(q, v) + f)
+        return tau, a
+
     def kinetic_energy(self, q: jax.Array, v: jax.Array) -> jax.Array:
         """``1/2 v^T M(q) v`` (J)."""
         return 0.5 * v @ (self.mass(q) @ v)
