@@ -23,6 +23,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .network import Network, State
 
@@ -43,7 +44,6 @@ def _solve(net: Network, x0: State, t0, h, n_saves: int, method: str, rtol, atol
     while tracing. Its runtime checks of the save grid remain; see the module docstring.
     """
     import diffrax
-    import numpy as np
 
     def field(s, y, args):
         dy = net.vector_field(t0 + h * s, y)[0]

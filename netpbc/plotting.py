@@ -57,6 +57,18 @@ def _first(traj, x):
     return a
 
 
+def plot_agent_positions(ax, traj, dof: int = 0, lw: float = 1.3) -> np.ndarray:
+    """Draw ``q_i(t)`` of every agent (first sample of a batch, dof ``dof``) on ``ax``, one
+    viridis colour per agent (legend labels up to 10 agents); returns ``t (T,)`` (s)."""
+    t = np.asarray(traj.t)
+    q = _first(traj, traj.q)[:, :, dof]
+    cmap = _plt().get_cmap("viridis")
+    N = q.shape[1]
+    for i in range(N):
+        ax.plot(t, q[:, i], color=cmap(i / max(N - 1, 1)), lw=lw, label=f"$q_{{{i + 1}}}$" if N <= 10 else None)
+    return t
+
+
 def plot_positions(runs: Mapping, dof: int = 0, units: str = "rad or m", reference: bool = True):
     """``q_i(t)`` for every agent, one panel per law (first sample of a batch).
 
@@ -70,12 +82,7 @@ def plot_positions(runs: Mapping, dof: int = 0, units: str = "rad or m", referen
     rows, cols = _grid(len(runs))
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.2 * rows), sharex=True, squeeze=False, constrained_layout=True)
     for ax, (label, (net, traj, *_)) in zip(axes.flat, runs.items()):
-        t = np.asarray(traj.t)
-        q = _first(traj, traj.q)[:, :, dof]
-        cmap = plt.get_cmap("viridis")
-        N = q.shape[1]
-        for i in range(N):
-            ax.plot(t, q[:, i], color=cmap(i / max(N - 1, 1)), lw=1.3, label=f"$q_{{{i + 1}}}$" if N <= 10 else None)
+        t = plot_agent_positions(ax, traj, dof, lw=1.3)
         if reference:
             import jax.numpy as jnp
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from netpbc.plotting import _first, _plt, law_title
+from netpbc.plotting import _plt, law_title, plot_agent_positions
 
 
 def plot_tuning(result, before=None, after=None, dof: int = 0, units: str = "rad or m", title: str | None = None):
@@ -41,12 +41,7 @@ def plot_tuning(result, before=None, after=None, dof: int = 0, units: str = "rad
     ax.legend(fontsize=8)
     ylim = None
     for ax, (label, traj) in zip(axes[1:], [(lab, tr) for lab, tr in (("initial gains", before), ("tuned gains", after)) if tr is not None]):
-        t = np.asarray(traj.t)
-        q = _first(traj, traj.q)[:, :, dof]
-        cmap = plt.get_cmap("viridis")
-        N = q.shape[1]
-        for i in range(N):
-            ax.plot(t, q[:, i], color=cmap(i / max(N - 1, 1)), lw=1.2, label=f"$q_{{{i + 1}}}$" if N <= 10 else None)
+        plot_agent_positions(ax, traj, dof, lw=1.2)
         ax.set_title(f"positions, {label} (held-out sample)")
         ax.set_xlabel("time $t$ [s]")
         ax.set_ylabel(f"$q_i$ [{units}]")
