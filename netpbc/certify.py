@@ -4,7 +4,7 @@ For each sample of a :class:`~netpbc.Trajectory`:
 
 * ``beta_paper`` (1/s): the paper's rate ``k3/k2`` (Prop. 1 eq. 21, Prop. 2 eq. 38); NaN for
   Cor. 1 (the paper gives none) and Arcak (asymptotic only).
-* ``beta_tight`` (1/s): the tight rate from the same storage function, NOTES.md:
+* ``beta_tight`` (1/s): the tight rate from the same storage function, docs/THEORY.md#tight-rates-per-agent-and-per-edge:
   ``2 lmin(P^-1 Q)`` blockwise; Cor. 1: ``2 lmin(K)/lmax(M)``. ``lmax(M)`` is the largest
   ``lambda_max(M_i(q_i(t)))`` met along this sample's trajectory.
 * ``measured_rate`` (1/s): least-squares slope of ``-log S(t)`` over the saved points where
@@ -14,7 +14,7 @@ For each sample of a :class:`~netpbc.Trajectory`:
   increase ``max_t [S(t_{j+1}) - S(t_j)] / S(0)``.
 * ``rate_residual``: ``max_t |dS/dt - closed form| / max_t |closed form|`` where ``dS/dt`` is
   the exact derivative of ``S`` along the simulated vector field (a JVP), and the closed form
-  is NOTES.md's (e.g. ``-q~^T Pi^2 q~ - s^T K s - |grad P|^2``). It tests the theorem's
+  is the law's ``storage_rate`` (docs/THEORY.md#certificates; e.g. ``-q~^T Pi^2 q~ - s^T K s - |grad P|^2``). It tests the theorem's
   algebra (skew-symmetry of ``Mdot - 2C`` included) at every saved state.
 * ``storage_mismatch``: ``max_t |traj.storage - S(x(t))| / S(x(0))`` with ``S`` the law's storage
   of *this* network at the saved states: the bound is only about ``net``'s storage when the

@@ -132,7 +132,7 @@ class Network(eqx.Module):
         return self.controller.storage(self, t, x.q, x.v, x.zeta)
 
     def storage_rate(self, t, x: State) -> jax.Array:
-        """The closed form of ``dS/dt`` (NOTES.md), ``(B,)``."""
+        """The closed form of ``dS/dt`` (docs/THEORY.md), ``(B,)``."""
         return self.controller.storage_rate(self, t, x.q, x.v, x.zeta)
 
     def __repr__(self) -> str:

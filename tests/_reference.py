@@ -1,6 +1,6 @@
 """Independent numpy references for the test suite (no netpbc imports here).
 
-Everything below is written from ``/work/shared/paper/NOTES.md`` and textbook formulas:
+Everything below is written from ``docs/THEORY.md`` and textbook formulas:
 
 * dense incidence ``B`` (``B[tail, k] = -1``, ``B[head, k] = +1``) and Kronecker products;
 * :func:`point_mass_closed_loop`: the closed loop of a point-mass network under each law as
@@ -8,7 +8,7 @@ Everything below is written from ``/work/shared/paper/NOTES.md`` and textbook fo
   selection matrices, not from the closed-loop equations the library documents;
 * :class:`NumpyNetwork`: a nonlinear numpy vector field for any agent model given by numpy
   ``M(q)``, ``dM/dq`` and ``g(q)`` (the Coriolis matrix is built from Christoffel symbols),
-  with the four laws of NOTES.md and their storage functions;
+  with the four laws of docs/THEORY.md and their storage functions;
 * Spong's two-link arm (angles from the horizontal, gravity along ``-y``).
 
 State layout of the references: ``x = [q.ravel(), v.ravel(), zeta.ravel()]`` with ``q, v``
@@ -255,7 +255,7 @@ def _mv(M, x):
 
 
 class NumpyNetwork:
-    """A network of agents under one law of NOTES.md, in plain numpy with dense matrices.
+    """A network of agents under one law of docs/THEORY.md, in plain numpy with dense matrices.
 
     Args:
         law: one of :data:`LAWS`.
@@ -294,7 +294,7 @@ class NumpyNetwork:
         return split_state(x, self.N, self.E, self.n, self.edge_state)
 
     def control(self, t, q, v, zeta):
-        """``(tau (N, n), zeta' (E, n) or None)`` from the law's definition in NOTES.md."""
+        """``(tau (N, n), zeta' (E, n) or None)`` from the law's definition in docs/THEORY.md."""
         qd, dqd, ddqd = self.ref(t)
         g, B, ag = self.g, self.B, self.agents
         M, C, grav = ag.M(q), ag.C(q, v), ag.g_vec(q)
@@ -333,7 +333,7 @@ class NumpyNetwork:
         return np.concatenate(parts)
 
     def storage(self, t, q, v, zeta):
-        """The law's storage function (NOTES.md) at one state."""
+        """The law's storage function (docs/THEORY.md) at one state."""
         qd, dqd, _ = self.ref(t)
         g = self.g
         M = self.agents.M(q)
@@ -351,7 +351,7 @@ class NumpyNetwork:
         return 0.5 * np.sum(qt * Aqt) + kin(s)
 
     def storage_rate(self, t, q, v, zeta):
-        """The closed form of ``dS/dt`` (NOTES.md, ``u = 0``)."""
+        """The closed form of ``dS/dt`` (docs/THEORY.md, ``u = 0``)."""
         qd, dqd, _ = self.ref(t)
         g = self.g
         qt = q - qd

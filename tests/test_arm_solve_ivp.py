@@ -2,7 +2,7 @@
 
 Reference: :class:`_reference.NumpyNetwork` with :class:`_reference.SpongArms` agents -- Spong's
 ``M(q)`` and ``g(q)`` written from the textbook, ``C(q, v)`` built from the Christoffel symbols
-of ``dM/dq``, and each law of NOTES.md written with a dense incidence matrix -- integrated by
+of ``dM/dq``, and each law of docs/THEORY.md written with a dense incidence matrix -- integrated by
 ``scipy.integrate.solve_ivp(method="DOP853", rtol=1e-11, atol=1e-11)``. No netpbc code is used
 for the reference.
 

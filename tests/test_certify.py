@@ -1,13 +1,13 @@
 """Certificates on the paper's Section 5 example, against closed forms and an exact solution.
 
-The example (paper Table 1, NOTES.md "Section 5"): ``Graph.ring(6)``, unit point masses, n = 1,
+The example (paper Table 1, docs/THEORY.md#section-5s-missing-graph): ``Graph.ring(6)``, unit point masses, n = 1,
 ``q_d = 0.36``, ``Pi = 3.5``, ``K = 12``; Prop. 1 with ``K_zeta = 5``, ``zeta_d = 0``; the sync
 laws with ``Delta = 1``; Arcak with ``K_z = 5``. References:
 
-* the rates from NOTES.md's formulas evaluated here (``A`` from a dense incidence matrix);
+* the rates from docs/THEORY.md's formulas evaluated here (``A`` from a dense incidence matrix);
 * the storage function along the exact solution (``expm`` of the numpy closed loop), from which
   the measured decay rate (same least-squares fit) and the bound violation are recomputed;
-* the NOTES.md closed form of ``dS/dt`` checked against a finite difference along the numpy
+* the docs/THEORY.md closed form of ``dS/dt`` checked against a finite difference along the numpy
   vector field.
 """
 
@@ -44,7 +44,7 @@ def paper_net(law, **over):
 
 
 def closed_form_rates(law):
-    """NOTES.md: (beta_paper, beta_tight) for unit masses (lambda_max(M) = 1)."""
+    """docs/THEORY.md: (beta_paper, beta_tight) for unit masses (lambda_max(M) = 1)."""
     g = GAINS[law]
     if law == "artificial_spring":
         k2 = max(g["Pi"], 1.0, g["K_zeta"])
@@ -60,7 +60,7 @@ def closed_form_rates(law):
 
 
 def test_paper_example_closed_form_numbers():
-    """The closed forms quoted in NOTES.md: Prop. 1 beta = 12/5 = 2.4, beta* = 7; Prop. 2 beta =
+    """The closed forms quoted in docs/THEORY.md: Prop. 1 beta = 12/5 = 2.4, beta* = 7; Prop. 2 beta =
     12/7.5 = 1.6 (lambda(A) in [3.5, 7.5] on the 6-ring), beta* = 7."""
     assert closed_form_rates("artificial_spring") == pytest.approx((2.4, 7.0), rel=1e-15)
     assert closed_form_rates("backstepping_sync") == pytest.approx((1.6, 7.0), rel=1e-12)
@@ -109,7 +109,7 @@ def runs():
 
 @pytest.mark.parametrize("law", LAWS)
 def test_paper_example_certificate(runs, law):
-    """certify holds; beta_paper / beta_tight equal NOTES.md's closed forms; the measured rate and
+    """certify holds; beta_paper / beta_tight equal docs/THEORY.md's closed forms; the measured rate and
     the bound violation equal those recomputed from the exact solution; measured rate >= beta*;
     the dS/dt residual is at round-off."""
     net, traj = runs[law]
@@ -152,7 +152,7 @@ def test_paper_example_certificate(runs, law):
 
 @pytest.mark.parametrize("law", LAWS)
 def test_notes_closed_form_rate_is_the_derivative(law):
-    """Reference self-check: NOTES.md's closed-form dS/dt equals a central difference of S along
+    """Reference self-check: docs/THEORY.md's closed-form dS/dt equals a central difference of S along
     the numpy vector field at random states."""
     g = npc.Graph.ring(N)
     rng = np.random.default_rng(1)

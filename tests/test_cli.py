@@ -20,7 +20,7 @@ def test_paper_runs_all_four_laws_and_writes_figures(tmp_path, capsys):
     assert "FAIL" not in out
     for f in ("positions.png", "storage.png"):
         assert (tmp_path / f).stat().st_size > 10_000
-    # the table's beta columns are the closed forms of NOTES.md for the paper's gains
+    # the table's beta columns are the closed forms of docs/THEORY.md for the paper's gains
     row = next(line for line in out.splitlines() if line.startswith("| Prop. 1"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert float(cells[3]) == pytest.approx(min(3.5**2, 12, 5**2) / max(3.5, 1, 5))  # 2.4

@@ -1,7 +1,7 @@
 """Point-mass networks under each law against the exact solution of the linear closed loop.
 
 Reference: :func:`_reference.point_mass_closed_loop` assembles, in numpy, the closed loop
-``x' = F [x, r]`` of ``N`` point masses from each law's definition in NOTES.md (dense incidence
+``x' = F [x, r]`` of ``N`` point masses from each law's definition in docs/THEORY.md (dense incidence
 ``B``, Kronecker products ``B (x) I_n``, diagonal gain matrices) and the plant ``M v' = tau``.
 ``r = [1 (x) q_d, 1 (x) q_d', 1 (x) q_d'', 1]``. With a constant reference the system is affine,
 ``x' = F_x x + c``; augmenting the state with a constant 1 makes it linear and
@@ -233,7 +233,7 @@ def test_point_mass_network_matches_exact_solution(law, group):
             errs["zeta"] = rel_err(traj.zeta[g], z)
         else:
             assert traj.zeta is None
-        # storage: NOTES.md's S at the reference states
+        # storage: docs/THEORY.md's S at the reference states
         if c["ref_kind"] == "constant":
             refn = lambda t, c=c: (c["ref"]["value"], np.zeros(c["n"]), np.zeros(c["n"]))  # noqa: E731
         else:
@@ -273,7 +273,7 @@ def test_case_list_covers_the_spec():
 
 @pytest.mark.parametrize("law", LAWS)
 def test_reference_matrix_obeys_notes_closed_loop(law):
-    """Self-check of the reference: the law-derived matrix ``F`` satisfies NOTES.md's closed-loop
+    """Self-check of the reference: the law-derived matrix ``F`` satisfies docs/THEORY.md's closed-loop
     equations at random states, and equals the nonlinear numpy reference with point masses."""
     rng = np.random.default_rng(3)
     N, n = 5, 2

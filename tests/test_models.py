@@ -187,7 +187,7 @@ def test_pendulum_and_point_mass_closed_forms():
 
 @pytest.mark.parametrize("name", ["arm", "pendulum"])
 def test_christoffel_properties(name):
-    """NOTES.md: ``Mdot - 2C`` is skew, ``C(q,v)w`` is symmetric in (v, w) and equals
+    """docs/THEORY.md#agent-model-and-the-christoffel-c: ``Mdot - 2C`` is skew, ``C(q,v)w`` is symmetric in (v, w) and equals
     ``1/4 [h(q,v+w) - h(q,v-w)]`` with ``h = C(q,v)v``; ``C`` equals the numpy Christoffel form of
     autodiff ``dM/dq`` (library models; the autodiff models equal them, test above)."""
     model = next(p for p in model_pairs() if p[0] == name)[1]

@@ -6,7 +6,7 @@ With the horizon ``T = t_final``, saved times ``t_0 = 0 < t_1 < ... < t_m = T`` 
     J = mean_b [ J_obj,b ]  +  effort_weight * mean_b [ (1/T) int_0^T |tau_b(t)|^2 dt ] / tau0^2
 
 ``"storage"``   ``J_obj = (1/T) int_0^T S(t) / S(0) dt``: the decay of the law's storage function
-                in its own metric (NOTES.md, "The storage function as a tuning cost is degenerate":
+                in its own metric (docs/THEORY.md#tuning-cost, the literal cost is degenerate:
                 ``int S dt`` alone is minimised by shrinking the gains; ``S/S(0)`` is not).
 ``"tracking"``  ``J_obj = (1/T) int_0^T |q~(t)|^2 + |q~'(t)|^2 dt``, ``q~ = q - 1 (x) q_d``,
                 ``q~' = v - 1 (x) q_d'`` (sums over agents and dofs).

@@ -1,4 +1,4 @@
-"""Baseline: Arcak (2007) diffusive coupling, the paper's Remark after eq. (17) [NOTES: 16].
+"""Baseline: Arcak (2007) diffusive coupling, the paper's Remark after eq. (17) (docs/THEORY.md#arcak-baseline-diffusive-coupling).
 
 The paper's design with ``phi = 0`` and passive output ``y = v - v_d``::
 

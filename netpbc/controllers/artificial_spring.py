@@ -1,8 +1,8 @@
 """Proposition 1 (paper Section 3): node backstepping and edge artificial springs.
 
-Equation numbers are the paper's as compiled (NOTES.md's numbering in brackets).
+Equation numbers are the paper's as compiled (older notes' numbering in brackets, docs/THEORY.md#equation-numbers).
 
-Node (eq. 13, the law of Theorem 2 [NOTES: 12], with the erratum ``v_r = q_d' - Pi q~`` of NOTES.md)::
+Node (eq. 13 [12], the law of Theorem 2, with the erratum ``v_r = q_d' - Pi q~``, docs/THEORY.md#the-v_r-of-theorem-1)::
 
     v_r   = q_d' - Pi q~,        s = v - v_r,        v_r' = q_d'' - Pi (v - q_d')
     tau_i = M_i v_r' + C_i(q_i, v_i) v_r + g_i - K_i s_i - Pi_i q~_i + u_i
@@ -16,7 +16,7 @@ Closed loop (eq. 22 [21]): ``q~' = -Pi q~ + s``, ``M s' + C s + K s = -Pi q~ - B
 ``zeta' = B^T s - grad P``. Storage (eq. 23 [22]) ``S = 1/2 q~^T Pi q~ + 1/2 s^T M s + P(zeta)`` with
 ``S' = -q~^T Pi^2 q~ - s^T K s - |grad P|^2``. Rate (eq. 21) ``beta = k3/k2`` with
 ``k2 = max{lmax(Pi), lmax(M), lmax(K_zeta)}``, ``k3 = min{lmin(Pi^2), lmin(K), lmin(K_zeta^2)}``;
-tight ``beta* = 2 min{lmin(Pi), lmin(K)/lmax(M), lmin(K_zeta)}`` (NOTES.md).
+tight ``beta* = 2 min{lmin(Pi), lmin(K)/lmax(M), lmin(K_zeta)}`` (docs/THEORY.md#prop-1-artificial-springs).
 
 With one agent and no edges this is Theorem 2 (Fossen backstepping).
 """

@@ -1,6 +1,6 @@
 """Proposition 2 (paper Section 4.2): backstepping synchronized tracking.
 
-Equation numbers are the paper's as compiled (NOTES.md's in brackets). Corollary 1's law plus
+Equation numbers are the paper's as compiled (older notes' in brackets, docs/THEORY.md#equation-numbers). Corollary 1's law plus
 the feed-forward term ``-(A (x) I) q~`` (eq. 35)::
 
     tau = M v_r' + C(q, v) v_r + g - K s - (A (x) I) q~ + u,     A = Pi + B Delta B^T
@@ -9,7 +9,7 @@ Closed loop (eq. 36 [27]): ``q~' = -(A (x) I) q~ + s``, ``M s' + C s + K s + (A 
 Storage (eq. 37 [28]) ``S = 1/2 q~^T (A (x) I) q~ + 1/2 s^T M s`` with
 ``S' = -q~^T (A^2 (x) I) q~ - s^T K s`` (``u = 0``; eq. 40). Rate (eq. 38) ``beta = k3/k2``,
 ``k2 = max{lmax(A), lmax(M)}``, ``k3 = min{lmin(A^2), lmin(K)}``; tight
-``beta* = 2 min{lmin(A), lmin(K)/lmax(M)}`` (NOTES.md).
+``beta* = 2 min{lmin(A), lmin(K)/lmax(M)}`` (docs/THEORY.md#prop-2-backstepping-synchronisation).
 """
 
 from __future__ import annotations

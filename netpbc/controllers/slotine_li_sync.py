@@ -10,7 +10,7 @@ Agent ``i`` needs only its own and its neighbours' ``q, v``:
 ``(A q~)_i = Pi_i q~_i + sum_{k at i} Delta_k (q_i - q_other(k))``, computed by an edge gather
 and a segment sum, never a dense ``A``. Closed loop (eq. 31): ``q~' = -(A (x) I) q~ + s``,
 ``M s' + C s + K s = u``. Storage (eq. 32) ``S_s = 1/2 s^T M s``, ``S_s' = -s^T K s``; the
-paper gives no rate, and ``S_s(t) <= S_s(0) exp(-2 lmin(K)/lmax(M) t)`` follows (NOTES.md).
+paper gives no rate, and ``S_s(t) <= S_s(0) exp(-2 lmin(K)/lmax(M) t)`` follows (docs/THEORY.md#cor-1-slotine-li-synchronisation).
 
 With one agent and no edges this is Theorem 1 (Slotine-Li); ``Delta`` is then unused.
 """

@@ -15,7 +15,7 @@ Backend ``"mjx"`` (MJX's own pipeline):
 * ``g(q) = h(q, 0)``.
 * ``C(q, v) w = 1/2 d/de h(q, v + e w)|_{e=0}`` (a JVP; ``C`` is never formed). ``h - g`` is a
   quadratic form in ``v`` whose symmetric bilinear form is the Christoffel term
-  ``Gamma(v, w) = C(q, v) w`` of NOTES.md, so ``d/de h(v + e w) = 2 Gamma(v, w)``: this is the
+  ``Gamma(v, w) = C(q, v) w`` of docs/THEORY.md#agent-model-and-the-christoffel-c, so ``d/de h(v + e w) = 2 Gamma(v, w)``: this is the
   Christoffel ``C`` (``Mdot - 2C`` skew), not just any factorisation of the Coriolis vector.
   ``inverse_dynamics`` uses the equivalent polarisation ``1/4 [h(v + w) - h(v - w)]`` in one
   batched velocity stage together with ``g = h(0)``.
@@ -30,7 +30,7 @@ MuJoCo's C API to round-off (``tests/test_mjcf.py``).
 * ``passive(q, v)``: MuJoCo's ``qfrc_passive`` (joint ``damping`` and ``stiffness`` about
   ``springref``, tendon springs and dampers, gravity compensation, fluid forces). The *plant*
   applies it (both plants: ``forward_dynamics`` and ``mjx.step``); the laws do not cancel it.
-  The storage-rate identities of NOTES.md assume it is zero, so with damping or springs
+  The storage-rate identities (docs/THEORY.md#passive-forces) assume it is zero, so with damping or springs
   :func:`netpbc.certify`'s ``rate_residual`` reports the passive term's contribution.
 
 What is refused, with :class:`MJCFError` (a ``ValueError``):

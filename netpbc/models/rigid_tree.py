@@ -20,7 +20,7 @@ slower on a CPU. One agent; bodies ``b = 1..nbody-1``, dofs ``k``:
 * ``M = sum_b m_b Jp_b^T Jp_b + Jr_b^T I_b Jr_b + diag(armature)``;
   ``g = -sum_b m_b Jp_b^T gravity`` (``opt.gravity``; zero when gravity is disabled);
 * ``C(q, v) w = Gamma(v, w)``, ``Gamma_i = 1/2 sum_jk (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) v_k w_j``
-  from ``dM/dq`` (NOTES.md's Christoffel form);
+  from ``dM/dq`` (the Christoffel form, docs/THEORY.md#agent-model-and-the-christoffel-c);
 * passive: ``-stiffness (q - qpos_spring) - damping v`` (linear joint springs and dampers).
 
 Body masses ``(nb,)`` and principal inertias ``(nb, 3)`` are traced inputs (per agent).
