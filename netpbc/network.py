@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ._checks import is_concrete
-from .controllers.base import Controller, agent_map
+from .controllers.base import Controller, agent_map, compensated_feedback
 from .graph import Graph
 from .models.base import Model
 from .reference import Reference, as_reference
@@ -69,6 +69,7 @@ class Network(eqx.Module):
         if is_concrete((graph.tail, graph.head)):
             controller.validate(graph, n)
         reference.check_dim(n)
+        _warn_uncompensated(model)
         self.graph = graph
         self.model = model
         self.controller = controller
@@ -115,11 +116,13 @@ class Network(eqx.Module):
 
         Computed-torque laws (:meth:`Controller.computed_torque`) evaluate law and plant in one
         pass over each agent's model, the other laws the torque and then the model's forward
-        dynamics.
+        dynamics. The model's passive force is compensated at the law's reference velocity
+        ``w`` (``tau`` holds ``-f_p(q, w)``).
         """
         ct = self.controller.computed_torque(self, t, x.q, x.v, x.zeta)
         if ct is not None:
             a_r, w, f, zeta_dot = ct
+            f = compensated_feedback(self, x.q, w, f)
             tau, a = agent_map(self, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
                                 x.q, x.v, a_r, w, f)
             return State(x.v, a, zeta_dot), tau
@@ -132,11 +135,27 @@ class Network(eqx.Module):
         return self.controller.storage(self, t, x.q, x.v, x.zeta)
 
     def storage_rate(self, t, x: State) -> jax.Array:
-        """The closed form of ``dS/dt`` (NOTES.md), ``(B,)``."""
+        """The law's closed form of ``dS/dt`` (docs/THEORY.md), ``(B,)``."""
         return self.controller.storage_rate(self, t, x.q, x.v, x.zeta)
 
     def __repr__(self) -> str:
         return (
             f"Network({self.graph!r}, {self.model!r}, {self.controller!r}, "
             f"reference={type(self.reference).__name__})"
+        )
+
+
+def _warn_uncompensated(model: Model) -> None:
+    """Warn (once per network) when the plant applies forces the laws cannot compensate."""
+    import warnings
+
+    from .models.passive import uncompensated_forces
+
+    found = uncompensated_forces(model)
+    if found:
+        warnings.warn(
+            f"{model!r} applies forces the laws do not compensate and the theorems do not cover: "
+            f"{'; '.join(found)}. Tracking and the certificate may fail; remove them from the model "
+            "(e.g. frictionloss=\"0\" in the MJCF) to certify.",
+            stacklevel=3,
         )

@@ -17,6 +17,7 @@ import numpy as np
 
 from . import plotting
 from .certify import Certificate, certify
+from .controllers import EXPONENTIAL
 from .network import Network
 from .scenario import Scenario, load
 from .simulation import Trajectory
@@ -76,7 +77,7 @@ def table(results: dict[str, LawResult], t_final: float) -> str:
     f = lambda x: "-" if not np.isfinite(x) else f"{x:.3g}"  # noqa: E731
     for r in results.values():
         c = r.certificate
-        kind = "S non-increasing" if r.name == "arcak" else "S <= S0 e^(-beta* t)"
+        kind = "S <= S0 e^(-beta* t)" if c.guarantee == EXPONENTIAL else "S non-increasing"
         verdict = f"{kind}: {'holds' if c.all_hold else 'FAILS'}"
         lines.append(
             f"| {plotting.law_title(r.network)} | {r.final_error:.2e} | {r.final_spread:.2e} | "

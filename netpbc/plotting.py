@@ -11,12 +11,6 @@ from typing import Mapping
 
 import numpy as np
 
-LAW_TITLES = {
-    "ArcakDiffusive": "Arcak (2007) diffusive coupling",
-    "ArtificialSpring": "Prop. 1: artificial springs",
-    "SlotineLiSync": "Cor. 1: Slotine-Li synchronization",
-    "BacksteppingSync": "Prop. 2: backstepping synchronization",
-}
 
 
 def _plt():
@@ -45,8 +39,8 @@ def _grid(k: int):
 
 
 def law_title(net) -> str:
-    """The paper's name for the network's law."""
-    return LAW_TITLES.get(type(net.controller).__name__, type(net.controller).__name__)
+    """The paper's name for the network's law (its ``title``, else its class name)."""
+    return type(net.controller).title or type(net.controller).__name__
 
 
 def _first(traj, x):

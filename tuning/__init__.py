@@ -1,7 +1,7 @@
 """tuning: gradient-based gain tuning of netpbc networks, positive and certified at every step.
 
 The paper's last Remark proposes tuning ``Pi``, ``Delta``, ``K`` with the storage function as a
-cost subject to the network dynamics. This package does it well-posed (NOTES.md): the cost is
+cost subject to the network dynamics. This package does it well-posed (docs/THEORY.md, "What the paper leaves open"): the cost is
 the *normalised* storage decay plus a torque-effort term with a fixed normaliser, the gains are
 optimised in a positive, bounded parametrisation whose default bounds keep RK4 accurate, and
 the result is re-simulated with ``dt/4`` before it is returned. Every positive gain keeps the

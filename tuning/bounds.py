@@ -20,7 +20,9 @@ axis); its local error grows like ``(lambda dt)^5 / 120``. The default upper bou
 upper estimate ``rho`` of the fastest closed-loop rate at ``dt * rho <= margin = 0.5`` (18% of
 the real-axis limit; local error ~3e-4 per step). ``rho`` adds the rates of the coupled
 blocks (a Gershgorin-type upper estimate), with ``m = lambda_min(M)`` over the agents at
-``q_d(0)`` and at the initial conditions and ``L1 = lambda_max`` of the unweighted Laplacian::
+``q_d(0)`` and at the initial conditions and ``L1 = lambda_max`` of the unweighted Laplacian.
+Each law gives its rule (:meth:`Controller.fastest_rate` and :meth:`Controller.gain_caps`, in its
+own file; ``max`` of a matrix gain is its largest eigenvalue); the built-in ones::
 
     ArtificialSpring   rho = max Pi + max K / m + max K_zeta
                        Pi, K_zeta <= margin / (3 dt),     K <= margin m / (3 dt)
@@ -28,6 +30,8 @@ blocks (a Gershgorin-type upper estimate), with ``m = lambda_min(M)`` over the a
     BacksteppingSync   Pi <= margin / (4 dt),  Delta <= margin / (4 dt L1),  K <= margin m / (2 dt)
     ArcakDiffusive     rho = max K / m + sqrt(max K_z L1 / m)
                        K <= margin m / (2 dt),  K_z <= m (margin / (2 dt))^2 / L1
+    PassiveOutputSync  rho = Cor. 1's + max Gamma / m (the slope of Gamma tanh at 0)
+                       Pi <= margin / (4 dt), Delta <= margin / (4 dt L1), K, Gamma <= margin m / (4 dt)
 
 (the block eigenvalues: ``-Pi``, ``-K/m``, ``-K_zeta`` for Prop. 1; ``-A`` and ``-K/m`` for
 Cor. 1; the roots of ``lambda^2 + (a + k) lambda + a k + a/m`` per eigenvalue ``a`` of ``A``
@@ -48,7 +52,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from netpbc.controllers import ArcakDiffusive, ArtificialSpring, SlotineLiSync
 from netpbc.controllers.base import agent_map
 from netpbc.network import Network
 
@@ -85,37 +88,21 @@ def _gmax(x) -> float:
 
 
 def fastest_rate_estimate(net: Network, q0: Any = None) -> float:
-    """The rule's upper estimate ``rho`` (1/s) of the fastest closed-loop rate (module docstring)."""
-    c = net.controller
+    """The rule's upper estimate ``rho`` (1/s) of the fastest closed-loop rate (module docstring):
+    the law's :meth:`~netpbc.controllers.Controller.fastest_rate`."""
     m, _ = mass_extremes(net, q0)
-    L1 = laplacian_lmax(net.graph)
-    if isinstance(c, ArtificialSpring):
-        kz = _gmax(c.K_zeta) if net.num_edges else 0.0
-        return _gmax(c.Pi) + _gmax(c.K) / m + kz
-    if isinstance(c, SlotineLiSync):
-        d = _gmax(c.Delta) * L1 if net.num_edges else 0.0
-        return _gmax(c.Pi) + d + _gmax(c.K) / m
-    if isinstance(c, ArcakDiffusive):
-        return _gmax(c.K) / m + math.sqrt(_gmax(c.K_z) * L1 / m)
-    raise ValueError(f"no rate rule for {type(c).__name__}; pass bounds=(low, high) explicitly.")
+    return float(net.controller.fastest_rate(net, m, laplacian_lmax(net.graph)))
 
 
 def default_upper(net: Network, dt: float, q0: Any = None, margin: float = RATE_MARGIN) -> dict[str, float]:
-    """``{gain: high}`` of the default rule for every gain of the law (inf where the rule has none)."""
+    """``{gain: high}`` of the default rule for every gain of the law (inf where the rule has none):
+    the law's :meth:`~netpbc.controllers.Controller.gain_caps` at ``r = margin / dt``."""
     c = net.controller
     m, _ = mass_extremes(net, q0)
-    L1 = laplacian_lmax(net.graph)
-    r = margin / float(dt)
-    if isinstance(c, ArtificialSpring):
-        return {"Pi": r / 3, "K": r * m / 3, "K_zeta": r / 3}
-    if isinstance(c, SlotineLiSync):
-        if net.num_edges == 0:
-            return {"Pi": r / 2, "Delta": math.inf, "K": r * m / 2}
-        return {"Pi": r / 4, "Delta": r / (4 * L1), "K": r * m / 2}
-    if isinstance(c, ArcakDiffusive):
-        return {"K": r * m / 2, "K_z": m * (r / 2) ** 2 / L1}
-    warnings.warn(f"no default bounds rule for {type(c).__name__}: its gains are only kept positive.", stacklevel=3)
-    return {k: math.inf for k in c.node_gains + c.edge_gains}
+    caps = c.gain_caps(net, margin / float(dt), m, laplacian_lmax(net.graph))
+    if not caps:
+        warnings.warn(f"no default bounds rule for {type(c).__name__}: its gains are only kept positive.", stacklevel=3)
+    return {k: float(caps.get(k, math.inf)) for k in c.node_gains + c.edge_gains}
 
 
 # ---------------------------------------------------------------------- resolving bounds

@@ -6,7 +6,7 @@ With the horizon ``T = t_final``, saved times ``t_0 = 0 < t_1 < ... < t_m = T`` 
     J = mean_b [ J_obj,b ]  +  effort_weight * mean_b [ (1/T) int_0^T |tau_b(t)|^2 dt ] / tau0^2
 
 ``"storage"``   ``J_obj = (1/T) int_0^T S(t) / S(0) dt``: the decay of the law's storage function
-                in its own metric (NOTES.md, "The storage function as a tuning cost is degenerate":
+                in its own metric (docs/THEORY.md, "What the paper leaves open", the degenerate storage cost:
                 ``int S dt`` alone is minimised by shrinking the gains; ``S/S(0)`` is not).
 ``"tracking"``  ``J_obj = (1/T) int_0^T |q~(t)|^2 + |q~'(t)|^2 dt``, ``q~ = q - 1 (x) q_d``,
                 ``q~' = v - 1 (x) q_d'`` (sums over agents and dofs).
@@ -21,7 +21,7 @@ after a failure), which :func:`tuning.tune` treats as a rejected step.
 
 **The torque normaliser tau0** is fixed and gain-independent: the RMS torque
 ``tau0^2 = mean_b (1/T) int |tau_b|^2 dt`` of the *same* network with the law's reference gains
-(its constructor defaults, which are the paper's Section 5 gains: ``Pi = 3.5, K = 12,
+(:attr:`Controller.reference_gains`, the paper's Section 5 gains for the built-in laws: ``Pi = 3.5, K = 12,
 K_zeta = 5, Delta = 1, K_z = 5``), from the same initial conditions, horizon and step. Set points,
 graph, model and reference are the network's own. So ``tau0`` depends on the problem (model,
 graph, initial conditions, horizon) but never on the gains being tuned: the effort term equals
@@ -33,7 +33,6 @@ yourself (it is computed once per problem and cached otherwise).
 from __future__ import annotations
 
 import hashlib
-import inspect
 import math
 import re
 import warnings
@@ -186,28 +185,31 @@ def combine(obj, effort, tau0, effort_weight):
 
 # ---------------------------------------------------------------------- reference gains, tau0
 def reference_gains(controller) -> dict[str, float]:
-    """The law's reference gains: its constructor defaults (the paper's Section 5 gains)."""
-    cls = type(controller)
-    sig = inspect.signature(cls.__init__)
-    out = {}
-    for key in controller.node_gains + controller.edge_gains:
-        p = sig.parameters.get(key)
-        if p is None or p.default is inspect.Parameter.empty:
-            raise ValueError(
-                f"{cls.__name__} has no default for gain {key!r}, so the effort normaliser tau0 cannot be "
-                "taken from reference gains; pass tau0=<torque scale> explicitly."
-            )
-        out[key] = float(p.default)
-    return out
+    """The law's reference gains (:attr:`Controller.reference_gains`: the paper's Section 5 gains
+    for the built-in laws), one value per tunable gain."""
+    ref = dict(controller.reference_gains)
+    missing = [k for k in controller.tunable_gains if k not in ref]
+    if missing:
+        raise ValueError(
+            f"{type(controller).__name__}.reference_gains gives no value for {missing}, so the effort normaliser "
+            "tau0 cannot be taken from reference gains; set the class attribute or pass tau0=<torque scale>."
+        )
+    return {k: float(ref[k]) for k in controller.tunable_gains}
 
 
 def reference_network(net: Network) -> Network:
-    """``net`` with every gain replaced by its reference value, in the gain's own shape (set points
-    and everything else kept), so it shares compiled rollouts with ``net``."""
+    """``net`` with every gain replaced by its reference value, in the gain's own shape (a matrix
+    gain ``(N, n, n)`` by the value times the identity; set points and everything else kept), so
+    it shares compiled rollouts with ``net``."""
     c = net.controller
-    ref = {k: jnp.full(jnp.shape(getattr(c, k)), v, dtype=jnp.result_type(getattr(c, k)))
-           for k, v in reference_gains(c).items()}
-    return net.replace(**ref)
+
+    def like(x, v):
+        x = jnp.asarray(x)
+        if x.ndim == 3:
+            return jnp.broadcast_to(v * jnp.eye(x.shape[-1], dtype=x.dtype), x.shape)
+        return jnp.full(x.shape, v, dtype=x.dtype)
+
+    return net.replace(**{k: like(getattr(c, k), v) for k, v in reference_gains(c).items()})
 
 
 _TAU0_CACHE: dict[str, float] = {}

@@ -357,7 +357,7 @@ def _fmt_gain(v) -> str:
 # ---------------------------------------------------------------------- helpers
 def _check_params(net: Network, params) -> tuple[str, ...]:
     c = net.controller
-    tunable = c.node_gains + c.edge_gains
+    tunable = c.tunable_gains
     if params is None:
         return tuple(tunable)
     if isinstance(params, str):

@@ -1,31 +1,49 @@
-"""Baseline: Arcak (2007) diffusive coupling, the paper's Remark after eq. (17) [NOTES: 16].
+"""Baseline: Arcak (2007) diffusive coupling, the paper's Remark after eq. (17) (docs/THEORY.md, "Arcak").
 
 The paper's design with ``phi = 0`` and passive output ``y = v - v_d``::
 
     s_i   = v_i - q_d'
-    tau_i = M_i q_d'' + C_i(q_i, v_i) q_d' + g_i - K_i s_i + u_i
+    tau_i = M_i q_d'' + C_i(q_i, v_i) q_d' + g_i - f_p,i(q_i, q_d') - K_i s_i + u_i
     z'    = B^T v,   z(0) = B^T q(0),   psi_k = K_z,k (z_k - z_d,k),   u = -B psi
 
 Closed loop ``M s' + C s + K s = -B psi(z)``, ``z' = B^T s``. Storage
 ``S = 1/2 s^T M s + 1/2 sum_k K_z,k |z_k - z_d,k|^2`` with ``S' = -s^T K s <= 0``: velocities
 reach ``q_d'`` and relative positions reach ``z_d`` (when ``z_d`` is in the range of ``B^T``),
-asymptotically (LaSalle); no exponential rate, and absolute positions are not tracked.
+asymptotically (LaSalle); no exponential rate, and absolute positions are not tracked. With the
+model's passive force compensated at ``q_d'`` (``f_p``), ``S' = -s^T K s + s^T [f_p(q, v) - f_p(q, q_d')]``
+(``-s^T (K + D) s`` for linear dampers). ``K`` may be a matrix per agent ``(N, n, n)``.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .base import Controller, edge, edge_setpoint, inverse_dynamics, kinetic_form, node, reference_terms, weighted_square
+from .base import (
+    NON_INCREASING,
+    Controller,
+    apply_node,
+    edge,
+    edge_setpoint,
+    gain_max,
+    kinetic_form,
+    node_quadratic,
+    passive_power,
+    reference_terms,
+    register,
+    weighted_square,
+)
 
 
+@register
 class ArcakDiffusive(Controller):
     """Arcak's passivity-based diffusive coupling (baseline).
 
     Args:
-        K: velocity damping ``K_i``: scalar, ``(N,)`` or ``(N, n)``.
+        K: velocity damping ``K_i``: scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)`` (SPD per agent).
         K_z: coupling spring stiffness ``K_z,k``: scalar, ``(E,)`` or ``(E, n)``.
         z_d: desired relative position ``z_d``: scalar, ``(n,)`` or ``(E, n)``.
 
@@ -42,6 +60,8 @@ class ArcakDiffusive(Controller):
     node_gains = ("K",)
     edge_gains = ("K_z",)
     setpoints = ("z_d",)
+    matrix_gains = ("K",)
+    reference_gains = {"K": 12.0, "K_z": 5.0}
     has_edge_state = True
     needs_edges = True
 
@@ -55,13 +75,11 @@ class ArcakDiffusive(Controller):
     def init_edge_state(self, net, q0, zeta0):
         return net.graph.apply_BT(q0) if zeta0 is None else zeta0
 
-    def closed_loop(self, net, t, q, v, zeta):
+    def computed_torque(self, net, t, q, v, zeta):
         _, dqd, ddqd = reference_terms(net, t)
-        s = v - dqd
         psi = edge(self.K_z) * (zeta - edge_setpoint(self.z_d))
-        tau = inverse_dynamics(net, q, v, jnp.broadcast_to(ddqd, q.shape), jnp.broadcast_to(dqd, q.shape)) - node(self.K) * s
-        tau = tau - net.graph.apply_B(psi)
-        return tau, net.graph.apply_BT(v)
+        f = -apply_node(self.K, v - dqd) - net.graph.apply_B(psi)
+        return jnp.broadcast_to(ddqd, q.shape), jnp.broadcast_to(dqd, q.shape), f, net.graph.apply_BT(v)
 
     def storage(self, net, t, q, v, zeta):
         _, dqd, _ = reference_terms(net, t)
@@ -70,7 +88,20 @@ class ArcakDiffusive(Controller):
 
     def storage_rate(self, net, t, q, v, zeta):
         _, dqd, _ = reference_terms(net, t)
-        return -weighted_square(node(self.K), v - dqd)
+        s = v - dqd
+        return -node_quadratic(self.K, s) + passive_power(net, q, v, jnp.broadcast_to(dqd, q.shape), s)
+
+    def guarantee(self):
+        return NON_INCREASING
+
+    def equilibrium_edge_state(self, net, q):
+        return jnp.broadcast_to(edge_setpoint(self.z_d), (net.num_edges, net.dim, q.shape[-1]))
+
+    def fastest_rate(self, net, m, L1):
+        return gain_max(self.K) / m + math.sqrt(gain_max(self.K_z) * L1 / m)
+
+    def gain_caps(self, net, r, m, L1):
+        return {"K": r * m / 2, "K_z": m * (r / 2) ** 2 / max(L1, 1e-300)}
 
 
 def _warn_if_not_realizable(graph, z_d, n):
@@ -90,3 +121,4 @@ def _warn_if_not_realizable(graph, z_d, n):
                 stacklevel=4,
             )
             return
+

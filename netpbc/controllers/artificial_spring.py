@@ -1,22 +1,26 @@
 """Proposition 1 (paper Section 3): node backstepping and edge artificial springs.
 
-Equation numbers are the paper's as compiled (NOTES.md's numbering in brackets).
+Equation numbers are the paper's as compiled (docs/THEORY.md, "Proposition 1", gives the
+derivation and the erratum ``v_r = q_d' - Pi q~`` of Theorem 1).
 
-Node (eq. 13, the law of Theorem 2 [NOTES: 12], with the erratum ``v_r = q_d' - Pi q~`` of NOTES.md)::
+Node (eq. 13, the law of Theorem 2)::
 
     v_r   = q_d' - Pi q~,        s = v - v_r,        v_r' = q_d'' - Pi (v - q_d')
-    tau_i = M_i v_r' + C_i(q_i, v_i) v_r + g_i - K_i s_i - Pi_i q~_i + u_i
+    tau_i = M_i v_r' + C_i(q_i, v_i) v_r + g_i - f_p,i(q_i, v_r) - K_i s_i - Pi_i q~_i + u_i
 
-Edge ``k`` (eq. 15 [14] with phi = tau_k; potential eq. 20 [19])::
+Edge ``k`` (eq. 15 with phi = tau_k; potential eq. 20)::
 
     zeta_k' = mu_k - grad P_k(zeta_k),   P_k = 1/2 (zeta_k - zeta_d)^T K_zeta,k (zeta_k - zeta_d)
-    mu = B^T s,   u = -B grad P(zeta)                                       (eq. 17 [16])
+    mu = B^T s,   u = -B grad P(zeta)                                       (eq. 17)
 
-Closed loop (eq. 22 [21]): ``q~' = -Pi q~ + s``, ``M s' + C s + K s = -Pi q~ - B grad P``,
-``zeta' = B^T s - grad P``. Storage (eq. 23 [22]) ``S = 1/2 q~^T Pi q~ + 1/2 s^T M s + P(zeta)`` with
-``S' = -q~^T Pi^2 q~ - s^T K s - |grad P|^2``. Rate (eq. 21) ``beta = k3/k2`` with
+Closed loop (eq. 22): ``q~' = -Pi q~ + s``, ``M s' + C s + K s = -Pi q~ - B grad P``,
+``zeta' = B^T s - grad P``. Storage (eq. 23) ``S = 1/2 q~^T Pi q~ + 1/2 s^T M s + P(zeta)`` with
+``S' = -q~^T Pi^2 q~ - s^T K s - |grad P|^2`` (plus ``s^T [f_p(q, v) - f_p(q, v_r)] = -s^T D s``
+with linear joint dampers ``D``). Rate (eq. 21) ``beta = k3/k2`` with
 ``k2 = max{lmax(Pi), lmax(M), lmax(K_zeta)}``, ``k3 = min{lmin(Pi^2), lmin(K), lmin(K_zeta^2)}``;
-tight ``beta* = 2 min{lmin(Pi), lmin(K)/lmax(M), lmin(K_zeta)}`` (NOTES.md).
+tight, per block (docs/THEORY.md, "Certificates and tight rates")::
+
+    beta* = min{ min_i 2 lmin(Pi_i), min_i 2 lmin(K_i + D_i) / lmax(M_i), min_k 2 lmin(K_zeta,k) }
 
 With one agent and no edges this is Theorem 2 (Fossen backstepping).
 """
@@ -30,32 +34,40 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_float
 from .base import (
+    EXPONENTIAL,
+    NON_INCREASING,
     Controller,
+    agent_extremes,
+    apply_node,
     concrete_edge,
-    concrete_node,
+    damped_gain_min,
     edge,
     edge_setpoint,
-    inverse_dynamics,
+    gain_max,
     kinetic_form,
-    node,
+    min_over_agents,
+    node_quadratic,
+    passive_power,
     reference_terms,
+    register,
     weighted_square,
 )
 
 
+@register
 class ArtificialSpring(Controller):
     """Proposition 1: Fossen backstepping at the nodes, artificial springs on the edges.
 
     Args:
-        Pi: position gain ``Pi`` (1/s): scalar, ``(N,)`` or ``(N, n)``.
-        K: damping gain ``K`` (N s/m or N m s/rad): scalar, ``(N,)`` or ``(N, n)``.
+        Pi: position gain ``Pi`` (1/s): scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)`` (SPD per agent).
+        K: damping gain ``K`` (N s/m or N m s/rad): scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``.
         K_zeta: spring stiffness ``K_zeta`` (1/s): scalar, ``(E,)`` or ``(E, n)``.
         zeta_d: desired spring state ``zeta_d``: scalar, ``(n,)`` or ``(E, n)``.
         potential: optional convex edge potential ``P(zeta_k, K_zeta_k, zeta_d_k) -> scalar``
-            (arrays ``(n,)``); its gradient by autodiff. Default the quadratic of eq. (19).
-            With a custom potential the rates ``beta`` are not defined (reported NaN).
+            (arrays ``(n,)``); its gradient by autodiff. Default the quadratic of eq. (20).
+            With a custom potential the paper gives no rate: the certificate is "S non-increasing"
+            (``beta`` reported NaN).
 
     The edge state ``zeta`` starts at ``zeta_d`` unless ``simulate(..., zeta0=...)`` is given.
     """
@@ -71,6 +83,8 @@ class ArtificialSpring(Controller):
     node_gains = ("Pi", "K")
     edge_gains = ("K_zeta",)
     setpoints = ("zeta_d",)
+    matrix_gains = ("Pi", "K")
+    reference_gains = {"Pi": 3.5, "K": 12.0, "K_zeta": 5.0}
     has_edge_state = True
 
     def __init__(self, Pi=3.5, K=12.0, K_zeta=5.0, zeta_d=0.0, potential: Callable | None = None):
@@ -86,63 +100,67 @@ class ArtificialSpring(Controller):
             return zeta0
         return jnp.broadcast_to(edge_setpoint(self.zeta_d), (E, n, B)).astype(q0.dtype)
 
-    def _potential_grad(self, zeta):
-        dz = zeta - edge_setpoint(self.zeta_d)
-        if self.potential is None:
-            return edge(self.K_zeta) * dz
-        E, n, B = zeta.shape
+    def equilibrium_edge_state(self, net, q):
+        return jnp.broadcast_to(edge_setpoint(self.zeta_d), (net.num_edges, net.dim, q.shape[-1]))
+
+    def _edge_args(self, zeta):
+        E, n, _ = zeta.shape
         Kz = jnp.broadcast_to(edge(self.K_zeta), (E, n, 1))[..., 0]
         zd = jnp.broadcast_to(edge_setpoint(self.zeta_d), (E, n, 1))[..., 0]
+        return Kz, zd
+
+    def _potential_grad(self, zeta):
+        if self.potential is None:
+            return edge(self.K_zeta) * (zeta - edge_setpoint(self.zeta_d))
         g = jax.vmap(jax.vmap(jax.grad(self.potential), in_axes=(-1, None, None), out_axes=-1))
-        return g(zeta, Kz, zd)
+        return g(zeta, *self._edge_args(zeta))
 
     def _potential_value(self, zeta):
-        dz = zeta - edge_setpoint(self.zeta_d)
         if self.potential is None:
-            return 0.5 * weighted_square(edge(self.K_zeta), dz)
-        E, n, B = zeta.shape
-        Kz = jnp.broadcast_to(edge(self.K_zeta), (E, n, 1))[..., 0]
-        zd = jnp.broadcast_to(edge_setpoint(self.zeta_d), (E, n, 1))[..., 0]
+            return 0.5 * weighted_square(edge(self.K_zeta), zeta - edge_setpoint(self.zeta_d))
         p = jax.vmap(jax.vmap(self.potential, in_axes=(-1, None, None), out_axes=-1))
-        return p(zeta, Kz, zd).sum(0)
+        return p(zeta, *self._edge_args(zeta)).sum(0)
 
     def _errors(self, net, t, q, v):
         qd, dqd, ddqd = reference_terms(net, t)
-        Pi = node(self.Pi)
         qt = q - qd
-        vr = dqd - Pi * qt
-        return qt, vr, v - vr, ddqd - Pi * (v - dqd)
+        vr = dqd - apply_node(self.Pi, qt)
+        return qt, vr, v - vr, ddqd - apply_node(self.Pi, v - dqd)
 
-    def closed_loop(self, net, t, q, v, zeta):
+    def computed_torque(self, net, t, q, v, zeta):
         qt, vr, s, vr_dot = self._errors(net, t, q, v)
         gradP = self._potential_grad(zeta)
-        u = -net.graph.apply_B(gradP)
-        tau = inverse_dynamics(net, q, v, vr_dot, vr) - node(self.K) * s - node(self.Pi) * qt + u
-        zeta_dot = net.graph.apply_BT(s) - gradP
-        return tau, zeta_dot
+        f = -apply_node(self.K, s) - apply_node(self.Pi, qt) - net.graph.apply_B(gradP)
+        return vr_dot, vr, f, net.graph.apply_BT(s) - gradP
 
     def storage(self, net, t, q, v, zeta):
         qt, _, s, _ = self._errors(net, t, q, v)
-        return 0.5 * weighted_square(node(self.Pi), qt) + kinetic_form(net, q, s) + self._potential_value(zeta)
+        return 0.5 * node_quadratic(self.Pi, qt) + kinetic_form(net, q, s) + self._potential_value(zeta)
 
     def storage_rate(self, net, t, q, v, zeta):
-        qt, _, s, _ = self._errors(net, t, q, v)
+        qt, vr, s, _ = self._errors(net, t, q, v)
         gradP = self._potential_grad(zeta)
-        Pi = node(self.Pi)
-        return -weighted_square(Pi * Pi, qt) - weighted_square(node(self.K), s) - weighted_square(1.0, gradP)
+        Piqt = apply_node(self.Pi, qt)
+        return (-weighted_square(1.0, Piqt) - node_quadratic(self.K, s) - weighted_square(1.0, gradP)
+                + passive_power(net, q, v, vr, s))
 
-    def rates(self, net, lam_max_M):
+    def guarantee(self):
+        return EXPONENTIAL if self.potential is None else NON_INCREASING
+
+    def block_rates(self, net, lam_bar):
         N, E, n = net.num_agents, net.num_edges, net.dim
-        lam_max_M = np.asarray(lam_max_M, dtype=float)
-        if self.potential is not None:
-            return super().rates(net, lam_max_M)
-        Pi = concrete_node(self.Pi, N, n)
-        K = concrete_node(self.K, N, n)
+        pmin, pmax = agent_extremes(self.Pi, N, n)
+        kmin = damped_gain_min(net, self.K)
         Kz = concrete_edge(self.K_zeta, E, n) if E else np.zeros((0, n))
-        pmin, pmax, kmin = Pi.min(), Pi.max(), K.min()
         zmin, zmax = (Kz.min(), Kz.max()) if E else (np.inf, 0.0)
-        k2 = np.maximum(max(pmax, zmax), lam_max_M)
-        k3 = min(pmin**2, kmin, zmin**2)
-        beta_paper = k3 / k2
-        beta_tight = 2.0 * np.minimum(min(pmin, zmin), kmin / lam_max_M)
-        return {"beta_paper": beta_paper, "beta_tight": beta_tight}
+        k2 = np.maximum(max(pmax.max(), zmax), lam_bar.max(axis=1))
+        k3 = min(pmin.min() ** 2, kmin.min(), zmin**2)
+        beta_tight = np.minimum(2.0 * min(pmin.min(), zmin), min_over_agents(kmin, lam_bar))
+        return {"beta_paper": k3 / k2, "beta_tight": beta_tight}
+
+    def fastest_rate(self, net, m, L1):
+        kz = gain_max(self.K_zeta) if net.num_edges else 0.0
+        return gain_max(self.Pi) + gain_max(self.K) / m + kz
+
+    def gain_caps(self, net, r, m, L1):
+        return {"Pi": r / 3, "K": r * m / 3, "K_zeta": r / 3}

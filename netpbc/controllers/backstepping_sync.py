@@ -1,51 +1,51 @@
 """Proposition 2 (paper Section 4.2): backstepping synchronized tracking.
 
-Equation numbers are the paper's as compiled (NOTES.md's in brackets). Corollary 1's law plus
-the feed-forward term ``-(A (x) I) q~`` (eq. 35)::
+Equation numbers are the paper's as compiled (docs/THEORY.md, "Proposition 2"). Corollary 1's
+law plus the feed-forward term ``-(A (x) I) q~`` (eq. 35)::
 
-    tau = M v_r' + C(q, v) v_r + g - K s - (A (x) I) q~ + u,     A = Pi + B Delta B^T
+    tau = M v_r' + C(q, v) v_r + g - f_p(q, v_r) - K s - (A (x) I) q~ + u,     A = Pi + B Delta B^T
 
-Closed loop (eq. 36 [27]): ``q~' = -(A (x) I) q~ + s``, ``M s' + C s + K s + (A (x) I) q~ = u``.
-Storage (eq. 37 [28]) ``S = 1/2 q~^T (A (x) I) q~ + 1/2 s^T M s`` with
-``S' = -q~^T (A^2 (x) I) q~ - s^T K s`` (``u = 0``; eq. 40). Rate (eq. 38) ``beta = k3/k2``,
-``k2 = max{lmax(A), lmax(M)}``, ``k3 = min{lmin(A^2), lmin(K)}``; tight
-``beta* = 2 min{lmin(A), lmin(K)/lmax(M)}`` (NOTES.md).
+Closed loop (eq. 36): ``q~' = -(A (x) I) q~ + s``, ``M s' + C s + K s + (A (x) I) q~ = u``.
+Storage (eq. 37) ``S = 1/2 q~^T (A (x) I) q~ + 1/2 s^T M s`` with
+``S' = -q~^T (A^2 (x) I) q~ - s^T K s`` (``u = 0``; eq. 40; ``K + D`` with linear joint dampers).
+Rate (eq. 38) ``beta = k3/k2``, ``k2 = max{lmax(A), lmax(M)}``, ``k3 = min{lmin(A^2), lmin(K)}``;
+tight, per block (the ``q~`` block is coupled through ``A``, the ``s`` blocks are per agent)::
+
+    beta* = 2 min{ lmin(A), min_i lmin(K_i + D_i) / lmax(M_i) }
+
+(docs/THEORY.md, "Certificates and tight rates").
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .base import concrete_node, inverse_dynamics, kinetic_form, node, weighted_square
+from .base import apply_node, damped_gain_min, kinetic_form, min_over_agents, node_quadratic, passive_power, register, weighted_square
 from .slotine_li_sync import SlotineLiSync
 
 
+@register
 class BacksteppingSync(SlotineLiSync):
     """Proposition 2: backstepping synchronized tracking (same gains as :class:`SlotineLiSync`)."""
 
     name = "backstepping_sync"
-    title = "Prop. 2: backstepping sync"
-
-    def closed_loop(self, net, t, q, v, zeta):
-        _, Aqt, vr, s, vr_dot = self._errors(net, t, q, v)
-        return inverse_dynamics(net, q, v, vr_dot, vr) - node(self.K) * s - Aqt, None
+    title = "Prop. 2: backstepping synchronization"
 
     def computed_torque(self, net, t, q, v, zeta):
         _, Aqt, vr, s, vr_dot = self._errors(net, t, q, v)
-        return vr_dot, vr, -node(self.K) * s - Aqt, None
+        return vr_dot, vr, -apply_node(self.K, s) - Aqt, None
 
     def storage(self, net, t, q, v, zeta):
         qt, Aqt, _, s, _ = self._errors(net, t, q, v)
         return 0.5 * (qt * Aqt).reshape(-1, q.shape[-1]).sum(0) + kinetic_form(net, q, s)
 
     def storage_rate(self, net, t, q, v, zeta):
-        _, Aqt, _, s, _ = self._errors(net, t, q, v)
-        return -weighted_square(1.0, Aqt) - weighted_square(node(self.K), s)
+        _, Aqt, vr, s, _ = self._errors(net, t, q, v)
+        return -weighted_square(1.0, Aqt) - node_quadratic(self.K, s) + passive_power(net, q, v, vr, s)
 
-    def rates(self, net, lam_max_M):
-        lam_max_M = np.asarray(lam_max_M, dtype=float)
+    def block_rates(self, net, lam_bar):
         amin, amax = self.spectrum_A(net)
-        kmin = concrete_node(self.K, net.num_agents, net.dim).min()
-        beta_paper = min(amin**2, kmin) / np.maximum(amax, lam_max_M)
-        beta_tight = 2.0 * np.minimum(amin, kmin / lam_max_M)
+        kmin = damped_gain_min(net, self.K)
+        beta_paper = min(amin**2, kmin.min()) / np.maximum(amax, lam_bar.max(axis=1))
+        beta_tight = np.minimum(2.0 * amin, min_over_agents(kmin, lam_bar))
         return {"beta_paper": beta_paper, "beta_tight": beta_tight}

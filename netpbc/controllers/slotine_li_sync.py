@@ -1,16 +1,19 @@
 """Corollary 1 (paper Section 4.1): Slotine-Li synchronized tracking.
 
-Equation numbers are the paper's as compiled. With ``A = Pi + B Delta B^T`` (``N x N``, positive
-definite; per dof ``A_d`` when gains are ``(N, n)`` / ``(E, n)``), eqs. (29)-(30)::
+Equation numbers are the paper's as compiled (docs/THEORY.md, "Corollary 1"). With
+``A = Pi + B Delta B^T`` (``N x N``, positive definite; per dof ``A_d`` when gains are ``(N, n)`` /
+``(E, n)``; ``blockdiag(Pi_i) + B Delta B^T (x) I`` with matrix gains ``Pi_i``), eqs. (29)-(30)::
 
     v_r  = 1 (x) q_d' - (A (x) I) q~,     s = v - v_r,     v_r' = 1 (x) q_d'' - (A (x) I)(v - 1 (x) q_d')
-    tau  = M v_r' + C(q, v) v_r + g - K s + u,      u = 0
+    tau  = M v_r' + C(q, v) v_r + g - f_p(q, v_r) - K s + u,      u = 0
 
 Agent ``i`` needs only its own and its neighbours' ``q, v``:
 ``(A q~)_i = Pi_i q~_i + sum_{k at i} Delta_k (q_i - q_other(k))``, computed by an edge gather
 and a segment sum, never a dense ``A``. Closed loop (eq. 31): ``q~' = -(A (x) I) q~ + s``,
-``M s' + C s + K s = u``. Storage (eq. 32) ``S_s = 1/2 s^T M s``, ``S_s' = -s^T K s``; the
-paper gives no rate, and ``S_s(t) <= S_s(0) exp(-2 lmin(K)/lmax(M) t)`` follows (NOTES.md).
+``M s' + C s + K s = u`` (``K + D`` with linear joint dampers ``D``, compensated at ``v_r``).
+Storage (eq. 32) ``S_s = 1/2 s^T M s``, ``S_s' = -s^T K s``; the paper gives no rate, and per
+agent ``S_s(t) <= S_s(0) exp(-beta* t)`` with ``beta* = min_i 2 lmin(K_i + D_i) / lmax(M_i)``
+follows (docs/THEORY.md, "Certificates and tight rates").
 
 With one agent and no edges this is Theorem 1 (Slotine-Li); ``Delta`` is then unused.
 """
@@ -18,21 +21,36 @@ With one agent and no edges this is Theorem 1 (Slotine-Li); ``Delta`` is then un
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .base import Controller, concrete_edge, concrete_node, edge, inverse_dynamics, kinetic_form, node, reference_terms, weighted_square
+from .base import (
+    Controller,
+    apply_node,
+    concrete_edge,
+    concrete_node,
+    damped_gain_min,
+    edge,
+    gain_max,
+    kinetic_form,
+    min_over_agents,
+    node_matrices,
+    node_quadratic,
+    passive_power,
+    reference_terms,
+    register,
+)
 
 
+@register
 class SlotineLiSync(Controller):
     """Corollary 1: Slotine-Li synchronized tracking.
 
     Args:
-        Pi: tracking gain ``Pi`` (1/s): scalar, ``(N,)`` or ``(N, n)``.
+        Pi: tracking gain ``Pi`` (1/s): scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)`` (SPD per agent).
         Delta: synchronization weights ``Delta`` (1/s): scalar, ``(E,)`` or ``(E, n)``.
-        K: damping gain ``K``: scalar, ``(N,)`` or ``(N, n)``.
+        K: damping gain ``K``: scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``.
     """
 
     Pi: jax.Array
@@ -40,9 +58,11 @@ class SlotineLiSync(Controller):
     K: jax.Array
 
     name = "slotine_li_sync"
-    title = "Cor. 1: Slotine-Li sync"
+    title = "Cor. 1: Slotine-Li synchronization"
     node_gains = ("Pi", "K")
     edge_gains = ("Delta",)
+    matrix_gains = ("Pi", "K")
+    reference_gains = {"Pi": 3.5, "Delta": 1.0, "K": 12.0}
     needs_connected = True
 
     def __init__(self, Pi=3.5, Delta=1.0, K=12.0):
@@ -50,7 +70,7 @@ class SlotineLiSync(Controller):
 
     def apply_A(self, net, x):
         """``(A (x) I) x = Pi x + B Delta B^T x`` for ``x: (N, n, B)``, by gather and segment sum."""
-        return node(self.Pi) * x + net.graph.laplacian_apply(x, edge(self.Delta))
+        return apply_node(self.Pi, x) + net.graph.laplacian_apply(x, edge(self.Delta))
 
     def _errors(self, net, t, q, v):
         qd, dqd, ddqd = reference_terms(net, t)
@@ -60,38 +80,52 @@ class SlotineLiSync(Controller):
         vr_dot = ddqd - self.apply_A(net, v - dqd)
         return qt, Aqt, vr, v - vr, vr_dot
 
-    def closed_loop(self, net, t, q, v, zeta):
-        _, _, vr, s, vr_dot = self._errors(net, t, q, v)
-        return inverse_dynamics(net, q, v, vr_dot, vr) - node(self.K) * s, None
-
     def computed_torque(self, net, t, q, v, zeta):
         _, _, vr, s, vr_dot = self._errors(net, t, q, v)
-        return vr_dot, vr, -node(self.K) * s, None
+        return vr_dot, vr, -apply_node(self.K, s), None
 
     def storage(self, net, t, q, v, zeta):
         _, _, _, s, _ = self._errors(net, t, q, v)
         return kinetic_form(net, q, s)
 
     def storage_rate(self, net, t, q, v, zeta):
-        _, _, _, s, _ = self._errors(net, t, q, v)
-        return -weighted_square(node(self.K), s)
+        _, _, vr, s, _ = self._errors(net, t, q, v)
+        return -node_quadratic(self.K, s) + passive_power(net, q, v, vr, s)
 
     def spectrum_A(self, net) -> tuple[float, float]:
         """``(lmin(A), lmax(A))`` over all dofs (concrete gains; sparse Lanczos for large N)."""
         return sync_spectrum(net.graph, self.Pi, self.Delta, net.dim)
 
-    def rates(self, net, lam_max_M):
-        lam_max_M = np.asarray(lam_max_M, dtype=float)
-        kmin = concrete_node(self.K, net.num_agents, net.dim).min()
-        return {"beta_paper": np.full(lam_max_M.shape, np.nan), "beta_tight": 2.0 * kmin / lam_max_M}
+    def block_rates(self, net, lam_bar):
+        return {"beta_paper": np.full(lam_bar.shape[:1], np.nan),
+                "beta_tight": min_over_agents(damped_gain_min(net, self.K), lam_bar)}
+
+    def fastest_rate(self, net, m, L1):
+        d = gain_max(self.Delta) * L1 if net.num_edges else 0.0
+        return gain_max(self.Pi) + d + gain_max(self.K) / m
+
+    def gain_caps(self, net, r, m, L1):
+        if net.num_edges == 0:
+            return {"Pi": r / 2, "Delta": np.inf, "K": r * m / 2}
+        return {"Pi": r / 4, "Delta": r / (4 * L1), "K": r * m / 2}
 
 
 def sync_spectrum(graph, Pi, Delta, n: int) -> tuple[float, float]:
-    """Extreme eigenvalues of ``A_d = diag(Pi_d) + B diag(Delta_d) B^T`` over dofs ``d``."""
+    """Extreme eigenvalues of ``A = blockdiag(Pi_i) + B Delta B^T`` (per dof ``A_d`` for diagonal gains)."""
     N, E = graph.num_agents, graph.num_edges
-    P = concrete_node(Pi, N, n)
     D = concrete_edge(Delta, E, n) if E else np.zeros((0, n))
     t, h = np.asarray(graph.tail), np.asarray(graph.head)
+    if np.ndim(Pi) == 3:  # matrix gains couple the dofs: one dense (N n) x (N n) matrix
+        A = np.zeros((N, n, N, n))
+        P = node_matrices(Pi, N, n)
+        A[np.arange(N), :, np.arange(N), :] = P
+        for k in range(E):
+            Dk = np.diag(D[k])
+            for a, b, sgn in ((t[k], t[k], 1), (h[k], h[k], 1), (t[k], h[k], -1), (h[k], t[k], -1)):
+                A[a, :, b, :] += sgn * Dk
+        ev = np.linalg.eigvalsh(A.reshape(N * n, N * n))
+        return float(ev[0]), float(ev[-1])
+    P = concrete_node(Pi, N, n)
     lo, hi = np.inf, -np.inf
     for d in range(n):
         rows = np.concatenate([t, h, t, h])

@@ -8,8 +8,19 @@ scalar (all agents alike) or has one extra leading axis of length ``N`` (one val
 
 Subclasses implement :meth:`mass`, :meth:`gravity` and either :meth:`coriolis` or
 :meth:`coriolis_times`; they may override :meth:`inverse_dynamics` /
-:meth:`forward_dynamics` with cheaper closed forms. ``passive`` (default zero) is a force the
-*plant* applies and the laws do not cancel (joint damping, springs).
+:meth:`forward_dynamics` with cheaper closed forms.
+
+Passive forces (``passive(q, v)``, default zero: joint damping and springs) are applied by the
+plant; the laws compensate them in their reference terms (``-passive(q, v_r)``, see
+:mod:`netpbc.controllers.base`), so the closed loop sees ``passive(q, v) - passive(q, v_r)``,
+``-D s`` for linear dampers ``D``: the theorems hold with ``K + D`` (docs/THEORY.md,
+"Certificates and tight rates"). Forces outside ``passive`` (MuJoCo's friction loss, a
+constraint) are not covered; :meth:`uncompensated_forces` names them and
+:class:`~netpbc.Network` warns.
+
+:meth:`mass_upper_bound` is a rigorous upper bound of ``lambda_max(M(q))`` over every ``q``
+(None when the model has none): the certificates' rates use it, so they hold along the whole
+trajectory and not only at the saved points.
 """
 
 from __future__ import annotations
@@ -64,6 +75,29 @@ class Model(eqx.Module):
     def passive(self, q: jax.Array, v: jax.Array) -> jax.Array:
         """Passive generalized force the plant adds (damping, springs), ``(n,)``. Default zero."""
         return jnp.zeros_like(v)
+
+    def has_passive_forces(self) -> bool:
+        """Whether :meth:`passive` may be non-zero (static; the laws then compensate it)."""
+        return bool(getattr(self, "has_passive", False))
+
+    def damping_matrix(self, q: jax.Array) -> jax.Array:
+        """``D(q) = -d passive / d v`` at ``q`` (``(n, n)``): the damping the closed loop adds to ``K``.
+
+        Exact for linear dampers (MuJoCo's joint ``damping``); for a passive force that is not
+        affine in ``v`` the certificates use its value at ``v = 0``.
+        """
+        return -jax.jacfwd(lambda v: self.passive(q, v))(jnp.zeros_like(q))
+
+    def uncompensated_forces(self) -> tuple[str, ...]:
+        """Forces the plant applies that are not in :meth:`passive` (so the laws cannot
+        compensate them and the theorems do not cover them), one phrase each. Default none."""
+        return ()
+
+    def mass_upper_bound(self) -> jax.Array | None:
+        """A rigorous upper bound of ``lambda_max(M(q))`` over all ``q`` (kg or kg m^2), scalar or
+        ``(N,)`` per agent; None when the model gives none (the certificate then uses the
+        largest value met at the saved points, and says so)."""
+        return None
 
     def bias(self, q: jax.Array, v: jax.Array) -> jax.Array:
         """``C(q, v) v + g(q)``, ``(n,)``."""
@@ -170,8 +204,17 @@ class Model(eqx.Module):
         return f"{type(self).__name__}({', '.join(parts)})"
 
 
+UNROLLED_CHOLESKY_MAX = 12  #: up to this n, :func:`solve_spd` is an unrolled Cholesky in plain jnp ops
+
+
 def solve_spd(M: jax.Array, b: jax.Array) -> jax.Array:
-    """Solve ``M x = b`` for a small symmetric positive definite ``M`` (closed form for n <= 2)."""
+    """Solve ``M x = b`` for a small symmetric positive definite ``M``: ``(n, n)``, ``(n,)``.
+
+    Closed form for ``n <= 2``; an unrolled Cholesky factorisation and two triangular solves in
+    plain element-wise jnp ops up to ``UNROLLED_CHOLESKY_MAX``, so that vmapped over thousands of
+    states it is one fused XLA loop body and never a batched LAPACK call (those serialise, and on
+    a 2-core machine can deadlock, inside one large program); LAPACK above that.
+    """
     n = M.shape[-1]
     if n == 1:
         return b / M[..., 0, :]
@@ -179,4 +222,19 @@ def solve_spd(M: jax.Array, b: jax.Array) -> jax.Array:
         a, c, d = M[0, 0], M[0, 1], M[1, 1]
         det = a * d - c * c
         return jnp.stack([d * b[0] - c * b[1], a * b[1] - c * b[0]]) / det
+    if n <= UNROLLED_CHOLESKY_MAX:
+        L = [[None] * n for _ in range(n)]
+        for j in range(n):
+            d = M[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros((), M.dtype))
+            L[j][j] = jnp.sqrt(d)
+            for i in range(j + 1, n):
+                L[i][j] = (M[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), M.dtype))) / L[j][j]
+        y = []
+        for i in range(n):
+            y.append((b[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros((), b.dtype))) / L[i][i])
+        x = [None] * n
+        for i in reversed(range(n)):
+            x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros((), b.dtype))) / L[i][i]
+        return jnp.stack(x)
     return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), b)
+

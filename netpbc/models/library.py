@@ -70,6 +70,10 @@ class PointMass(Model):
     def forward_dynamics(self, q, v, tau):
         return (tau + self.passive(q, v)) / self.m
 
+    def mass_upper_bound(self):
+        """``m`` (exact: ``M`` is constant)."""
+        return self.m
+
 
 class Pendulum(Model):
     """A point mass on a massless rod, one hinge; ``q = 0`` hangs straight down.
@@ -105,6 +109,10 @@ class Pendulum(Model):
 
     def gravity(self, q):
         return self.m * self.g0 * self.length * jnp.sin(q)
+
+    def mass_upper_bound(self):
+        """``m l^2`` (exact: ``M`` is constant)."""
+        return self.m * self.length**2
 
     def potential_energy(self, q):
         """``-m g l cos q`` (J)."""
@@ -174,6 +182,17 @@ class TwoLinkArm(Model):
         c12 = jnp.cos(q[0] + q[1])
         g2 = self.m2 * self.lc2 * self.g0 * c12
         return jnp.stack([(self.m1 * self.lc1 + self.m2 * self.l1) * self.g0 * jnp.cos(q[0]) + g2, g2])
+
+    def mass_upper_bound(self):
+        """``max_q lambda_max(M(q))``, exact: ``M`` is affine in ``c = cos q2`` and ``lambda_max`` is
+        convex, so the maximum over ``c in [-1, 1]`` is at ``c = 1`` or ``c = -1``."""
+        def lam(c):
+            m11 = self.m1 * self.lc1**2 + self.m2 * (self.l1**2 + self.lc2**2 + 2 * self.l1 * self.lc2 * c) + self.I1 + self.I2
+            m12 = self.m2 * (self.lc2**2 + self.l1 * self.lc2 * c) + self.I2
+            m22 = self.m2 * self.lc2**2 + self.I2
+            return 0.5 * (m11 + m22) + jnp.sqrt(0.25 * (m11 - m22) ** 2 + m12 * m12)
+
+        return jnp.maximum(lam(1.0), lam(-1.0))
 
     def potential_energy(self, q):
         """``(m1 lc1 + m2 l1) g sin q1 + m2 lc2 g sin(q1 + q2)`` (J)."""
