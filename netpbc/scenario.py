@@ -383,10 +383,10 @@ def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
         if kind not in LAWS:
             raise ctx.fail(table, "kind" if table == "law" else None, f"expected a law in {list(LAWS)}, got {kind!r}")
         cls = LAWS[kind]
-        allowed = {k: NUMS for k in cls.node_gains + cls.edge_gains + cls.setpoints}
+        allowed = {k: NUMS for k in cls.node_gains + cls.edge_gains + cls.setpoints} | dict(cls.options)
         ctx.check(table, t, allowed)
         try:
-            out[kind] = cls(**{k: _arr(v) for k, v in t.items()})
+            out[kind] = cls(**{k: (v if k in cls.options else _arr(v)) for k, v in t.items()})
         except ValueError as err:
             raise ctx.fail(table, None, str(err)) from err
     return out

@@ -70,3 +70,24 @@ def test_fifth_law_tunes_and_sweeps():
     df = npc.sweep(net, samples, t_final=1.0, dt=1e-3, num_workers=1)
     assert len(df) == 6 and bool(df.certificate_holds.all())
     np.testing.assert_allclose(df.beta_tight, 6.0, rtol=1e-12)
+
+
+def test_fifth_law_from_a_scenario_file_and_the_cli(tmp_path, capsys):
+    """The registry maps ``[laws.passive_output_sync]`` (gains and the ``backstepping`` option) to the
+    class; ``netpbc certify`` certifies it."""
+    from netpbc import cli, scenario
+
+    path = tmp_path / "fifth.toml"
+    path.write_text(
+        'title = "fifth law"\n[graph]\nkind = "ring"\nnum_agents = 4\n'
+        '[model]\nkind = "point_mass"\nmass = [1.0, 2.0, 1.0, 2.0]\ndim = 1\n'
+        '[reference]\nkind = "constant"\nvalue = 0.3\n'
+        '[laws.passive_output_sync]\nPi = 3.0\nDelta = 1.0\nK = [4.0, 8.0, 4.0, 8.0]\nGamma = 3.0\nbackstepping = true\n'
+        '[simulation]\nt_final = 1.0\ndt = 1e-3\nsave_every = 50\n'
+        '[initial]\nseed = 0\nq_range = [-1.0, 1.0]\nv_range = [-0.5, 0.5]\n'
+    )
+    sc = scenario.load(path)
+    law = sc.laws["passive_output_sync"]
+    assert isinstance(law, PassiveOutputSync) and law.backstepping and float(law.Gamma) == 3.0
+    cli.main(["certify", str(path)])
+    assert "1/1 certificates hold" in capsys.readouterr().out

@@ -8,6 +8,7 @@ the law's torque and ``M v' = tau``); ``lambda_max(M)`` from MuJoCo's C API (``m
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -17,12 +18,12 @@ import pytest
 import scipy.linalg
 
 import netpbc as npc
-from _reference import incidence, point_mass_closed_loop, expm_trajectory, split_state, LinearLayout  # noqa: F401
-from netpbc.controllers import EXPONENTIAL, LAWS, NON_INCREASING, Controller
+from _reference import expm_trajectory, incidence, point_mass_closed_loop, split_state
+from netpbc.controllers import LAWS, NON_INCREASING, Controller
 from netpbc.models.mass_bound import chain_mass_bound
 
 C = npc.controllers
-EXAMPLES = __import__("pathlib").Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 MASSES = np.array([1.0, 4.0, 1.0, 4.0])
 K_AGENT = np.array([5.0, 20.0, 5.0, 20.0])
 
@@ -266,7 +267,9 @@ def test_damped_arms_track_and_certify_with_k_plus_d():
 
 
 def test_friction_loss_warns_at_network_construction():
-    model = npc.models.from_mjcf(damped_two_link(frictionloss=0.1))
+    with warnings.catch_warnings():  # from_mjcf's own note that only plant="mjx" applies friction loss
+        warnings.simplefilter("ignore")
+        model = npc.models.from_mjcf(damped_two_link(frictionloss=0.1))
     with pytest.warns(UserWarning, match="friction loss"):
         npc.Network(npc.Graph.ring(2), model, C.SlotineLiSync())
     with warnings.catch_warnings():

@@ -327,7 +327,7 @@ def test_default_bounds_rule_bounds_the_jacobian_rate(law):
     from netpbc.simulation import _prepare_state
     from netpbc.stability import max_stable_dt
 
-    net = SC.network(law)
+    net = SC.network(law) if law in SC.laws else npc.Network(SC.graph, SC.model, LAWS[law](), SC.reference)
     dt = 5e-3
     hi = default_upper(net, dt, Q0)
     rng = np.random.default_rng(1)

@@ -81,6 +81,9 @@ class ArcakDiffusive(Controller):
         f = -apply_node(self.K, v - dqd) - net.graph.apply_B(psi)
         return jnp.broadcast_to(ddqd, q.shape), jnp.broadcast_to(dqd, q.shape), f, net.graph.apply_BT(v)
 
+    def is_affine(self) -> bool:
+        return True
+
     def storage(self, net, t, q, v, zeta):
         _, dqd, _ = reference_terms(net, t)
         dz = zeta - edge_setpoint(self.z_d)

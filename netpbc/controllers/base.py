@@ -79,6 +79,8 @@ class Controller(eqx.Module):
             ``(N, n, n)`` (one ``n x n`` block per agent), as the paper allows.
         reference_gains: ``{gain: value}``: tuning's reference gains (the effort normaliser
             ``tau0``), the paper's Section 5 values for the built-in laws.
+        options: ``{argument: type}`` of the constructor's non-gain (static) options a scenario
+            file may set, e.g. ``{"backstepping": bool}``.
         has_edge_state: the law integrates an edge state (``zeta`` or ``z``).
         needs_connected: its guarantee needs a connected graph.
         needs_edges: refuses an empty edge list.
@@ -91,6 +93,7 @@ class Controller(eqx.Module):
     setpoints: ClassVar[tuple[str, ...]] = ()
     matrix_gains: ClassVar[tuple[str, ...]] = ()
     reference_gains: ClassVar[dict[str, float]] = {}
+    options: ClassVar[dict[str, type]] = {}
     has_edge_state: ClassVar[bool] = False
     needs_connected: ClassVar[bool] = False
     needs_edges: ClassVar[bool] = False
@@ -113,8 +116,10 @@ class Controller(eqx.Module):
         return arr
 
     def is_affine(self) -> bool:
-        """The law is affine in the state for linear agents (all built-in laws; not with a custom potential)."""
-        return True
+        """The law is affine in the state for linear agents: then ``simulate`` may roll linear agents
+        out by transition matrices. Default False (safe); the four paper laws say True (Prop. 1
+        not with a custom potential)."""
+        return False
 
     @property
     def gains(self) -> dict[str, jax.Array]:

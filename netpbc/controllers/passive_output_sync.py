@@ -53,10 +53,14 @@ class PassiveOutputSync(SlotineLiSync):
     title = "Cor. 1 with passive output feedback"
     node_gains = ("Pi", "K", "Gamma")
     reference_gains = {"Pi": 3.5, "Delta": 1.0, "K": 12.0, "Gamma": 2.0}
+    options = {"backstepping": bool}
 
     def __init__(self, Pi=3.5, Delta=1.0, K=12.0, Gamma=2.0, backstepping: bool = False):
         self._set_gains(Pi=Pi, Delta=Delta, K=K, Gamma=Gamma)
         self.backstepping = bool(backstepping)
+
+    def is_affine(self) -> bool:
+        return False  # tanh: no transition-matrix rollout on linear agents
 
     def alpha(self, s: jax.Array) -> jax.Array:
         """The passive map ``alpha(s) = Gamma tanh(s)``, ``(N, n, B)``."""

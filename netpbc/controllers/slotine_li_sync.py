@@ -84,6 +84,9 @@ class SlotineLiSync(Controller):
         _, _, vr, s, vr_dot = self._errors(net, t, q, v)
         return vr_dot, vr, -apply_node(self.K, s), None
 
+    def is_affine(self) -> bool:
+        return True
+
     def storage(self, net, t, q, v, zeta):
         _, _, _, s, _ = self._errors(net, t, q, v)
         return kinetic_form(net, q, s)
