@@ -372,6 +372,12 @@ def _check_params(net: Network, params) -> tuple[str, ...]:
             raise ValueError(f"params names {p!r}, but {type(c).__name__} has no such gain; tunable gains are {list(tunable)}.")
     if len(set(params)) != len(params):
         raise ValueError(f"params {list(params)} names a gain twice.")
+    for p in params:
+        if np.ndim(getattr(c, p)) == 3:
+            raise ValueError(
+                f"params names {p!r}, a matrix gain {tuple(np.shape(getattr(c, p)))}: tuning keeps every entry positive, "
+                "which does not keep a matrix positive definite; tune a diagonal gain (N, n) instead."
+            )
     return params
 
 
