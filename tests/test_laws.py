@@ -125,26 +125,29 @@ def spd(rng, n, lo, hi):
 
 
 def test_matrix_gains_against_expm_and_their_tight_rate():
-    """Prop. 1 with full SPD ``Pi_i``, ``K_i`` (``(N, n, n)``) on point masses: the rollout equals
+    """Prop. 1 with full SPD ``Pi_i``, ``K_i`` (``(N, n, n)``), ``K_zeta,k`` (``(E, n, n)``) on point masses: the rollout equals
     the exact solution of the linear closed loop assembled here, and the rate is per block."""
     rng = np.random.default_rng(7)
-    N, n, Kz, qd = 3, 2, 4.0, np.array([0.2, -0.1])
+    N, n, qd = 3, 2, np.array([0.2, -0.1])
     m = np.array([1.0, 2.0, 1.5])
     Pi = np.stack([spd(rng, n, 1.0, 3.0) for _ in range(N)])
     K = np.stack([spd(rng, n, 2.0, 6.0) for _ in range(N)])
+    Kz = np.stack([spd(rng, n, 3.0, 5.0) for _ in range(N)])  # the ring has N edges
     graph = npc.Graph.ring(N)
     net = npc.Network(graph, npc.models.PointMass(m, dim=n), C.ArtificialSpring(Pi=Pi, K=K, K_zeta=Kz),
                       npc.reference.Constant(qd))
-    # the law: v_r = -Pi qt, s = v + Pi qt, tau = m v_r' - K s - Pi qt - (B (x) I) Kz zeta; zeta' = B^T s - Kz zeta
+    # the law: v_r = -Pi qt, s = v + Pi qt, tau = m v_r' - K s - Pi qt - (B (x) I) K_zeta zeta;
+    # zeta' = B^T s - K_zeta zeta (K_zeta block-diagonal over edges)
     B = np.kron(incidence(N, graph.edges), np.eye(n))
     P, Kb, Mi = scipy.linalg.block_diag(*Pi), scipy.linalg.block_diag(*K), np.kron(np.diag(1 / m), np.eye(n))
+    Zb = scipy.linalg.block_diag(*Kz)
     E = graph.num_edges
     Z = np.zeros
-    # state x = [qt, v, zeta]; m v' = -m Pi v - K (v + Pi qt) - Pi qt - B Kz zeta
+    # state x = [qt, v, zeta]; m v' = -m Pi v - K (v + Pi qt) - Pi qt - B K_zeta zeta
     F = np.block([
         [Z((N * n, N * n)), np.eye(N * n), Z((N * n, E * n))],
-        [-Mi @ (Kb @ P + P), -np.kron(np.eye(N), np.eye(n)) @ P - Mi @ Kb, -Mi @ B * Kz],
-        [B.T @ P, B.T, -Kz * np.eye(E * n)],
+        [-Mi @ (Kb @ P + P), -P - Mi @ Kb, -Mi @ B @ Zb],
+        [B.T @ P, B.T, -Zb],
     ])
     q0, v0, z0 = qd + rng.uniform(-1, 1, (N, n)), rng.uniform(-1, 1, (N, n)), rng.uniform(-1, 1, (E, n))
     traj = npc.simulate(net, q0, v0, zeta0=z0, dt=1e-3, num_steps=1000, save_every=100)
@@ -154,13 +157,19 @@ def test_matrix_gains_against_expm_and_their_tight_rate():
                           np.asarray(traj.zeta).reshape(len(X), -1)], axis=1)
     np.testing.assert_allclose(got, X, atol=1e-9 * np.abs(X).max())
     beta = min(2 * min(np.linalg.eigvalsh(p)[0] for p in Pi), min(2 * np.linalg.eigvalsh(k)[0] / mi for k, mi in zip(K, m)),
-               2 * Kz)
+               2 * min(np.linalg.eigvalsh(z)[0] for z in Kz))
     cert = npc.certify(net, traj)
     assert cert.holds and float(cert.beta_tight) == pytest.approx(beta, rel=1e-12)
-    # Prop. 2 with a matrix Pi: A = blockdiag(Pi_i) + L (x) I, its spectrum from the dense matrix
-    sync = npc.Network(graph, npc.models.PointMass(m, dim=n), C.BacksteppingSync(Pi=Pi, Delta=0.7, K=K))
-    A = P + 0.7 * np.kron(incidence(N, graph.edges) @ incidence(N, graph.edges).T, np.eye(n))
+    # Prop. 2 with matrices Pi_i, Delta_k: A = blockdiag(Pi_i) + (B (x) I) blockdiag(Delta_k) (B (x) I)^T,
+    # its spectrum from the dense matrix
+    Dl = np.stack([spd(rng, n, 0.5, 1.0) for _ in range(N)])
+    sync = npc.Network(graph, npc.models.PointMass(m, dim=n), C.BacksteppingSync(Pi=Pi, Delta=Dl, K=K))
+    A = P + B @ scipy.linalg.block_diag(*Dl) @ B.T
     ev = np.linalg.eigvalsh(A)
+    x = rng.normal(size=(N, n, 2))
+    got = np.asarray(sync.controller.apply_A(sync, jnp.asarray(x)))
+    np.testing.assert_allclose(got.transpose(2, 0, 1).reshape(2, -1), (A @ x.transpose(2, 0, 1).reshape(2, -1).T).T,
+                               rtol=1e-13, atol=1e-13)
     assert sync.controller.spectrum_A(sync) == pytest.approx((ev[0], ev[-1]), rel=1e-12)
     kmin = np.array([np.linalg.eigvalsh(k)[0] for k in K])
     rates = sync.controller.rates(sync, np.zeros(1))
@@ -175,8 +184,9 @@ def test_matrix_gain_errors_name_the_gain():
     indefinite = np.tile(np.diag([1.0, -2.0]), (3, 1, 1))
     with pytest.raises(ValueError, match=r"^Pi\[0\] is not positive definite"):
         C.ArtificialSpring(Pi=indefinite)
-    with pytest.raises(ValueError, match=r"^Delta has shape \(3, 2, 2\)"):
-        npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=2), C.SlotineLiSync(Delta=np.tile(np.eye(2), (3, 1, 1))))
+    with pytest.raises(ValueError, match=r"^Gamma has shape \(3, 2, 2\)"):  # Gamma tanh(s) is elementwise
+        npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=2),
+                    C.PassiveOutputSync(Gamma=np.tile(np.eye(2), (3, 1, 1))))
 
 
 # ---------------------------------------------------------------------- lambda_max(M) over all q

@@ -8,7 +8,7 @@ The paper's design with ``phi = 0`` and passive output ``y = v - v_d``::
 
 Closed loop ``M s' + C s + K s = -B psi(z)``, ``z' = B^T s``. Storage
 ``S = 1/2 s^T M s + 1/2 sum_k K_z,k |z_k - z_d,k|^2`` with ``S' = -s^T K s <= 0``: velocities
-reach ``q_d'`` and relative positions reach ``z_d`` (when ``z_d`` is in the range of ``B^T``),
+reach ``q_d'`` and relative positions reach ``z_d`` (when ``z_d`` is in the range of ``B^T``; ``K_z`` may be a matrix per edge),
 asymptotically (LaSalle); no exponential rate, and absolute positions are not tracked. With the
 model's passive force compensated at ``q_d'`` (``f_p``), ``S' = -s^T K s + s^T [f_p(q, v) - f_p(q, q_d')]``
 (``-s^T (K + D) s`` for linear dampers). ``K`` may be a matrix per agent ``(N, n, n)``.
@@ -25,8 +25,8 @@ import numpy as np
 from .base import (
     NON_INCREASING,
     Controller,
+    apply_edge,
     apply_node,
-    edge,
     edge_setpoint,
     gain_max,
     kinetic_form,
@@ -34,7 +34,6 @@ from .base import (
     passive_power,
     reference_terms,
     register,
-    weighted_square,
 )
 
 
@@ -44,7 +43,7 @@ class ArcakDiffusive(Controller):
 
     Args:
         K: velocity damping ``K_i``: scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)`` (SPD per agent).
-        K_z: coupling spring stiffness ``K_z,k``: scalar, ``(E,)`` or ``(E, n)``.
+        K_z: coupling spring stiffness ``K_z,k``: scalar, ``(E,)``, ``(E, n)`` or ``(E, n, n)`` (SPD per edge).
         z_d: desired relative position ``z_d``: scalar, ``(n,)`` or ``(E, n)``.
 
     The edge state ``z`` starts at ``B^T q(0)`` (it is the relative position) unless
@@ -60,7 +59,7 @@ class ArcakDiffusive(Controller):
     node_gains = ("K",)
     edge_gains = ("K_z",)
     setpoints = ("z_d",)
-    matrix_gains = ("K",)
+    matrix_gains = ("K", "K_z")
     reference_gains = {"K": 12.0, "K_z": 5.0}
     has_edge_state = True
     needs_edges = True
@@ -77,7 +76,7 @@ class ArcakDiffusive(Controller):
 
     def computed_torque(self, net, t, q, v, zeta):
         _, dqd, ddqd = reference_terms(net, t)
-        psi = edge(self.K_z) * (zeta - edge_setpoint(self.z_d))
+        psi = apply_edge(self.K_z, zeta - edge_setpoint(self.z_d))
         f = -apply_node(self.K, v - dqd) - net.graph.apply_B(psi)
         return jnp.broadcast_to(ddqd, q.shape), jnp.broadcast_to(dqd, q.shape), f, net.graph.apply_BT(v)
 
@@ -87,7 +86,7 @@ class ArcakDiffusive(Controller):
     def storage(self, net, t, q, v, zeta):
         _, dqd, _ = reference_terms(net, t)
         dz = zeta - edge_setpoint(self.z_d)
-        return kinetic_form(net, q, v - dqd) + 0.5 * weighted_square(edge(self.K_z), dz)
+        return kinetic_form(net, q, v - dqd) + 0.5 * node_quadratic(self.K_z, dz)
 
     def storage_rate(self, net, t, q, v, zeta):
         _, dqd, _ = reference_terms(net, t)

@@ -39,8 +39,8 @@ from .base import (
     NON_INCREASING,
     Controller,
     agent_extremes,
+    apply_edge,
     apply_node,
-    concrete_edge,
     damped_gain_min,
     edge,
     edge_setpoint,
@@ -62,10 +62,10 @@ class ArtificialSpring(Controller):
     Args:
         Pi: position gain ``Pi`` (1/s): scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)`` (SPD per agent).
         K: damping gain ``K`` (N s/m or N m s/rad): scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``.
-        K_zeta: spring stiffness ``K_zeta`` (1/s): scalar, ``(E,)`` or ``(E, n)``.
+        K_zeta: spring stiffness ``K_zeta`` (1/s): scalar, ``(E,)``, ``(E, n)`` or ``(E, n, n)`` (SPD per edge).
         zeta_d: desired spring state ``zeta_d``: scalar, ``(n,)`` or ``(E, n)``.
         potential: optional convex edge potential ``P(zeta_k, K_zeta_k, zeta_d_k) -> scalar``
-            (arrays ``(n,)``); its gradient by autodiff. Default the quadratic of eq. (20).
+            (arrays ``(n,)``; ``K_zeta_k`` ``(n, n)`` for a matrix gain); its gradient by autodiff. Default the quadratic of eq. (20).
             With a custom potential the paper gives no rate: the certificate is "S non-increasing"
             (``beta`` reported NaN).
 
@@ -83,7 +83,7 @@ class ArtificialSpring(Controller):
     node_gains = ("Pi", "K")
     edge_gains = ("K_zeta",)
     setpoints = ("zeta_d",)
-    matrix_gains = ("Pi", "K")
+    matrix_gains = ("Pi", "K", "K_zeta")
     reference_gains = {"Pi": 3.5, "K": 12.0, "K_zeta": 5.0}
     has_edge_state = True
 
@@ -105,19 +105,19 @@ class ArtificialSpring(Controller):
 
     def _edge_args(self, zeta):
         E, n, _ = zeta.shape
-        Kz = jnp.broadcast_to(edge(self.K_zeta), (E, n, 1))[..., 0]
+        Kz = self.K_zeta if self.K_zeta.ndim == 3 else jnp.broadcast_to(edge(self.K_zeta), (E, n, 1))[..., 0]
         zd = jnp.broadcast_to(edge_setpoint(self.zeta_d), (E, n, 1))[..., 0]
         return Kz, zd
 
     def _potential_grad(self, zeta):
         if self.potential is None:
-            return edge(self.K_zeta) * (zeta - edge_setpoint(self.zeta_d))
+            return apply_edge(self.K_zeta, zeta - edge_setpoint(self.zeta_d))
         g = jax.vmap(jax.vmap(jax.grad(self.potential), in_axes=(-1, None, None), out_axes=-1))
         return g(zeta, *self._edge_args(zeta))
 
     def _potential_value(self, zeta):
         if self.potential is None:
-            return 0.5 * weighted_square(edge(self.K_zeta), zeta - edge_setpoint(self.zeta_d))
+            return 0.5 * node_quadratic(self.K_zeta, zeta - edge_setpoint(self.zeta_d))
         p = jax.vmap(jax.vmap(self.potential, in_axes=(-1, None, None), out_axes=-1))
         return p(zeta, *self._edge_args(zeta)).sum(0)
 
@@ -151,8 +151,8 @@ class ArtificialSpring(Controller):
         N, E, n = net.num_agents, net.num_edges, net.dim
         pmin, pmax = agent_extremes(self.Pi, N, n)
         kmin = damped_gain_min(net, self.K)
-        Kz = concrete_edge(self.K_zeta, E, n) if E else np.zeros((0, n))
-        zmin, zmax = (Kz.min(), Kz.max()) if E else (np.inf, 0.0)
+        zlo, zhi = agent_extremes(self.K_zeta, E, n) if E else (np.array([np.inf]), np.array([0.0]))
+        zmin, zmax = zlo.min(), zhi.max()
         k2 = np.maximum(max(pmax.max(), zmax), lam_bar.max(axis=1))
         k3 = min(pmin.min() ** 2, kmin.min(), zmin**2)
         beta_tight = np.minimum(2.0 * min(pmin.min(), zmin), min_over_agents(kmin, lam_bar))

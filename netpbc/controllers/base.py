@@ -75,8 +75,8 @@ class Controller(eqx.Module):
         name: short identifier (registry key) used in scenario files, tables and the CLI.
         title: the paper's name for the law.
         node_gains / edge_gains / setpoints: field names by kind (validation, sampling, tuning).
-        matrix_gains: node gains that may also be full symmetric positive definite matrices
-            ``(N, n, n)`` (one ``n x n`` block per agent), as the paper allows.
+        matrix_gains: gains that may also be full symmetric positive definite matrices
+            ``(N, n, n)`` (one ``n x n`` block per agent; ``(E, n, n)`` per edge), as the paper allows.
         reference_gains: ``{gain: value}``: tuning's reference gains (the effort normaliser
             ``tau0``), the paper's Section 5 values for the built-in laws.
         options: ``{argument: type}`` of the constructor's non-gain (static) options a scenario
@@ -147,7 +147,7 @@ class Controller(eqx.Module):
         for key in self.node_gains:
             check_gain_shape(getattr(self, key), key, N, n, "agent", key in self.matrix_gains)
         for key in self.edge_gains:
-            check_gain_shape(getattr(self, key), key, E, n, "edge", False)
+            check_gain_shape(getattr(self, key), key, E, n, "edge", key in self.matrix_gains)
         for key in self.setpoints:
             check_setpoint_shape(getattr(self, key), key, E, n)
         if self.needs_edges and E == 0:
@@ -313,10 +313,15 @@ def node(x: jax.Array) -> jax.Array:
 
 
 def apply_node(G: jax.Array, x: jax.Array) -> jax.Array:
-    """``G_i x_i`` per agent for ``x: (N, n, B)``: ``G`` scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``."""
+    """``G_i x_i`` per agent (or edge) for ``x: (N, n, B)``: ``G`` scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``."""
     if G.ndim == 3:
         return jnp.einsum("ijk,ikb->ijb", G, x)
     return node(G) * x
+
+
+def apply_edge(G: jax.Array, x: jax.Array) -> jax.Array:
+    """``G_k x_k`` per edge for ``x: (E, n, B)``: ``G`` scalar, ``(E,)``, ``(E, n)`` or ``(E, n, n)``."""
+    return apply_node(G, x)
 
 
 def edge(x: jax.Array) -> jax.Array:

@@ -27,6 +27,7 @@ import scipy.sparse.linalg as spla
 
 from .base import (
     Controller,
+    apply_edge,
     apply_node,
     concrete_edge,
     concrete_node,
@@ -49,7 +50,7 @@ class SlotineLiSync(Controller):
 
     Args:
         Pi: tracking gain ``Pi`` (1/s): scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)`` (SPD per agent).
-        Delta: synchronization weights ``Delta`` (1/s): scalar, ``(E,)`` or ``(E, n)``.
+        Delta: synchronization weights ``Delta`` (1/s): scalar, ``(E,)``, ``(E, n)`` or ``(E, n, n)`` (SPD per edge).
         K: damping gain ``K``: scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``.
     """
 
@@ -61,7 +62,7 @@ class SlotineLiSync(Controller):
     title = "Cor. 1: Slotine-Li synchronization"
     node_gains = ("Pi", "K")
     edge_gains = ("Delta",)
-    matrix_gains = ("Pi", "K")
+    matrix_gains = ("Pi", "K", "Delta")
     reference_gains = {"Pi": 3.5, "Delta": 1.0, "K": 12.0}
     needs_connected = True
 
@@ -70,6 +71,8 @@ class SlotineLiSync(Controller):
 
     def apply_A(self, net, x):
         """``(A (x) I) x = Pi x + B Delta B^T x`` for ``x: (N, n, B)``, by gather and segment sum."""
+        if self.Delta.ndim == 3:  # matrix weights: B (Delta_k B^T x)
+            return apply_node(self.Pi, x) + net.graph.apply_B(apply_edge(self.Delta, net.graph.apply_BT(x)))
         return apply_node(self.Pi, x) + net.graph.laplacian_apply(x, edge(self.Delta))
 
     def _errors(self, net, t, q, v):
@@ -116,18 +119,18 @@ class SlotineLiSync(Controller):
 def sync_spectrum(graph, Pi, Delta, n: int) -> tuple[float, float]:
     """Extreme eigenvalues of ``A = blockdiag(Pi_i) + B Delta B^T`` (per dof ``A_d`` for diagonal gains)."""
     N, E = graph.num_agents, graph.num_edges
-    D = concrete_edge(Delta, E, n) if E else np.zeros((0, n))
     t, h = np.asarray(graph.tail), np.asarray(graph.head)
-    if np.ndim(Pi) == 3:  # matrix gains couple the dofs: one dense (N n) x (N n) matrix
+    if np.ndim(Pi) == 3 or np.ndim(Delta) == 3:  # matrix gains couple the dofs: one dense (N n) x (N n) matrix
         A = np.zeros((N, n, N, n))
-        P = node_matrices(Pi, N, n)
-        A[np.arange(N), :, np.arange(N), :] = P
+        A[np.arange(N), :, np.arange(N), :] = node_matrices(Pi, N, n)
+        D = node_matrices(Delta, E, n) if E else np.zeros((0, n, n))
         for k in range(E):
-            Dk = np.diag(D[k])
+            Dk = D[k]
             for a, b, sgn in ((t[k], t[k], 1), (h[k], h[k], 1), (t[k], h[k], -1), (h[k], t[k], -1)):
                 A[a, :, b, :] += sgn * Dk
         ev = np.linalg.eigvalsh(A.reshape(N * n, N * n))
         return float(ev[0]), float(ev[-1])
+    D = concrete_edge(Delta, E, n) if E else np.zeros((0, n))
     P = concrete_node(Pi, N, n)
     lo, hi = np.inf, -np.inf
     for d in range(n):
