@@ -309,3 +309,23 @@ def test_network_replace_keeps_matrix_gains():
     net2 = net.replace(K=K)
     np.testing.assert_array_equal(np.asarray(net2.controller.K), K)
     assert eqx.tree_equal(net2.replace(K=12.0).controller, net.controller)
+
+
+def test_storage_rate_autodiff_fallback_for_a_law_without_closed_form():
+    """A law that gives no ``storage_rate`` gets the JVP of its storage along the vector field:
+    on Cor. 1 it equals the closed form ``-s^T K s``; certify notes that the residual is not independent."""
+
+    class NoClosedForm(C.SlotineLiSync):
+        name = "no_closed_form"
+        storage_rate = Controller.storage_rate
+
+    net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(MASSES[:3]), NoClosedForm(K=K_AGENT[:3]),
+                      npc.reference.Constant(0.3))
+    ref = net.replace(controller=C.SlotineLiSync(K=K_AGENT[:3]))
+    rng = np.random.default_rng(5)
+    x = npc.State(jnp.asarray(rng.normal(size=(3, 1, 4))), jnp.asarray(rng.normal(size=(3, 1, 4))), None)
+    np.testing.assert_allclose(np.asarray(net.storage_rate(0.0, x)), np.asarray(ref.storage_rate(0.0, x)), rtol=1e-13)
+    assert not net.controller.has_closed_form_rate() and ref.controller.has_closed_form_rate()
+    traj = npc.simulate(net, np.full((3, 1), 0.8), np.zeros((3, 1)), dt=1e-3, num_steps=300, save_every=30)
+    cert = npc.certify(net, traj)
+    assert cert.holds and any("no closed-form dS/dt" in s for s in cert.notes)
