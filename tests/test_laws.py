@@ -329,3 +329,21 @@ def test_storage_rate_autodiff_fallback_for_a_law_without_closed_form():
     traj = npc.simulate(net, np.full((3, 1), 0.8), np.zeros((3, 1)), dt=1e-3, num_steps=300, save_every=30)
     cert = npc.certify(net, traj)
     assert cert.holds and any("no closed-form dS/dt" in s for s in cert.notes)
+
+
+def test_a_user_model_with_a_passive_force_is_compensated():
+    """A model that overrides ``passive`` (a linear damper ``-d v`` on a point mass) is compensated
+    by every law: Cor. 1's closed loop is ``m s' = -(K + d) s`` exactly, so ``S_s`` decays at
+    ``2 (K + d) / m`` (the certified rate) and the closed form of ``dS/dt`` has zero residual."""
+
+    class DampedMass(npc.models.PointMass):
+        def passive(self, q, v):
+            return -0.5 * v
+
+    net = npc.Network(npc.Graph.ring(3), DampedMass(2.0), C.SlotineLiSync(K=3.0), npc.reference.Constant(0.3))
+    traj = npc.simulate(net, np.array([[0.9], [0.1], [-0.4]]), np.zeros((3, 1)), dt=1e-3, num_steps=1000,
+                        save_every=100)
+    S, t = np.asarray(traj.storage), np.asarray(traj.t)
+    np.testing.assert_allclose(S, S[0] * np.exp(-2 * 3.5 / 2.0 * t), rtol=1e-9)
+    cert = npc.certify(net, traj)
+    assert cert.holds and float(cert.beta_tight) == pytest.approx(3.5, rel=1e-14)

@@ -77,8 +77,11 @@ class Model(eqx.Module):
         return jnp.zeros_like(v)
 
     def has_passive_forces(self) -> bool:
-        """Whether :meth:`passive` may be non-zero (static; the laws then compensate it)."""
-        return bool(getattr(self, "has_passive", False))
+        """Whether :meth:`passive` may be non-zero (static; the laws then compensate it): a model's
+        ``has_passive`` flag where it has one (MJCF), else whether the class overrides :meth:`passive`."""
+        if hasattr(self, "has_passive"):
+            return bool(self.has_passive)
+        return type(self).passive is not Model.passive
 
     def damping_matrix(self, q: jax.Array) -> jax.Array:
         """``D(q) = -d passive / d v`` at ``q`` (``(n, n)``): the damping the closed loop adds to ``K``.
