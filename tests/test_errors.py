@@ -58,7 +58,7 @@ def test_arcak_refuses_empty_edge_list(graph):
         npc.Network(graph, PM, C.ArcakDiffusive())
 
 
-@pytest.mark.parametrize("law", [C.SlotineLiSync, C.BacksteppingSync])
+@pytest.mark.parametrize("law", [C.SlotineLiSync, C.BacksteppingSync, C.ArcakDiffusive])
 def test_sync_laws_refuse_disconnected_graph_listing_components(law):
     """A disconnected graph is refused, and the message lists the components it found."""
     g = npc.Graph(6, [(0, 1), (2, 3), (3, 4)])

@@ -63,6 +63,7 @@ class ArcakDiffusive(Controller):
     reference_gains = {"K": 12.0, "K_z": 5.0}
     has_edge_state = True
     needs_edges = True
+    needs_connected = True  # agreement of the relative positions needs one component
 
     def __init__(self, K=12.0, K_z=5.0, z_d=0.0):
         self._set_gains(K=K, K_z=K_z, z_d=z_d)
