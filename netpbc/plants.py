@@ -46,6 +46,7 @@ def check_plant(net: Network, plant: str) -> None:
                 f"plant = 'mjx' needs an MJCF model (netpbc.models.from_mjcf), but the network's model is "
                 f"{type(net.model).__name__}; use plant='model'."
             )
+        net.model.require_mjx("plant='mjx'")  # MJX's own refusal (collision pairs, ...), kept
         if net.model.integrator not in MJX_INTEGRATORS:
             raise ValueError(
                 f"plant = 'mjx': MJX cannot step integrator {net.model.integrator!r} of MJCF model "

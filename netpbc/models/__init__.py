@@ -1,4 +1,4 @@
-"""Agent models: the built-in library, models from a Lagrangian, and MuJoCo MJCF models.
+"""Agent models: the built-in library, models from a Lagrangian, and MuJoCo MJCF (or URDF) models.
 
 All models describe one agent (``q, v: (n,)``) and share the interface of
 :class:`~netpbc.models.base.Model`: ``dim``, ``mass(q)``, ``coriolis(q, v)``,
@@ -10,6 +10,7 @@ from .checks import ModelReport, check_model
 from .lagrangian import LagrangianModel, from_lagrangian
 from .library import Pendulum, PointMass, TwoLinkArm
 from .mjcf import MJCFError, MJCFModel, from_mjcf
+from .urdf import from_urdf
 
 __all__ = [
     "Model",
@@ -23,5 +24,6 @@ __all__ = [
     "check_model",
     "from_lagrangian",
     "from_mjcf",
+    "from_urdf",
     "solve_spd",
 ]

@@ -68,11 +68,13 @@ MuJoCo is imported on first use, so ``import netpbc`` stays fast.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import re
 import warnings
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -98,21 +100,53 @@ class MJCFError(ValueError):
 
 
 class StaticMJX:
-    """An ``mjx.Model`` holding numpy arrays, hashable by content: a static field of a PyTree.
+    """An ``mjx.Model`` held as numpy arrays, hashable by content: a static field of a PyTree.
 
-    ``model`` is the wrapped ``mjx.Model``; two wrappers are equal when every array and every
-    static setting agree (a SHA-256 digest), so the same MJCF loaded twice reuses compilations.
+    Attributes:
+        model: the wrapped ``mjx.Model`` (numpy leaves), or None when MJX cannot load the model at
+            all (then ``error`` says why).
+        error: None when ``mjx.step`` can step ``model``; otherwise why ``plant="mjx"`` is refused
+            (MJX's own message and the fix). ``model`` is then either None or a copy without what
+            MJX lacks (contacts, MuJoCo-only solver options), good for ``M``, ``C``, ``g`` only
+            (``backend="mjx"``).
+
+    Two wrappers are equal when every array and every static setting agree (a SHA-256 digest),
+    so the same MJCF loaded twice reuses compilations.
     """
 
-    __slots__ = ("model", "_digest")
+    __slots__ = ("model", "error", "_digest")
 
-    def __init__(self, mx: Any):
+    def __init__(self, mx: Any, error: str | None = None):
         import hashlib
 
-        self.model = jax.tree_util.tree_map(np.asarray, mx)
+        self.model = None if mx is None else jax.tree_util.tree_map(np.asarray, mx)
+        self.error = error
         h = hashlib.sha256()
         _digest(self.model, h)
+        h.update(repr(error).encode())
         self._digest = h.hexdigest()
+
+    @property
+    def can_step(self) -> bool:
+        """``mjx.step`` can step ``model`` (``plant="mjx"`` is available)."""
+        return self.model is not None and self.error is None
+
+    def traced(self, dtype) -> Any:
+        """``model`` with its array leaves as ``jnp`` arrays of float dtype ``dtype`` (inside a trace:
+        constants of the compiled program).
+
+        MJX indexes these leaves with traced indices (``vmap`` over joints, bodies, limits), which
+        numpy arrays do not allow; MJX's own static fields (joint types, tree structure, limit flags)
+        stay numpy, as ``mjx.put_model`` leaves them.
+        """
+        if self.model is None:  # pragma: no cover - callers check require_mjx first
+            raise MJCFError(self.error or "no MJX model")
+
+        def leaf(x):
+            x = np.asarray(x)
+            return jnp.asarray(x, dtype) if np.issubdtype(x.dtype, np.floating) else jnp.asarray(x)
+
+        return jax.tree_util.tree_map(leaf, self.model)
 
     def __hash__(self) -> int:
         return hash(self._digest)
@@ -122,6 +156,43 @@ class StaticMJX:
 
     def __repr__(self) -> str:
         return f"StaticMJX({self._digest[:12]})"
+
+
+@contextlib.contextmanager
+def unfused_mjx_scans():
+    """While tracing MJX inside this block, MJX's tree scans keep each level's result unfused.
+
+    MJX walks the kinematic tree level by level and gathers every level's outputs back into body
+    order (``mjx._src.scan._take``). XLA's CPU loop fusion inlines the producers of those gathers
+    into each consumer, recomputing the chain of levels above every element: the work grows
+    exponentially with the tree depth (a 7-joint arm: ~7 ms per ``M(q)``, ~20 ms per state at a
+    batch of 256). An ``optimization_barrier`` (the identity, also under ``vmap`` and AD) on each
+    gathered operand stops that (~0.2 ms, ~8 us per state). Only MJX calls traced inside the
+    block see it (MJX's private ``_take`` is swapped and restored); without that private function
+    (another MJX version) this does nothing.
+    """
+    try:
+        from mujoco.mjx._src import scan
+    except ImportError:  # pragma: no cover - MJX reorganised
+        yield
+        return
+    take = getattr(scan, "_take", None)
+    if take is None or getattr(take, "_netpbc_unfused", False):
+        yield
+        return
+
+    def unfused_take(obj, idx):
+        if isinstance(obj, np.ndarray):
+            return take(obj, idx)
+        barrier = lambda x: x if isinstance(x, np.ndarray) else jax.lax.optimization_barrier(x)  # noqa: E731
+        return take(jax.tree_util.tree_map(barrier, obj), idx)
+
+    unfused_take._netpbc_unfused = True
+    scan._take = unfused_take
+    try:
+        yield
+    finally:
+        scan._take = take
 
 
 # ---------------------------------------------------------------------- the model
@@ -193,26 +264,40 @@ class MJCFModel(Model):
 
     # ------------------------------------------------------------------ MJX plumbing
     def _mjx(self, dtype) -> Any:
-        """This agent's ``mjx.Model``: masses and inertias set, floats in ``dtype``."""
-        m = self.mjx_model.model
-        if m.body_pos.dtype != dtype:
-            m = jax.tree_util.tree_map(lambda x: x.astype(dtype) if np.issubdtype(x.dtype, np.floating) else x, m)
+        """This agent's ``mjx.Model``: masses and inertias set, leaves ``jnp`` arrays, floats in ``dtype``."""
+        m = self.mjx_model.traced(dtype)
         mass = jnp.concatenate([jnp.zeros((1,), dtype), self.body_mass.astype(dtype)])
         inertia = jnp.concatenate([jnp.zeros((1, 3), dtype), self.body_inertia.astype(dtype)])
         subtree = jnp.asarray(_subtree_matrix(tuple(int(p) for p in m.body_parentid)), dtype) @ mass
         return m.replace(body_mass=mass, body_inertia=inertia, body_subtreemass=subtree)
+
+    def require_mjx(self, what: str = "plant='mjx'") -> None:
+        """Raise :class:`MJCFError` unless MJX can do ``what`` for this model, before any tracing.
+
+        ``what``: ``"plant='mjx'"`` (needs ``mjx.step``) or ``"backend='mjx'"`` (needs MJX's
+        position and velocity stages only).
+        """
+        static = self.mjx_model
+        if static.can_step or (static.model is not None and "plant" not in what):
+            return
+        raise MJCFError(
+            f"{what} is not available for MJCF model {self.name!r}: {static.error} "
+            "The laws and plant='model' (netpbc's own kernel) do not need MJX and work as they are.",
+            mujoco_message=static.error,
+        )
 
     def _position(self, q):
         """``(mjx.Model, mjx.Data)`` after the position stage that ``M`` needs, at ``q (n,)``."""
         from mujoco import mjx
 
         m = self._mjx(q.dtype)
-        d = mjx.make_data(m, impl="jax").replace(qpos=q)
-        d = mjx.kinematics(m, d)
-        d = mjx.com_pos(m, d)
-        d = mjx.tendon(m, d)
-        d = mjx.crb(m, d)
-        d = mjx.tendon_armature(m, d)
+        with unfused_mjx_scans():
+            d = mjx.make_data(m, impl="jax").replace(qpos=q)
+            d = mjx.kinematics(m, d)
+            d = mjx.com_pos(m, d)
+            d = mjx.tendon(m, d)
+            d = mjx.crb(m, d)
+            d = mjx.tendon_armature(m, d)
         return m, d
 
     @staticmethod
@@ -220,7 +305,8 @@ class MJCFModel(Model):
         """The velocity stage at ``v (n,)``: ``mjx.Data`` with ``qfrc_bias``, ``qfrc_passive``."""
         from mujoco import mjx
 
-        return mjx.fwd_velocity(m, d.replace(qvel=v))
+        with unfused_mjx_scans():
+            return mjx.fwd_velocity(m, d.replace(qvel=v))
 
     # ------------------------------------------------------------------ the "tree" backend
     def _tree_terms(self, q):
@@ -327,14 +413,18 @@ class MJCFModel(Model):
         """One ``mjx.step`` of length ``dt`` (s) with ``tau (n,)`` held as ``qfrc_applied``.
 
         Returns ``(q, v)`` after the step, each ``(n,)``. The integrator is the MJCF's
-        (``<option integrator=...>``); actuators are disabled, constraints and passive forces act.
+        (``<option integrator=...>``; ``"implicit"``, which MJX lacks, steps as ``"implicitfast"``:
+        :attr:`integrator` says which); actuators are disabled, constraints (joint limits,
+        contacts) and passive forces act. :func:`netpbc.simulate` calls :meth:`require_mjx` first.
         """
         from mujoco import mjx
 
+        self.require_mjx("plant='mjx'")
         m = self._mjx(q.dtype)
         m = m.replace(opt=m.opt.replace(timestep=jnp.asarray(dt, q.dtype)))
-        d = mjx.make_data(m, impl="jax").replace(qpos=q, qvel=v, qfrc_applied=tau)
-        d = mjx.step(m, d)
+        with unfused_mjx_scans():
+            d = mjx.make_data(m, impl="jax").replace(qpos=q, qvel=v, qfrc_applied=tau)
+            d = mjx.step(m, d)
         return d.qpos, d.qvel
 
     # ------------------------------------------------------------------ agents
@@ -425,7 +515,7 @@ def from_mjcf(
         raise MJCFError(f"actuation must be one of {ACTUATION_MODES}, got {actuation!r}.")
     if backend not in BACKENDS:
         raise MJCFError(f"backend must be one of {BACKENDS}, got {backend!r}.")
-    mj, desc = _load(source)
+    mj, desc, notes = _load(source)
     _check_joints(mj, desc)
     nb = mj.nbody - 1
     body_names = tuple(_name(mj, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, mj.nbody))
@@ -439,7 +529,8 @@ def from_mjcf(
         )
     backend = ("mjx" if missing else "tree") if backend == "auto" else backend
     tree = None if missing else rigid_tree.from_mujoco(mj)
-    mx = _put(mj, desc)
+    static, put_notes = _put(mj, desc)
+    _check_backend(backend, static, desc, missing)
 
     base_mass = as_float(np.array(mj.body_mass[1:]), "body_mass")
     base_inertia = as_float(np.array(mj.body_inertia[1:]), "body_inertia")
@@ -457,10 +548,10 @@ def from_mjcf(
             f"body_mass has {mass.shape[0]} agents but body_inertia has {inertia.shape[0]}; give both with the same N."
         )
 
-    num_constraints = _num_constraints(mx)
+    num_constraints = _num_constraints(static)
     name = mj.names[: mj.names.find(b"\0")].decode() if mj.names else ""
     model = MJCFModel(
-        mjx_model=StaticMJX(mx),
+        mjx_model=static,
         tree=tree,
         body_mass=mass,
         body_inertia=inertia,
@@ -476,44 +567,198 @@ def from_mjcf(
         has_passive=_has_passive(mj),
         num_constraints=num_constraints,
     )
-    if warn_constraints and num_constraints:
-        warnings.warn(
-            f"MJCF model {model.name!r} has {num_constraints} constraint row(s) (joint limits, contacts, "
-            "equality constraints or friction loss): only plant='mjx' applies them; the laws and "
-            "plant='model' see M, C, g and the passive forces only.",
-            stacklevel=2,
-        )
+    if warn_constraints:
+        _warn_ignored(model.name, mj, static, notes + put_notes)
     return model
 
 
+class _Compiled(NamedTuple):
+    """A model another front end compiled (:func:`netpbc.models.from_urdf`), for :func:`_load`.
+
+    ``mj``: the ``mujoco.MjModel``; ``desc``: how messages name the source; ``notes``: what that
+    front end ignored or dropped, for :func:`from_mjcf`'s one warning.
+    """
+
+    mj: Any
+    desc: str
+    notes: tuple = ()
+
+
 def _load(source: Any):
-    """``(mujoco.MjModel, description)``; MuJoCo's errors become :class:`MJCFError`."""
+    """``(mujoco.MjModel, description, notes)``; MuJoCo's errors become :class:`MJCFError`."""
     import mujoco
 
+    if isinstance(source, _Compiled):
+        return source.mj, source.desc, list(source.notes)
     if isinstance(source, os.PathLike):
         source = os.fspath(source)
     if not isinstance(source, str):
-        raise MJCFError(f"from_mjcf needs an MJCF file path or XML string, got {type(source).__name__}.")
+        raise MJCFError(
+            f"from_mjcf(source=...) needs an MJCF file path (str or pathlib.Path) or the XML text (a str "
+            f"starting with '<'), got {type(source).__name__}."
+        )
     is_xml = source.lstrip().startswith("<")
     desc = "<MJCF string>" if is_xml else source
     try:
         mj = mujoco.MjModel.from_xml_string(source) if is_xml else mujoco.MjModel.from_xml_path(source)
     except Exception as err:  # MuJoCo raises ValueError with its compiler's message
         where = "the MJCF string" if is_xml else f"MJCF file {source!r} (resolved to {os.path.abspath(source)!r})"
-        raise MJCFError(f"from_mjcf: MuJoCo could not load {where}: {err}", mujoco_message=str(err)) from err
-    return mj, desc
+        raise load_error("from_mjcf", where, err, source if is_xml else None, None if is_xml else source) from err
+    return mj, desc, []
 
 
-def _put(mj, desc: str):
-    """``mjx.put_model`` (JAX backend), actuation disabled; MJX's refusals become :class:`MJCFError`."""
+def load_error(caller: str, where: str, err: Exception, text: str | None = None, path: str | None = None) -> MJCFError:
+    """:class:`MJCFError` for a MuJoCo compiler error: MuJoCo's whole message, then the line it names.
+
+    ``text`` (the XML) or ``path`` (its file) lets the message quote the offending line
+    (MuJoCo reports ``line N`` / ``Line number=N``); a missing file gets the fix too.
+    """
+    msg = str(err).strip()
+    out = f"{caller}: MuJoCo could not load {where}:\n{msg}"
+    line = re.search(r"[Ll]ine(?: number)?\s*[=:]?\s*(\d+)", msg)
+    if line:
+        if text is None and path is not None and os.path.isfile(path):
+            try:
+                text = Path(path).read_text(errors="replace")
+            except OSError:  # pragma: no cover - unreadable file: MuJoCo's message alone
+                text = None
+        lines = text.splitlines() if text is not None else []
+        k = int(line.group(1))
+        if 1 <= k <= len(lines):
+            out += f"\nline {k}: {lines[k - 1].strip()[:200]}"
+    if path is not None and not os.path.exists(path):
+        out += f"\nNo such file: {os.path.abspath(path)!r}; check the path (relative paths start at {os.getcwd()!r})."
+    elif "rror opening file" in msg or "could not open" in msg.lower():
+        out += ("\nA file the model references (mesh, texture, include) is missing: paths are relative to the "
+                "model file's directory (or its <compiler meshdir=...>).")
+    return MJCFError(out, mujoco_message=msg)
+
+
+def _put(mj, desc: str) -> tuple[StaticMJX, list]:
+    """``mjx.put_model`` (JAX backend), actuation disabled: ``(StaticMJX, notes for the warning)``.
+
+    What MJX cannot step does not refuse the model: ``integrator="implicit"`` steps as
+    ``"implicitfast"``; on any other MJX refusal the ``StaticMJX`` records MJX's message (so only
+    ``plant="mjx"`` is refused) and holds, when MJX accepts it, a copy stripped of contacts and
+    MuJoCo-only options for ``backend="mjx"`` (``M``, ``C``, ``g`` do not depend on them).
+    """
     import mujoco
     from mujoco import mjx
 
+    notes = []
     mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)  # torques enter as qfrc_applied
+    if int(mj.opt.integrator) == int(mujoco.mjtIntegrator.mjINT_IMPLICIT):
+        mj.opt.integrator = int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
+        notes.append(
+            "integrator='implicit': MJX has no such integrator, so plant='mjx' steps with 'implicitfast' (the same "
+            "implicit joint damping, without the velocity derivatives of the Coriolis forces); set "
+            "<option integrator=\"implicitfast\"/> (or \"RK4\") in the MJCF to make this explicit"
+        )
     try:
-        return mjx.put_model(mj, impl="jax")
+        return StaticMJX(mjx.put_model(mj, impl="jax")), notes
     except Exception as err:  # NotImplementedError for features MJX lacks
-        raise MJCFError(f"from_mjcf: MJX cannot use {desc}: {err}", mujoco_message=str(err)) from err
+        reason = f"{type(err).__name__}: {err}"
+    error = f"MJX cannot step {desc} ({reason}); {_mjx_fix(reason)}."
+    try:
+        mx = mjx.put_model(_dynamics_only(mj), impl="jax")
+    except Exception:  # MJX lacks something M, C, g depend on too (tendon wraps, flex, ...)
+        mx = None
+    notes.append(
+        f"MJX cannot step this model ({reason}): simulate(..., plant='mjx') is refused"
+        + ("" if mx is not None else " and so is backend='mjx'")
+        + "; the laws and plant='model' do not need MJX"
+    )
+    return StaticMJX(mx, error), notes
+
+
+def _mjx_fix(reason: str) -> str:
+    """The MJCF edit that makes MJX accept a model it refused with ``reason``."""
+    if "collisions not implemented" in reason or "margin/gap" in reason:
+        return ("for plant='mjx', change the type of one geom of that pair, or exclude the pair from collisions "
+                "(contype=\"0\" conaffinity=\"0\" on the geom, or <contact><exclude body1=... body2=.../>)")
+    if "fluid" in reason:
+        return "for plant='mjx', set <option integrator=\"RK4\"/> or \"Euler\" (MJX's implicitfast lacks fluid drag)"
+    if "Flex" in reason or "Plasticity" in reason:
+        return "MJX's JAX backend has no deformable (flex) bodies; remove them for plant='mjx'"
+    return "for plant='mjx', remove or replace that MJCF feature (see MuJoCo's MJX documentation, 'Feature parity')"
+
+
+def _dynamics_only(mj):
+    """A copy of ``mj`` without what only MuJoCo's stepping uses: no contacts, default solver
+    options and integrator, no actuator dynamics (actuation is disabled anyway)."""
+    import copy
+
+    import mujoco
+
+    m = copy.copy(mj)
+    m.geom_contype[:] = 0
+    m.geom_conaffinity[:] = 0
+    m.opt.integrator = int(mujoco.mjtIntegrator.mjINT_EULER)
+    m.opt.cone = int(mujoco.mjtCone.mjCONE_PYRAMIDAL)
+    m.opt.solver = int(mujoco.mjtSolver.mjSOL_NEWTON)
+    m.opt.jacobian = int(mujoco.mjtJacobian.mjJAC_DENSE)
+    m.opt.enableflags = 0
+    m.opt.density = m.opt.viscosity = 0.0
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    if m.nu:
+        m.actuator_dyntype[:] = int(mujoco.mjtDyn.mjDYN_NONE)
+        m.actuator_gaintype[:] = int(mujoco.mjtGain.mjGAIN_FIXED)
+        m.actuator_biastype[:] = int(mujoco.mjtBias.mjBIAS_NONE)
+    return m
+
+
+def _check_backend(backend: str, static: StaticMJX, desc: str, missing) -> None:
+    """Refuse ``backend="mjx"`` (asked for, or needed by ``"auto"``) when MJX cannot load the model."""
+    if backend != "mjx" or static.model is not None:
+        return
+    why = f" (netpbc's kernel does not model {', '.join(missing)}, so this model needs MJX)" if missing else ""
+    raise MJCFError(
+        f"from_mjcf({desc}): backend='mjx'{why} is not available: {static.error} "
+        + ("" if missing else "Use backend='tree' (or 'auto'), which does not need MJX."),
+        mujoco_message=static.error,
+    )
+
+
+def _warn_ignored(name: str, mj, static: StaticMJX, notes: list) -> None:
+    """One warning listing what the laws and ``plant="model"`` ignore, and what MJX changes or refuses."""
+    items = list(notes)
+    kinds = _constraint_kinds(mj)
+    if kinds:
+        how = ("only plant='mjx' applies them" if static.can_step
+               else "only MuJoCo's own stepping would apply them (plant='mjx' is refused, see below)")
+        items.insert(0, f"constraints ({', '.join(kinds)}): {how}; the laws and plant='model' see M, C, g and the "
+                        "passive forces only")
+    if mj.nu and (np.any(mj.actuator_ctrllimited) or np.any(mj.actuator_forcelimited)):
+        items.append("actuator ctrlrange/forcerange: not applied in either plant (the laws' torques enter as "
+                     "generalized forces, qfrc_applied)")
+    if not items:
+        return
+    body = "\n".join(f"  - {x}" for x in items)
+    warnings.warn(f"MJCF model {name!r}: what netpbc ignores or changes:\n{body}\n"
+                  "(warn_constraints=False silences this warning.)", stacklevel=3)
+
+
+def _constraint_kinds(mj) -> list:
+    """What MuJoCo's constraint solver would act on: ``["7 joint limits", "contacts", ...]``."""
+    import mujoco
+
+    flags = int(mj.opt.disableflags)
+    out = []
+    if not flags & int(mujoco.mjtDisableBit.mjDSBL_LIMIT):
+        k = int(np.sum(mj.jnt_limited)) + int(np.sum(mj.tendon_limited))
+        if k:
+            out.append(f"{k} joint/tendon limit(s)")
+    if not flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT) and (
+        mj.npair or np.any((mj.geom_contype != 0) | (mj.geom_conaffinity != 0))
+    ):
+        out.append("contacts")
+    if not flags & int(mujoco.mjtDisableBit.mjDSBL_EQUALITY) and mj.neq:
+        out.append(f"{mj.neq} equality constraint(s)")
+    if not flags & int(mujoco.mjtDisableBit.mjDSBL_FRICTIONLOSS) and (
+        np.any(mj.dof_frictionloss > 0) or np.any(mj.tendon_frictionloss > 0)
+    ):
+        out.append("friction loss")
+    return out
 
 
 def _name(mj, objtype, i: int) -> str:
@@ -580,11 +825,14 @@ def _integrator_name(mj) -> str:
     return mujoco.mjtIntegrator(int(mj.opt.integrator)).name.removeprefix("mjINT_").lower()
 
 
-def _num_constraints(mx) -> int:
+def _num_constraints(static: StaticMJX) -> int:
+    """MJX's constraint rows (limits, contacts, equality, friction loss) of the plant; 0 without one."""
     from mujoco import mjx
 
+    if not static.can_step:
+        return 0
     try:
-        return int(mjx.make_data(mx, impl="jax")._impl.nefc)
+        return int(mjx.make_data(static.model, impl="jax")._impl.nefc)
     except Exception:  # pragma: no cover - private field moved in another MJX version
         return 0
 
