@@ -108,10 +108,10 @@ LIMITED = """
       <joint name="shoulder" axis="0 1 0" limited="true" range="-0.4 0.4" damping="0.2"/>
       <inertial pos="0.25 0 0" mass="1.2" diaginertia="0.004 0.03 0.03"/>
       <body name="b" pos="0.5 0 0" euler="0.3 0 0">
-        <joint name="elbow" axis="0 1 0" limited="true" range="-1.5 1.5"/>
+        <joint name="elbow" axis="0 1 0" limited="true" range="-1.5 1.5" armature="0.05"/>
         <inertial pos="0.2 0 0" mass="0.8" diaginertia="0.002 0.015 0.015"/>
         <body name="c" pos="0.4 0 0">
-          <joint name="wrist" axis="0 0 1"/>
+          <joint name="wrist" axis="0 0 1" armature="0.05"/>
           <inertial pos="0.05 0.01 0" mass="0.3" diaginertia="0.0005 0.0006 0.0004"/>
         </body>
       </body>
@@ -145,20 +145,15 @@ def mj_replay_errors(mj, traj, dt):
     return err, active
 
 
-@pytest.mark.parametrize("integrator", ["RK4", "implicit"])
-def test_mjx_plant_with_joint_limits_equals_mj_step(integrator):
-    """A batch through simulate(plant="mjx") on a limited arm; every step equals MuJoCo's mj_step.
-
-    ``integrator="implicit"`` (MJX lacks it) steps as ``"implicitfast"``: compared with MuJoCo's
-    implicitfast. The reference (amplitude 0.8 rad) drives the shoulder into its +-0.4 rad limit.
-    """
-    xml = LIMITED.format(integrator=integrator)
+def test_mjx_plant_with_joint_limits_equals_mj_step():
+    """A batch through simulate(plant="mjx") on a limited arm with actuator ranges; every step
+    equals MuJoCo's mj_step from the same state with the same held torque. The reference
+    (amplitude 0.8 rad) drives the shoulder into its +-0.4 rad limit."""
+    xml = LIMITED.format(integrator="RK4")
     with pytest.warns(UserWarning, match="only plant='mjx' applies them") as rec:
         m = npc.models.from_mjcf(xml)
-    text = str(rec[0].message)
-    assert "actuator ctrlrange/forcerange: not applied" in text
-    assert ("'implicitfast'" in text) == (integrator == "implicit") and len(rec) == 1
-    assert m.integrator == ("rk4" if integrator == "RK4" else "implicitfast") and m.num_constraints == 2
+    assert len(rec) == 1 and "actuator ctrlrange/forcerange: not applied" in str(rec[0].message)
+    assert m.integrator == "rk4" and m.num_constraints == 2
     net = npc.Network(npc.Graph.path(2), m, npc.controllers.BacksteppingSync(Pi=3.0, Delta=1.0, K=8.0),
                       npc.reference.Sinusoid(0.8, 2.0))
     rng = np.random.default_rng(3)
@@ -166,12 +161,35 @@ def test_mjx_plant_with_joint_limits_equals_mj_step(integrator):
     dt, steps = 2e-3, 150
     traj = npc.simulate(net, q0, np.zeros_like(q0), dt=dt, num_steps=steps, plant="mjx", check_dt="off")
     assert traj.ok.all()
-    mj = mujoco.MjModel.from_xml_string(xml.replace('integrator="implicit"', 'integrator="implicitfast"'))
-    err, active = mj_replay_errors(mj, traj, dt)
+    err, active = mj_replay_errors(mujoco.MjModel.from_xml_string(xml), traj, dt)
     assert active > 0  # the limit is hit
     assert err < 1e-10, err
     q = np.asarray(traj.q)[..., 0]
-    assert q.max() > 0.39 and q.max() < 0.45  # the shoulder stops at its limit (soft constraint)
+    assert 0.39 < q.max() < 0.45  # the shoulder stops at its limit (a soft constraint)
+
+
+def test_implicit_integrator_steps_as_implicitfast_in_mjx():
+    """MJX has no "implicit": plant_step uses "implicitfast", equal to MuJoCo's implicitfast step,
+    limits active or not (one warning says so)."""
+    xml = LIMITED.format(integrator="implicit")
+    with pytest.warns(UserWarning, match=r"integrator='implicit'.*'implicitfast'") as rec:
+        m = npc.models.from_mjcf(xml)
+    assert len(rec) == 1 and m.integrator == "implicitfast"
+    rng = np.random.default_rng(7)
+    Q = np.concatenate([rng.uniform(-0.3, 0.3, (3, 3)), [[0.45, 0.2, 0.0], [-0.41, 1.6, 0.3]]])  # last two: limits
+    V, tau, dt = rng.uniform(-1, 1, Q.shape), rng.uniform(-5, 5, Q.shape), 2e-3
+    q1, v1 = jax.jit(jax.vmap(lambda q, v, u: m.plant_step(q, v, u, dt)))(Q, V, tau)
+    mj = mujoco.MjModel.from_xml_string(xml.replace('integrator="implicit"', 'integrator="implicitfast"'))
+    mj.opt.timestep = dt
+    mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+    d = mujoco.MjData(mj)
+    for k in range(len(Q)):
+        mujoco.mj_resetData(mj, d)
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = Q[k], V[k], tau[k]
+        mujoco.mj_step(mj, d)
+        assert (d.nefc > 0) == (k >= 3)
+        np.testing.assert_allclose(q1[k], d.qpos, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(v1[k], d.qvel, rtol=0, atol=1e-10)
 
 
 # ---------------------------------------------------------------------- what is ignored, refused
