@@ -1,8 +1,8 @@
 """Agent models from MuJoCo MJCF files: ``M``, ``C(q, v) w`` and ``g`` of any hinge/slide robot.
 
-:func:`from_mjcf` loads an MJCF file (or XML text) with MuJoCo, converts it with
-``mjx.put_model`` and wraps it in an :class:`MJCFModel`, an agent model with the interface of
-:class:`~netpbc.models.base.Model` (``q, v: (n,)`` with ``n = nv``, one entry per hinge or
+:func:`from_mjcf` loads an MJCF file (or XML text) with MuJoCo (:func:`~netpbc.models.from_urdf`:
+a URDF, through MuJoCo's URDF compiler), converts it with ``mjx.put_model`` and wraps it in an
+:class:`MJCFModel`, an agent model with the interface of :class:`~netpbc.models.base.Model` (``q, v: (n,)`` with ``n = nv``, one entry per hinge or
 slide joint, in MuJoCo's dof order; ``q`` is MuJoCo's ``qpos``).
 
 Backend ``"mjx"`` (MJX's own pipeline):
@@ -33,12 +33,30 @@ MuJoCo's C API to round-off (``tests/test_mjcf.py``).
   The storage-rate identities of NOTES.md assume it is zero, so with damping or springs
   :func:`netpbc.certify`'s ``rate_residual`` reports the passive term's contribution.
 
+What MuJoCo compiles, netpbc uses for the laws. What only MuJoCo's own stepping uses does not
+stop :func:`from_mjcf`; **one** warning lists what is ignored or changed (``warn_constraints=False``
+silences it):
+
+* constraints (joint and tendon limits, contacts, equality constraints, friction loss): physics of
+  the MJX plant only; the laws and ``plant="model"`` see ``M``, ``C``, ``g`` and the passive forces;
+* actuator ``ctrlrange`` / ``forcerange``: applied by neither plant (see actuation below);
+* ``integrator="implicit"``, which MJX lacks: ``plant="mjx"`` steps with ``"implicitfast"`` (the
+  same implicit damping, without the velocity derivatives of the Coriolis forces);
+  :attr:`MJCFModel.integrator` says ``"implicitfast"``;
+* anything else ``mjx.put_model`` refuses (a collision pair MJX lacks, such as cylinder-box,
+  mesh margins, contact sensors, unsupported solver options): the model stays usable for the laws
+  and ``plant="model"``; only ``simulate(..., plant="mjx")`` is refused, with MJX's message kept
+  and the MJCF edit that fixes it (:meth:`MJCFModel.require_mjx`). ``backend="mjx"`` still works
+  on a copy without contacts and solver options (``M``, ``C``, ``g`` do not depend on them),
+  unless MJX refuses that too (flex bodies, unsupported tendon wraps).
+
 What is refused, with :class:`MJCFError` (a ``ValueError``):
 
-* MJCF that MuJoCo or MJX cannot load (syntax error, missing file, unsupported feature): the
-  message keeps MuJoCo's own text (also in ``err.mujoco_message``);
-* free and ball joints (their quaternion coordinates are not ``q in R^n``): the message names
-  the joint;
+* MJCF that MuJoCo cannot compile (syntax error, missing file, bad inertia): the message keeps
+  MuJoCo's whole text (also in ``err.mujoco_message``) and quotes the line it names;
+* free and ball joints (their quaternion coordinates are not ``q in R^n``, so the laws have no
+  ``M, C, g`` for them): the message names the joint and its body;
+* ``backend="mjx"`` when MJX cannot load even the stripped copy;
 * at :class:`~netpbc.Network` construction (:meth:`MJCFModel.validate_agents`), a model whose
   actuators do not drive every dof: every law of the paper needs full actuation. The laws'
   torques reach the plant as generalized forces (``qfrc_applied``); the MJCF's actuators only
@@ -46,9 +64,15 @@ What is refused, with :class:`MJCFError` (a ``ValueError``):
   applied: actuation is disabled in the plant). ``from_mjcf(..., actuation="generalized")``
   skips the check and treats every dof as driven by an ideal generalized force.
 
-Constraints (joint limits, contacts, equality constraints, friction loss) are physics of the
-MJX plant only: the laws and ``plant="model"`` see ``M``, ``C``, ``g`` and the passive forces.
-:func:`from_mjcf` warns when the model has any.
+URDF: :func:`netpbc.models.from_urdf` compiles it with MuJoCo's URDF compiler and returns the
+same :class:`MJCFModel` (mesh URIs resolved, missing meshes refused or dropped; see
+:mod:`netpbc.models.urdf`).
+
+The MJX pipeline (``backend="mjx"``, ``plant="mjx"``) runs on the ``mjx.Model`` with its array
+leaves as constants of the compiled program (:meth:`StaticMJX.traced`: MJX indexes them with
+traced indices, which numpy leaves broke for joint limits and for sibling bodies with different
+frames) and inside :func:`unfused_mjx_scans` (without it XLA's CPU fusion recomputes MJX's tree
+levels exponentially: about 7 ms per ``M(q)`` of a 7-joint arm instead of 0.2 ms).
 
 Per-agent parameters: ``body_mass (nb,) or (N, nb)`` and ``body_inertia (nb, 3) or (N, nb, 3)``
 (principal moments about each body's centre of mass, kg m^2), ``nb = nbody - 1`` the bodies
@@ -499,15 +523,19 @@ def from_mjcf(
             round-off and about 15x cheaper for XLA to compile. ``"auto"`` (default): ``"tree"``
             unless the model has tendons, gravcomp, fluid forces, nonlinear springs or mocap
             bodies. ``plant="mjx"`` always steps with MJX.
-        warn_constraints: warn when the model has joint limits, contacts, equality constraints
-            or friction loss (they act in ``plant="mjx"`` only).
+        warn_constraints: one warning listing what only MuJoCo's own stepping uses and netpbc
+            ignores or changes (constraints, which act in ``plant="mjx"`` only; actuator ranges;
+            ``integrator="implicit"`` stepped as ``"implicitfast"``; what MJX refuses, which makes
+            ``plant="mjx"`` unavailable). Default True.
 
     Returns:
         An :class:`MJCFModel` with ``dim = nv``.
 
     Raises:
-        MJCFError: MuJoCo or MJX cannot load the model (MuJoCo's message kept), a free or ball
-            joint (named), no joints, or bad ``body_mass`` / ``body_inertia`` / ``actuation``.
+        MJCFError: MuJoCo cannot compile the model (its message kept, the line quoted), a free or
+            ball joint (named), no joints, ``backend="mjx"`` that MJX cannot load (MJX's message
+            kept), or bad ``body_mass`` / ``body_inertia`` / ``actuation``. What MJX cannot
+            *step* is not refused here: ``simulate(..., plant="mjx")`` refuses it.
     """
     import mujoco
 

@@ -1,0 +1,114 @@
+"""What ``plant="mjx"`` and ``backend="mjx"`` cost on 7-joint arms (issue 11, items 3 and 6).
+
+Model: a Panda-like 7-joint arm written here (the Panda's published link inertias, joint
+limits, armature 0.1, actuators with ctrl/force ranges), MJCF ``integrator="RK4"``.
+
+1. ``backend="mjx"``: one ``M(q)`` + bias at a batch of 1 and per state at a batch of 256
+   (compiled once; best of 20), with and without :func:`netpbc.models.mjcf.unfused_mjx_scans`
+   (MJX's tree scans fused by XLA recompute every level above each element).
+2. ``plant="mjx"``: a ring of six arms under ``BacksteppingSync`` (Pi = 3, Delta = 1, K = 8),
+   ``Sinusoid(0.5, 1)``, one initial condition, dt = 1e-3, ``--seconds`` of simulated time:
+   first call (trace + compile + run) and a second call (run only).
+
+    python benchmarks/mjx_plant_ring.py [--seconds 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import time
+import warnings
+
+LINKS = [  # body pos in parent, quat, mass, com, diaginertia, joint range (Panda, Franka's published values)
+    ("0 0 0.333", "1 0 0 0", 4.97, "0.003875 0.002081 -0.04762", "0.70337 0.70661 0.009117", "-2.8973 2.8973"),
+    ("0 0 0", "0.7071068 -0.7071068 0 0", 0.6469, "-0.003141 -0.02872 0.003495", "0.007962 0.02811 0.02596", "-1.7628 1.7628"),
+    ("0 -0.316 0", "0.7071068 0.7071068 0 0", 3.2286, "0.027518 0.039252 -0.066502", "0.037242 0.036155 0.01083", "-2.8973 2.8973"),
+    ("0.0825 0 0", "0.7071068 0.7071068 0 0", 3.5879, "-0.05317 0.104419 0.027454", "0.025853 0.019552 0.028323", "-3.0718 -0.0698"),
+    ("-0.0825 0.384 0", "0.7071068 -0.7071068 0 0", 1.2259, "-0.011953 0.041065 -0.038437", "0.035549 0.029474 0.008627", "-2.8973 2.8973"),
+    ("0 0 0", "0.7071068 0.7071068 0 0", 1.6666, "0.060149 -0.014117 -0.010517", "0.001964 0.004354 0.005433", "-0.0175 3.7525"),
+    ("0.088 0 0", "0.7071068 0.7071068 0 0", 0.7355, "0.010517 -0.004252 0.061597", "0.012516 0.010027 0.004815", "-2.8973 2.8973"),
+]
+
+
+def panda_xml() -> str:
+    body, close = "", ""
+    for i, (pos, quat, m, com, inertia, rng) in enumerate(LINKS):
+        body += (f'<body name="link{i + 1}" pos="{pos}" quat="{quat}"><inertial pos="{com}" mass="{m}" '
+                 f'diaginertia="{inertia}"/><joint name="joint{i + 1}" axis="0 0 1" armature="0.1" limited="true" '
+                 f'range="{rng}"/>')
+        close += "</body>"
+    act = "".join(f'<motor joint="joint{i + 1}" ctrlrange="-87 87" forcerange="-87 87"/>' for i in range(7))
+    return (f'<mujoco model="panda_like"><compiler angle="radian" inertiafromgeom="false"/><option integrator="RK4"/>'
+            f"<worldbody>{body}{close}</worldbody><actuator>{act}</actuator></mujoco>")
+
+
+def best(fn, *args, k=20):
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    out = []
+    for _ in range(k):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        out.append(time.perf_counter() - t)
+    return min(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=1.0)
+    args = ap.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import netpbc as npc
+    from netpbc.models import mjcf
+
+    warnings.simplefilter("ignore")
+    m = npc.models.from_mjcf(panda_xml(), backend="mjx")
+    for label, guard in (("unfused (netpbc)", True), ("MJX as is", False)):
+        ctx = contextlib.nullcontext if guard else _no_guard(mjcf)
+        with ctx():
+            one = jax.jit(lambda m, q: (m.mass(q), m.bias(q, q)))
+            many = jax.jit(lambda m, Q: jax.vmap(lambda q: (m.mass(q), m.bias(q, q)))(Q))
+            q = jnp.full(7, 0.1)
+            Q = jnp.full((256, 7), 0.1)
+            t = time.perf_counter()
+            jax.block_until_ready(one(m, q))
+            c1 = time.perf_counter() - t
+            print(f"backend='mjx' {label}: M + bias, compile+run {c1:.1f} s, batch 1 {best(one, m, q) * 1e3:.3f} ms, "
+                  f"batch 256 {best(many, m, Q, k=3) / 256 * 1e6:.1f} us/state", flush=True)
+    net = npc.Network(npc.Graph.ring(6), npc.models.from_mjcf(panda_xml()),
+                      npc.controllers.BacksteppingSync(Pi=3.0, Delta=1.0, K=8.0), npc.reference.Sinusoid(0.5, 1.0))
+    rng = np.random.default_rng(0)
+    q0 = rng.uniform(-0.3, 0.3, (6, 7))
+    steps = int(round(args.seconds / 1e-3))
+    for k in range(2):
+        t = time.perf_counter()
+        traj = npc.simulate(net, q0, np.zeros_like(q0), dt=1e-3, num_steps=steps, save_every=steps // 10,
+                            plant="mjx", check_dt="off")
+        jax.block_until_ready(traj.q)
+        print(f"plant='mjx', ring of six 7-joint arms, {args.seconds:g} s at dt = 1e-3, call {k + 1}: "
+              f"{time.perf_counter() - t:.1f} s (ok = {bool(np.all(traj.ok))})", flush=True)
+    return 0
+
+
+def _no_guard(mjcf):
+    @contextlib.contextmanager
+    def ctx():
+        saved = mjcf.unfused_mjx_scans
+        mjcf.unfused_mjx_scans = contextlib.nullcontext
+        try:
+            yield
+        finally:
+            mjcf.unfused_mjx_scans = saved
+
+    return ctx
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
