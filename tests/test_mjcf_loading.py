@@ -61,7 +61,7 @@ HAND = """
   <worldbody>
     <body name="l1" pos="0 0 0.33">
       <joint name="j1" axis="0 0 1" armature="0.1"/>
-      <inertial pos="0.003 0.002 -0.047" mass="4.97" fullinertia="0.70 0.71 0.009 -0.0001 0.0067 0.019"/>
+      <inertial pos="0.003 0.002 -0.047" mass="4.97" fullinertia="0.70 0.71 0.02 -0.0001 0.0067 0.019"/>
       <body name="l2" quat="0.7071068 -0.7071068 0 0">
         <joint name="j2" axis="0 0 1"/>
         <inertial pos="-0.003 -0.028 0.003" mass="0.65" diaginertia="0.008 0.028 0.026"/>

@@ -618,14 +618,7 @@ def _load(source: Any):
 
     if isinstance(source, _Compiled):
         return source.mj, source.desc, list(source.notes)
-    if isinstance(source, os.PathLike):
-        source = os.fspath(source)
-    if not isinstance(source, str):
-        raise MJCFError(
-            f"from_mjcf(source=...) needs an MJCF file path (str or pathlib.Path) or the XML text (a str "
-            f"starting with '<'), got {type(source).__name__}."
-        )
-    is_xml = source.lstrip().startswith("<")
+    source, is_xml = source_string(source, "from_mjcf", "MJCF")
     desc = "<MJCF string>" if is_xml else source
     try:
         mj = mujoco.MjModel.from_xml_string(source) if is_xml else mujoco.MjModel.from_xml_path(source)
@@ -633,6 +626,18 @@ def _load(source: Any):
         where = "the MJCF string" if is_xml else f"MJCF file {source!r} (resolved to {os.path.abspath(source)!r})"
         raise load_error("from_mjcf", where, err, source if is_xml else None, None if is_xml else source) from err
     return mj, desc, []
+
+
+def source_string(source: Any, caller: str, kind: str) -> tuple[str, bool]:
+    """``(path or XML text, is it XML text)`` of a model ``source``; anything else is refused."""
+    if isinstance(source, os.PathLike):
+        source = os.fspath(source)
+    if not isinstance(source, str):
+        raise MJCFError(
+            f"{caller}(source=...) needs {'an' if kind == 'MJCF' else 'a'} {kind} file path (str or pathlib.Path) or the XML text (a str "
+            f"starting with '<'), got {type(source).__name__}."
+        )
+    return source, source.lstrip().startswith("<")
 
 
 def load_error(caller: str, where: str, err: Exception, text: str | None = None, path: str | None = None) -> MJCFError:

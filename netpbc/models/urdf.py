@@ -33,7 +33,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .mjcf import MJCFError, MJCFModel, _Compiled, from_mjcf, load_error
+from .mjcf import MJCFError, MJCFModel, _Compiled, from_mjcf, load_error, source_string
 
 MISSING_MESHES = ("error", "drop")
 COMPILER_DEFAULTS = {"fusestatic": "false", "discardvisual": "true", "inertiafromgeom": "false", "strippath": "false"}
@@ -90,14 +90,8 @@ def from_urdf(
 
 def _read(source: Any) -> tuple[str, Path, str]:
     """``(URDF text, folder relative paths start from, description for messages)``."""
-    if isinstance(source, os.PathLike):
-        source = os.fspath(source)
-    if not isinstance(source, str):
-        raise MJCFError(
-            f"from_urdf(source=...) needs a URDF file path (str or pathlib.Path) or the XML text (a str starting "
-            f"with '<'), got {type(source).__name__}."
-        )
-    if source.lstrip().startswith("<"):
+    source, is_xml = source_string(source, "from_urdf", "URDF")
+    if is_xml:
         return source, Path.cwd(), "<URDF string>"
     path = Path(source)
     if not path.is_file():
