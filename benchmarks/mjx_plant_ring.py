@@ -10,7 +10,7 @@ limits, armature 0.1, actuators with ctrl/force ranges), MJCF ``integrator="RK4"
    ``Sinusoid(0.5, 1)``, one initial condition, dt = 1e-3, ``--seconds`` of simulated time:
    first call (trace + compile + run) and a second call (run only).
 
-    python benchmarks/mjx_plant_ring.py [--seconds 1]
+    python benchmarks/mjx_plant_ring.py [--seconds 1] [--backend mjx] [--skip-backend]
 """
 
 from __future__ import annotations
@@ -58,6 +58,8 @@ def best(fn, *args, k=20):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=1.0)
+    ap.add_argument("--backend", default="auto", help="the law's backend (auto = netpbc's kernel, or mjx)")
+    ap.add_argument("--skip-backend", action="store_true", help="skip part 1 (the backend='mjx' timings)")
     args = ap.parse_args(argv)
     import jax
 
@@ -70,7 +72,7 @@ def main(argv=None) -> int:
 
     warnings.simplefilter("ignore")
     m = npc.models.from_mjcf(panda_xml(), backend="mjx")
-    for label, guard in (("unfused (netpbc)", True), ("MJX as is", False)):
+    for label, guard in () if args.skip_backend else (("unfused (netpbc)", True), ("MJX as is", False)):
         ctx = contextlib.nullcontext if guard else _no_guard(mjcf)
         with ctx():
             one = jax.jit(lambda m, q: (m.mass(q), m.bias(q, q)))
@@ -82,7 +84,7 @@ def main(argv=None) -> int:
             c1 = time.perf_counter() - t
             print(f"backend='mjx' {label}: M + bias, compile+run {c1:.1f} s, batch 1 {best(one, m, q) * 1e3:.3f} ms, "
                   f"batch 256 {best(many, m, Q, k=3) / 256 * 1e6:.1f} us/state", flush=True)
-    net = npc.Network(npc.Graph.ring(6), npc.models.from_mjcf(panda_xml()),
+    net = npc.Network(npc.Graph.ring(6), npc.models.from_mjcf(panda_xml(), backend=args.backend),
                       npc.controllers.BacksteppingSync(Pi=3.0, Delta=1.0, K=8.0), npc.reference.Sinusoid(0.5, 1.0))
     rng = np.random.default_rng(0)
     q0 = rng.uniform(-0.3, 0.3, (6, 7))
@@ -92,7 +94,8 @@ def main(argv=None) -> int:
         traj = npc.simulate(net, q0, np.zeros_like(q0), dt=1e-3, num_steps=steps, save_every=steps // 10,
                             plant="mjx", check_dt="off")
         jax.block_until_ready(traj.q)
-        print(f"plant='mjx', ring of six 7-joint arms, {args.seconds:g} s at dt = 1e-3, call {k + 1}: "
+        print(f"plant='mjx' (law: backend={net.model.backend!r}), ring of six 7-joint arms, {args.seconds:g} s at "
+              f"dt = 1e-3, call {k + 1}: "
               f"{time.perf_counter() - t:.1f} s (ok = {bool(np.all(traj.ok))})", flush=True)
     return 0
 
