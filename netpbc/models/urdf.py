@@ -128,8 +128,9 @@ def _package_roots(package_dirs, base: Path) -> tuple[dict, list]:
     return named, search
 
 
-def _resolve(filename: str, base: Path, roots: tuple[dict, list]) -> tuple[Path | None, list]:
-    """The mesh file ``filename`` names, or None, and the paths tried."""
+def _resolve(filename: str, base: Path, roots: tuple[dict, list], meshdirs=()) -> tuple[Path | None, list]:
+    """The mesh file ``filename`` names, or None, and the paths tried (relative names: from the
+    URDF's folder, then from its ``<mujoco><compiler meshdir=...>``)."""
     named, search = roots
     if filename.startswith("package://"):
         pkg, _, rel = filename[len("package://"):].partition("/")
@@ -140,7 +141,7 @@ def _resolve(filename: str, base: Path, roots: tuple[dict, list]) -> tuple[Path 
         tried = [Path(filename[len("file://"):])]
     else:
         p = Path(filename)
-        tried = [p if p.is_absolute() else base / p]
+        tried = [p] if p.is_absolute() else [base / p] + [base / d / p for d in meshdirs]
     for p in tried:
         if p.is_file():
             return p.resolve(), tried
@@ -150,6 +151,7 @@ def _resolve(filename: str, base: Path, roots: tuple[dict, list]) -> tuple[Path 
 def _resolve_meshes(root: ET.Element, base: Path, desc: str, roots, missing: str) -> list:
     """Drop ``<visual>``, point every collision mesh at its absolute path; notes for the warning."""
     keep_visual = _compiler_attr(root, "discardvisual") == "false"
+    meshdirs = [d for d in (_compiler_attr(root, "meshdir"), _compiler_attr(root, "assetdir")) if d]
     dropped = []
     for link in root.iter("link"):
         for kind in ("visual", "collision"):
@@ -159,7 +161,7 @@ def _resolve_meshes(root: ET.Element, base: Path, desc: str, roots, missing: str
                     continue
                 for mesh in elem.iter("mesh"):
                     name = mesh.get("filename", "")
-                    path, tried = _resolve(name, base, roots)
+                    path, tried = _resolve(name, base, roots, meshdirs)
                     if path is not None:
                         mesh.set("filename", str(path))
                     elif missing == "drop":
