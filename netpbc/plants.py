@@ -9,7 +9,8 @@ stage. ``plant="mjx"`` makes MJX the physics: every step of length ``dt``
 2. holds the torque over the step as a generalized force (``qfrc_applied``; a sample-and-hold
    digital controller at rate ``1/dt``) and calls ``mjx.step`` once per agent, with the MJCF's
    integrator (``<option integrator="RK4"/>``, ``"Euler"`` (semi-implicit, MuJoCo's default) or
-   ``"implicitfast"``), its passive forces and its constraints (limits, contacts), at
+   ``"implicitfast"``; ``"implicit"``, which MJX lacks, steps as ``"implicitfast"``), its passive
+   forces and its constraints (joint limits, contacts), at
    ``opt.timestep = dt`` (``dt`` replaces the MJCF's timestep so the saved times are those of
    ``plant="model"``),
 3. advances a law's edge state (``zeta``, Arcak's ``z``) by forward Euler with the held rate.
@@ -21,6 +22,10 @@ round-off, ~1e-16 rad; tested), and the plants differ by the torque hold, a firs
 10%). For six ``examples/two_link_arm.xml`` arms under ``BacksteppingSync(K=12)`` from ``|q0| <= 1`` it peaks
 at about 2e-3 rad at ``dt = 1e-3``. Semi-implicit Euler (MuJoCo's default integrator) adds its
 own ``O(dt)`` error; prefer ``<option integrator="RK4"/>`` for comparisons.
+
+A model MJX cannot step (a collision pair MJX lacks, such as cylinder-box, ...) is refused by
+:func:`check_plant` before anything is traced, with MJX's message and the fix
+(:meth:`~netpbc.models.MJCFModel.require_mjx`); ``plant="model"`` and the laws do not need MJX.
 
 The ``dt`` stability check of :func:`~netpbc.simulate` uses RK4's region, which is slightly
 wider than semi-implicit Euler's; with ``integrator="Euler"`` keep ``dt`` well inside it.
@@ -35,7 +40,8 @@ PLANTS = ("model", "mjx")
 
 
 def check_plant(net: Network, plant: str) -> None:
-    """Refuse an unknown plant, or ``"mjx"`` for a model that is not an MJCF model."""
+    """Refuse an unknown plant, or ``"mjx"`` for a model that is not an MJCF model or that MJX
+    cannot step (:class:`~netpbc.models.MJCFError`, MJX's message kept)."""
     if plant not in PLANTS:
         raise ValueError(f"plant = {plant!r} is not available; use one of {PLANTS}.")
     if plant == "mjx":

@@ -2,8 +2,9 @@
 
 :func:`from_mjcf` loads an MJCF file (or XML text) with MuJoCo (:func:`~netpbc.models.from_urdf`:
 a URDF, through MuJoCo's URDF compiler), converts it with ``mjx.put_model`` and wraps it in an
-:class:`MJCFModel`, an agent model with the interface of :class:`~netpbc.models.base.Model` (``q, v: (n,)`` with ``n = nv``, one entry per hinge or
-slide joint, in MuJoCo's dof order; ``q`` is MuJoCo's ``qpos``).
+:class:`MJCFModel`, an agent model with the interface of :class:`~netpbc.models.base.Model`
+(``q, v: (n,)`` with ``n = nv``, one entry per hinge or slide joint, in MuJoCo's dof order;
+``q`` is MuJoCo's ``qpos``).
 
 Backend ``"mjx"`` (MJX's own pipeline):
 
@@ -248,10 +249,11 @@ class MJCFModel(Model):
     m for slides; torques in N m or N).
 
     Attributes:
-        mjx_model: the ``mjx.Model`` with numpy arrays, wrapped as a static (hashable) field:
-            shared by all agents, a compile-time constant (XLA folds it, which compiles MJX's
-            pipeline about 25% faster than passing it as traced arrays). Its masses are replaced
-            by the traced ``body_mass`` / ``body_inertia`` at every evaluation.
+        mjx_model: the :class:`StaticMJX` (the ``mjx.Model`` with numpy arrays, hashable): a
+            static field shared by all agents; its arrays enter the compiled program as
+            constants (:meth:`StaticMJX.traced`). Its masses are replaced by the traced
+            ``body_mass`` / ``body_inertia`` at every evaluation. ``mjx_model.error`` says why
+            ``plant="mjx"`` is refused, if it is (:meth:`require_mjx`).
         tree: the compact :class:`~netpbc.models.rigid_tree.RigidTree` (static), or None when
             the model has features only MJX handles.
         body_mass: ``(nb,)`` or ``(N, nb)`` body masses (kg), world body excluded.
@@ -262,7 +264,8 @@ class MJCFModel(Model):
         joint_names, body_names: MuJoCo's names (world excluded; unnamed ones as ``#i``).
         actuation: ``"actuators"`` or ``"generalized"`` (see :func:`from_mjcf`).
         undriven: names of the joints no actuator drives (static).
-        integrator: the MJCF's integrator (``"euler"``, ``"rk4"``, ...), used by ``plant="mjx"``.
+        integrator: the integrator ``plant="mjx"`` steps with: the MJCF's (``"euler"``, ``"rk4"``,
+            ``"implicitfast"``), ``"implicitfast"`` for an MJCF ``"implicit"``.
         timestep: the MJCF's timestep (s); ``simulate(..., plant="mjx")`` steps at its ``dt``.
         has_passive: the model has passive forces (damping, springs, gravcomp, fluid).
         num_constraints: MJX's constraint rows (limits, contacts, equality, friction loss).
