@@ -11,6 +11,22 @@ limits, armature 0.1, actuators with ctrl/force ranges), MJCF ``integrator="RK4"
    first call (trace + compile + run) and a second call (run only).
 
     python benchmarks/mjx_plant_ring.py [--seconds 1] [--backend mjx] [--skip-backend]
+
+Measured 2026-12-17 on the 2-core development machine, shared with other jobs (load 4-10, so
+compile times are upper bounds), float64:
+
+====================================================  ===========  ===========  ==============
+backend="mjx", 7-joint arm, M(q) + bias               compile+run  batch of 1   batch of 256
+====================================================  ===========  ===========  ==============
+MJX as is (fused scans)                               30 s         5.8 ms       52.5 ms/state
+``unfused_mjx_scans`` (netpbc)                        14 s         0.078 ms     4.5 us/state
+====================================================  ===========  ===========  ==============
+
+``plant_step`` of six arms (``vmap``): RK4 compile 40 s, 1.4 ms per step; Euler 16 s, 0.41 ms
+(limits on; RK4 without limits: 34 s, 0.72 ms). ``plant="mjx"`` ring of six arms, law on
+``backend="mjx"``, 1 s at dt = 1e-3: first call 172 s (compile), second 3.1 s. The compile is
+MJX's ``step`` (RK4 unrolls four ``forward`` passes and the constraint solver) plus the law's
+pipeline; ``integrator="Euler"`` compiles about 2.5x faster.
 """
 
 from __future__ import annotations
