@@ -784,9 +784,7 @@ def _constraint_kinds(mj) -> list:
         k = int(np.sum(mj.jnt_limited)) + int(np.sum(mj.tendon_limited))
         if k:
             out.append(f"{k} joint/tendon limit(s)")
-    if not flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT) and (
-        mj.npair or np.any((mj.geom_contype != 0) | (mj.geom_conaffinity != 0))
-    ):
+    if not flags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT) and _has_contact_pairs(mj):
         out.append("contacts")
     if not flags & int(mujoco.mjtDisableBit.mjDSBL_EQUALITY) and mj.neq:
         out.append(f"{mj.neq} equality constraint(s)")
@@ -859,6 +857,17 @@ def _integrator_name(mj) -> str:
     import mujoco
 
     return mujoco.mjtIntegrator(int(mj.opt.integrator)).name.removeprefix("mjINT_").lower()
+
+
+def _has_contact_pairs(mj) -> bool:
+    """Some pair of geoms can collide (MJX's pair filter: contype/conaffinity, parent-child,
+    ``<exclude>``, explicit ``<pair>``)."""
+    try:
+        from mujoco.mjx._src.collision_driver import geom_pairs
+
+        return next(iter(geom_pairs(mj)), None) is not None
+    except Exception:  # pragma: no cover - MJX reorganised: any collidable geom counts
+        return bool(mj.npair or np.any((mj.geom_contype != 0) | (mj.geom_conaffinity != 0)))
 
 
 def _num_constraints(static: StaticMJX) -> int:
