@@ -88,7 +88,8 @@ HAND = """
 
 
 def test_mjx_backend_on_sibling_fingers_with_different_quats_equals_c_api():
-    """MJX groups sibling bodies; their quats differ (the Panda hand), which numpy leaves broke."""
+    """MJX groups sibling bodies; their quats differ (the Panda hand), which numpy leaves broke
+    ("numpy arg elements do not match"): backend="mjx" and plant_step against the C API."""
     m = npc.models.from_mjcf(HAND, backend="mjx", actuation="generalized")
     mj = mujoco.MjModel.from_xml_string(HAND)
     assert m.backend == "mjx" and m.dim == 5
@@ -96,6 +97,16 @@ def test_mjx_backend_on_sibling_fingers_with_different_quats_equals_c_api():
     ours = [np.asarray(x) for x in model_terms(m, Q, V)]
     for name, a, b in zip(("M", "g", "bias"), ours, c_api_terms(mj, Q, V)):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
+    # and the MJX plant steps it: one mjx.step (semi-implicit Euler, damping) equals mj_step
+    dt, tau = 1e-3, np.asarray(V[:4]) * 3.0
+    q1, v1 = jax.jit(jax.vmap(lambda q, v, u: m.plant_step(q, v, u, dt)))(Q[:4], V[:4], tau)
+    mj.opt.timestep = dt
+    d = mujoco.MjData(mj)
+    for k in range(4):
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:] = Q[k], V[k], tau[k]
+        mujoco.mj_step(mj, d)
+        np.testing.assert_allclose(np.asarray(q1[k]), d.qpos, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(v1[k]), d.qvel, rtol=0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------- MJX plant: joint limits
