@@ -9,7 +9,7 @@ from .base import Model, solve_spd
 from .checks import ModelReport, check_model
 from .lagrangian import LagrangianModel, from_lagrangian
 from .library import Pendulum, PointMass, TwoLinkArm
-from .mjcf import MJCFError, MJCFModel, from_mjcf
+from .mjcf import MJCFError, MJCFModel, from_mjcf, stack_mjcf
 
 __all__ = [
     "Model",
@@ -24,4 +24,5 @@ __all__ = [
     "from_lagrangian",
     "from_mjcf",
     "solve_spd",
+    "stack_mjcf",
 ]

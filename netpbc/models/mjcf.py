@@ -81,8 +81,8 @@ import numpy as np
 
 from .._checks import as_float, is_concrete
 from .base import Model, solve_spd
-from . import rigid_tree
-from .rigid_tree import RigidTree, christoffel, christoffel_matrix
+from . import rigid_body
+from .rigid_body import RigidBodyTree
 
 ACTUATION_MODES = ("actuators", "generalized")
 BACKENDS = ("auto", "tree", "mjx")
@@ -175,8 +175,8 @@ class MJCFModel(Model):
 
     body_mass: jax.Array
     body_inertia: jax.Array
+    tree: RigidBodyTree | None
     mjx_model: "StaticMJX" = eqx.field(static=True)
-    tree: RigidTree | None = eqx.field(static=True)
     dim: int = eqx.field(static=True)
     backend: str = eqx.field(static=True)
     name: str = eqx.field(static=True)
@@ -188,6 +188,7 @@ class MJCFModel(Model):
     timestep: float = eqx.field(static=True)
     has_passive: bool = eqx.field(static=True)
     num_constraints: int = eqx.field(static=True)
+    mixed: tuple = eqx.field(static=True, default=())
 
     param_ndim: ClassVar[dict] = {"body_mass": 1, "body_inertia": 2}
 
@@ -223,25 +224,23 @@ class MJCFModel(Model):
         return mjx.fwd_velocity(m, d.replace(qvel=v))
 
     # ------------------------------------------------------------------ the "tree" backend
-    def _tree_terms(self, q):
-        """``(dM/dq (n, n, n), M (n, n), g (n,))`` from the compact tree, one forward Jacobian."""
-        mass, inertia = self.body_mass.astype(q.dtype), self.body_inertia.astype(q.dtype)
+    def _kin(self, q):
+        """The recursive kernel's :class:`~netpbc.models.rigid_body.Kinematics` at ``q (n,)``."""
+        return rigid_body.kinematics(self.tree, q, self.body_mass, self.body_inertia)
 
-        def f(x):
-            M, g = self.tree.mass_gravity(x, mass, inertia)
-            return M, (M, g)
-
-        dM, (M, g) = jax.jacfwd(f, has_aux=True)(q)
-        return dM, M, g
+    def _rnea(self, q, v, a, w, gravity_scale, kin=None):
+        """``M a_k + C(q, v) w_k + s_k g`` for ``a, w: (K, n)``, ``gravity_scale: (K,)``; ``(K, n)``."""
+        kin = self._kin(q) if kin is None else kin
+        return rigid_body.rnea(self.tree, kin, v, a, w, jnp.asarray(gravity_scale, q.dtype))
 
     def _tree_passive(self, q, v):
-        return self.tree.passive(q, v)
+        return self.tree.astype(q.dtype).passive(q, v)
 
     # ------------------------------------------------------------------ the interface
     def mass(self, q):
-        """``M(q)``: ``q (n,)`` to ``(n, n)`` (kg m^2 or kg), armature included."""
+        """``M(q)``: ``q (n,)`` to ``(n, n)`` (kg m^2 or kg), armature included (CRBA)."""
         if self.backend == "tree":
-            return self.tree.mass_gravity(q, self.body_mass.astype(q.dtype), self.body_inertia.astype(q.dtype))[0]
+            return rigid_body.crba(self.tree, self._kin(q))
         from mujoco import mjx
 
         m, d = self._position(q)
@@ -250,36 +249,37 @@ class MJCFModel(Model):
     def bias(self, q, v):
         """``h = C(q, v) v + g(q)`` (MuJoCo's ``qfrc_bias``), ``(n,)``."""
         if self.backend == "tree":
-            dM, _, g = self._tree_terms(q)
-            return christoffel(dM, v, v) + g
+            return self._rnea(q, v, jnp.zeros((1, self.dim), q.dtype), v[None], [1.0])[0]
         m, d = self._position(q)
         return self._velocity(m, d, v).qfrc_bias
 
     def gravity(self, q):
         """``g(q)`` = the bias at zero velocity, ``(n,)`` (N m or N)."""
         if self.backend == "tree":
-            return self.tree.mass_gravity(q, self.body_mass.astype(q.dtype), self.body_inertia.astype(q.dtype))[1]
+            z = jnp.zeros((1, self.dim), q.dtype)
+            return self._rnea(q, z[0], z, z, [1.0])[0]
         m, d = self._position(q)
         return self._velocity(m, d, jnp.zeros_like(q)).qfrc_bias
 
     def coriolis_times(self, q, v, w):
-        """``C(q, v) w``, ``(n,)``, without forming ``C``.
+        """``C(q, v) w``, ``(n,)``, without forming ``C`` (Christoffel form).
 
-        MJX backend: ``1/2 d/de qfrc_bias(q, v + e w)`` (one JVP); tree backend: the
-        Christoffel symbols of ``dM/dq`` contracted with ``v, w``.
+        Tree backend: the modified recursive Newton-Euler pass of
+        :mod:`~netpbc.models.rigid_body` with ``a = 0`` and no gravity; MJX backend:
+        ``1/2 d/de qfrc_bias(q, v + e w)`` (one JVP).
         """
         if self.backend == "tree":
-            dM, _, _ = self._tree_terms(q)
-            return christoffel(dM, v, w)
+            return self._rnea(q, v, jnp.zeros((1, self.dim), q.dtype), w[None], [0.0])[0]
         m, d = self._position(q)
         h = lambda u: self._velocity(m, d, u).qfrc_bias  # noqa: E731
         return 0.5 * jax.jvp(h, (v,), (w,))[1]
 
     def coriolis(self, q, v):
-        """``C(q, v)``, ``(n, n)`` (Christoffel form; MJX backend: ``1/2 dh/dv``)."""
+        """``C(q, v)``, ``(n, n)`` (Christoffel form; tree: ``n`` RNEA columns in one pass;
+        MJX backend: ``1/2 dh/dv``)."""
         if self.backend == "tree":
-            dM, _, _ = self._tree_terms(q)
-            return christoffel_matrix(dM, v)
+            eye = jnp.eye(self.dim, dtype=q.dtype)
+            return self._rnea(q, v, jnp.zeros_like(eye), eye, jnp.zeros(self.dim)).T
         m, d = self._position(q)
         h = lambda u: self._velocity(m, d, u).qfrc_bias  # noqa: E731
         return 0.5 * jax.jacfwd(h)(v)
@@ -295,10 +295,10 @@ class MJCFModel(Model):
         return self._velocity(m, d, v).qfrc_passive
 
     def inverse_dynamics(self, q, v, a, w):
-        """``M(q) a + C(q, v) w + g(q)``, ``(n,)``, from one kinematics pass."""
+        """``M(q) a + C(q, v) w + g(q)``, ``(n,)``: one modified RNEA pass (tree backend) or
+        one kinematics pass (MJX)."""
         if self.backend == "tree":
-            dM, M, g = self._tree_terms(q)
-            return (M * a[None, :]).sum(1) + christoffel(dM, v, w) + g
+            return self._rnea(q, v, a[None], w[None], [1.0])[0]
         from mujoco import mjx
 
         m, d = self._position(q)
@@ -307,13 +307,11 @@ class MJCFModel(Model):
         return mjx.full_m(m, d) @ a + 0.25 * (h[0] - h[1]) + h[2]
 
     def forward_dynamics(self, q, v, tau):
-        """``M^{-1} (tau + passive - C(q, v) v - g)``, ``(n,)``, from one kinematics pass."""
+        """``M^{-1} (tau + passive - C(q, v) v - g)``, ``(n,)``, from one kinematics pass
+        (tree: RNEA for the bias, CRBA for ``M``, an unrolled Cholesky solve)."""
         if self.backend == "tree":
-            dM, M, g = self._tree_terms(q)
-            rhs = tau - christoffel(dM, v, v) - g
-            if self.has_passive:
-                rhs = rhs + self._tree_passive(q, v)
-            return solve_spd(M, rhs)
+            return rigid_body.forward_dynamics(self.tree, q, v, tau, self.body_mass, self.body_inertia,
+                                               passive=self.has_passive)
         from mujoco import mjx
 
         m, d = self._position(q)
@@ -323,6 +321,18 @@ class MJCFModel(Model):
             rhs = rhs + dv.qfrc_passive
         return solve_spd(mjx.full_m(m, d), rhs)
 
+    def computed_torque_dynamics(self, q, v, a_r, w, f):
+        """``(tau, a)``: ``tau = M a_r + C(q, v) w + g + f``, ``a = a_r + M^{-1}(C(q, v)(w - v) + f_p + f)``.
+
+        Tree backend: one kinematics pass, one two-column modified RNEA (``(a_r, w, g)`` and
+        ``(0, w - v, 0)``), one CRBA and one Cholesky solve
+        (:func:`~netpbc.models.rigid_body.computed_torque`). All ``(n,)``.
+        """
+        if self.backend == "tree":
+            return rigid_body.computed_torque(self.tree, q, v, a_r, w, f, self.body_mass, self.body_inertia,
+                                              passive=self.has_passive)
+        return super().computed_torque_dynamics(q, v, a_r, w, f)
+
     def plant_step(self, q, v, tau, dt):
         """One ``mjx.step`` of length ``dt`` (s) with ``tau (n,)`` held as ``qfrc_applied``.
 
@@ -331,6 +341,7 @@ class MJCFModel(Model):
         """
         from mujoco import mjx
 
+        self._single_model("plant='mjx'")
         m = self._mjx(q.dtype)
         m = m.replace(opt=m.opt.replace(timestep=jnp.asarray(dt, q.dtype)))
         d = mjx.make_data(m, impl="jax").replace(qpos=q, qvel=v, qfrc_applied=tau)
@@ -341,6 +352,10 @@ class MJCFModel(Model):
     def validate_agents(self, N: int) -> None:
         """Shapes against ``N`` (see :class:`Model`) and full actuation (the laws need it)."""
         super().validate_agents(N)
+        k = self.tree.num_models if self.tree is not None else None
+        if k is not None and k != N:
+            raise MJCFError(f"MJCF models stacked for {k} agents ({', '.join(map(repr, self.mixed))}), but the "
+                            f"network has N = {N} agents; stack one model per agent.")
         if self.actuation == "actuators" and self.undriven:
             raise MJCFError(
                 f"MJCF model {self.name!r}: no actuator drives joint(s) {', '.join(map(repr, self.undriven))} "
@@ -351,12 +366,42 @@ class MJCFModel(Model):
             )
 
     def agent_axes(self):
-        """``vmap`` axes: 0 for the only leaves, ``body_mass`` and ``body_inertia``.
+        """``vmap`` axes: 0 for ``body_mass``, ``body_inertia`` (and for stacked geometry).
 
-        The ``mjx.Model`` and the tree geometry are static fields (no leaves): shared by every
-        agent, as ``in_axes=None`` would make them.
+        The ``mjx.Model`` is a static field (no leaves); the kernel's geometry (``tree``) is
+        shared by every agent (``None``: not mapped) unless models were stacked
+        (:func:`stack_mjcf`), then mapped along its leading agent axis.
         """
-        return jax.tree_util.tree_map(lambda _: 0, self)
+        axes = jax.tree_util.tree_map(lambda _: 0, self)
+        if self.tree is not None and self.tree.num_models is None:
+            axes = eqx.tree_at(lambda m: m.tree, axes, jax.tree_util.tree_map(lambda _: None, self.tree),
+                               is_leaf=lambda x: x is None)
+        return axes
+
+    def num_agents_given(self):
+        """The ``N`` of per-agent masses, inertias or stacked geometry (None when all shared)."""
+        n = super().num_agents_given()
+        k = self.tree.num_models if self.tree is not None else None
+        if n is not None and k is not None and n != k:
+            raise ValueError(f"MJCFModel: per-agent masses give N = {n} but {k} models are stacked.")
+        return n if n is not None else k
+
+    def agent(self, i: int) -> "MJCFModel":
+        """Agent ``i``'s one-agent model (masses, inertias and stacked geometry indexed at ``i``)."""
+        out = super().agent(i)
+        if self.tree is not None and self.tree.num_models is not None:
+            out = eqx.tree_at(lambda m: m.tree, out, self.tree.agent(i))
+            out = eqx.tree_at(lambda m: m.mixed, out, ())
+        return out
+
+    def _single_model(self, what: str) -> None:
+        """Refuse ``what`` on a network that mixes robot models (:func:`stack_mjcf`)."""
+        if self.mixed:
+            raise MJCFError(
+                f"{what} needs one MJCF model for every agent, but this network mixes {len(set(self.mixed))} "
+                f"models ({', '.join(map(repr, dict.fromkeys(self.mixed)))}); use plant='model' (the laws and "
+                "the model plant use each agent's own geometry), or one model with per-agent body_mass."
+            )
 
     def with_body_mass(self, body_mass, scale_inertia: bool = True) -> "MJCFModel":
         """A copy with new masses ``(nb,)`` or ``(N, nb)`` (kg; may be traced).
@@ -391,7 +436,9 @@ def from_mjcf(
     """An agent model from MJCF: a file path (``str`` or ``Path``) or the XML text itself.
 
     Args:
-        source: path to an ``.xml`` file, or a string holding the MJCF (starts with ``<``).
+        source: path to an ``.xml`` file, or a string holding the MJCF (starts with ``<``); or
+            a list of them, one per agent, for a network of different robots with the same
+            kinematic tree (:func:`stack_mjcf`; ``body_mass (N, nb)`` then rescales them).
         body_mass: ``(nb,)`` (all agents) or ``(N, nb)`` (per agent) body masses (kg), in
             MuJoCo's body order without the world body (``nb = nbody - 1``); a leading world
             column (``nbody`` entries, 0 for the world) is accepted too. Default: the MJCF's.
@@ -421,6 +468,10 @@ def from_mjcf(
     """
     import mujoco
 
+    if isinstance(source, (list, tuple)):  # one model per agent: mixed robots (stack_mjcf)
+        opts = dict(actuation=actuation, backend=backend, warn_constraints=warn_constraints)
+        out = stack_mjcf([from_mjcf(s, **opts) for s in source])
+        return out if body_mass is None else out.with_body_mass(body_mass, scale_inertia)
     if actuation not in ACTUATION_MODES:
         raise MJCFError(f"actuation must be one of {ACTUATION_MODES}, got {actuation!r}.")
     if backend not in BACKENDS:
@@ -431,14 +482,14 @@ def from_mjcf(
     body_names = tuple(_name(mj, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, mj.nbody))
     joint_names = tuple(_name(mj, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(mj.njnt))
     undriven = _undriven(mj, joint_names)
-    missing = rigid_tree.unsupported(mj)
+    missing = rigid_body.unsupported(mj)
     if backend == "tree" and missing:
         raise MJCFError(
             f"from_mjcf({desc}, backend='tree'): the tree backend does not model {', '.join(missing)}; "
             "use backend='mjx' (or 'auto')."
         )
     backend = ("mjx" if missing else "tree") if backend == "auto" else backend
-    tree = None if missing else rigid_tree.from_mujoco(mj)
+    tree = None if missing else rigid_body.from_mujoco(mj)
     mx = _put(mj, desc)
 
     base_mass = as_float(np.array(mj.body_mass[1:]), "body_mass")
@@ -484,6 +535,65 @@ def from_mjcf(
             stacklevel=2,
         )
     return model
+
+
+def stack_mjcf(models: Any, names: Any = None) -> MJCFModel:
+    """One per-agent model from ``N`` one-agent MJCF models of the same kinematic tree.
+
+    A network may mix robots (a UR5e beside another six-joint arm): their geometry, masses,
+    inertias, joint offsets, armature, springs and gravity become per-agent traced leaves
+    stacked along a leading axis ``N = len(models)`` (agent ``i`` is ``models[i]``), and the
+    network's rollout is one vmapped kernel, as for one model with per-agent ``body_mass``.
+
+    Args:
+        models: a sequence of :class:`MJCFModel` (``backend="tree"``, each with shared, i.e.
+            not per-agent, masses), one per agent, or MJCF paths / XML strings (loaded with
+            :func:`from_mjcf` defaults).
+        names: optional labels for error messages (default: the models' names).
+
+    Returns:
+        An :class:`MJCFModel` with ``body_mass (N, nb)``, ``body_inertia (N, nb, 3)``, stacked
+        ``tree`` geometry and ``mixed`` = the models' names. ``plant="mjx"`` refuses it (MJX
+        steps one compiled model).
+
+    Raises:
+        MJCFError: fewer than one model, models whose joint count, joint types, tree or body
+            count differ (both topologies are described), a model that needs the MJX backend,
+            or one that already has per-agent parameters.
+    """
+    models = [m if isinstance(m, MJCFModel) else from_mjcf(m) for m in models]
+    if not models:
+        raise MJCFError("stack_mjcf needs at least one model.")
+    names = [m.name for m in models] if names is None else list(names)
+    for m, name in zip(models, names):
+        if m.backend != "tree":
+            raise MJCFError(f"stack_mjcf: model {name!r} uses backend={m.backend!r}; only backend='tree' models "
+                            "(hinge and slide joints without tendons, gravcomp, fluid forces) can be mixed.")
+        if m.num_agents_given() is not None:
+            raise MJCFError(f"stack_mjcf: model {name!r} already has per-agent parameters; give one model per agent.")
+    try:
+        tree = rigid_body.stack([m.tree for m in models], names)
+    except ValueError as err:
+        raise MJCFError(f"stack_mjcf: {err}") from None
+    first = models[0]
+    return MJCFModel(
+        body_mass=jnp.stack([jnp.asarray(m.body_mass) for m in models]),
+        body_inertia=jnp.stack([jnp.asarray(m.body_inertia) for m in models]),
+        tree=tree,
+        mjx_model=first.mjx_model,
+        dim=first.dim,
+        backend="tree",
+        name="+".join(dict.fromkeys(names)),
+        joint_names=first.joint_names,
+        body_names=first.body_names,
+        actuation=first.actuation,
+        undriven=tuple(dict.fromkeys(j for m in models for j in m.undriven)),
+        integrator=first.integrator,
+        timestep=first.timestep,
+        has_passive=any(m.has_passive for m in models),
+        num_constraints=max(m.num_constraints for m in models),
+        mixed=tuple(names),
+    )
 
 
 def _load(source: Any):

@@ -1,0 +1,534 @@
+"""Recursive rigid-body dynamics of a kinematic tree of hinge and slide joints (Featherstone).
+
+The kernel behind :func:`netpbc.models.from_mjcf` (``backend="tree"``, the default): the
+physics of MuJoCo's ``mj_fullM`` / ``mj_rne`` for hinge and slide joints, computed by the
+recursive algorithms of Featherstone's *Rigid Body Dynamics Algorithms* (2008) on spatial
+vectors, as Pinocchio and MuJoCo do. One agent; vmap it over agents and samples.
+
+**Links.** Every dof is one link ``l = 0..n-1`` (MuJoCo's dof order, so ``parent[l] < l``;
+``-1`` is the world). A body with several joints (MuJoCo applies them in order) is a chain of
+links, the last one carrying the body's inertia; a body with no joint is welded to its
+parent's link (its inertia is added there, in that link's frame); bodies welded to the world
+are dropped. The frame of link ``l`` is its body's frame with the later joints of that body at
+zero. Link-to-parent transform (a point ``x`` in link coordinates is ``R x + t`` in the
+parent's)::
+
+    R = R0 Rj(q),  t = R0 tj(q) + t0,
+    hinge: Rj = Rot(a, theta), tj = p - Rj p;   slide: Rj = 1, tj = a theta;   theta = q - qpos0
+
+with ``(R0, t0)`` the fixed offset (MJCF ``body pos/quat`` of the body and of welded bodies in
+between), ``a`` the unit joint axis and ``p`` the joint anchor (MJCF ``joint pos``) in link
+coordinates. Motion subspace (constant in link coordinates): hinge ``S = (a, p x a)``,
+slide ``S = (0, a)``.
+
+**Spatial vectors** are pairs of 3-vectors in link coordinates: motions ``V = (omega, v)``
+(``v`` the velocity of the point at the link origin), forces ``F = (n, f)`` (moment about the
+origin, force). Inertia of a link: mass ``m``, first moment ``h = m c`` and rotational
+inertia ``Ibar`` about the link origin; ``I V = (Ibar omega + h x v, m v + omega x h)``.
+Cross products ``V x W = (w x w', w x v' + v x w')``, ``V x* F = (w x n + v x f, w x f)``.
+
+**Modified RNEA** (Niemeyer & Slotine 1991; Echeandia & Wensing 2021, "Numerical methods to
+compute the Coriolis matrix and Christoffel symbols for rigid-body systems"): with joint
+velocities ``v``, a second vector ``w`` and accelerations ``a``, per link (root: zero velocity,
+acceleration ``(0, -gravity)``)::
+
+    V_l = X_l V_p + S_l v_l,   W_l = X_l W_p + S_l w_l,   A_l = X_l A_p + S_l a_l + V_l x (S_l w_l)
+    F_l = I_l A_l + 1/2 [V_l x* (I_l W_l) + W_l x* (I_l V_l) - I_l (V_l x W_l)]
+    tau_l = S_l . F_l + armature_l a_l,   F_p += X_l^T F_l      (leaves to root)
+
+gives ``tau = M(q) a + C(q, v) w + g(q)`` with the Christoffel ``C``
+(``C_ij = sum_k Gamma_ijk v_k``, ``Gamma_ijk = 1/2 (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i)``;
+so ``Mdot - 2C`` is skew). The body term ``B(V) = 1/2 [(V x*) I - I (V x) + (I V) xbar]`` is
+the Christoffel-consistent body Coriolis matrix; with ``w = v`` it is the usual ``V x* I V``.
+The recursion is linear in ``(a, w, gravity)`` at fixed ``(q, v)``: :func:`rnea` runs ``K``
+right-hand sides in one pass (leading axis ``K``), sharing the kinematics and ``V``.
+
+**CRBA**: composite inertias ``Ic_p += X_l^T Ic_l X_l`` (leaves to root),
+``M_ll = S_l . Ic_l S_l + armature_l``, ``M_lj = S_j . (X^T ... Ic_l S_l)`` up the ancestors
+``j`` of ``l`` (zero for other pairs). ``M^{-1} b`` by a Cholesky factorisation written out
+for the ``n`` of the model (no LAPACK call; ``n`` up to about 10).
+
+Shapes: ``q, v, w, a: (n,)`` (rad and rad/s for hinges, m and m/s for slides); geometry in m;
+masses kg; inertias kg m^2; gravity m/s^2; outputs N m (hinges) or N (slides). Everything runs
+in ``q``'s dtype. Arithmetic is array operations on ``(3,)`` vectors and ``(3, 3)`` matrices,
+a short Python loop over links (``O(n)`` operations for RNEA, ``O(n depth)`` for CRBA): the
+graph stays small and compiles in seconds. Matrix products are written as broadcast products
+and sums (no ``dot``), which XLA fuses on a CPU when the function is vmapped.
+
+Geometry (:class:`RigidBodyTree`) is traced leaves, so agents of different robots with the
+same topology are one vmapped call (:func:`stack`); topology and joint types are static.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# ---------------------------------------------------------------------- 3-vector algebra
+# (..., 3) vectors and (..., 3, 3) matrices; leading axes broadcast.
+
+
+def _cross(a, b):
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def _mv(R, x):
+    """``R x``."""
+    return R[..., :, 0] * x[..., None, 0] + R[..., :, 1] * x[..., None, 1] + R[..., :, 2] * x[..., None, 2]
+
+
+def _mtv(R, x):
+    """``R^T x``."""
+    return R[..., 0, :] * x[..., 0, None] + R[..., 1, :] * x[..., 1, None] + R[..., 2, :] * x[..., 2, None]
+
+
+def _mm(A, B):
+    """``A B``."""
+    return sum(A[..., :, k, None] * B[..., None, k, :] for k in range(3))
+
+
+def _dot(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _outer(a, b):
+    return a[..., :, None] * b[..., None, :]
+
+
+_EYE3 = np.eye(3)
+
+
+
+
+# ---------------------------------------------------------------------- the tree
+class RigidBodyTree(eqx.Module):
+    """Geometry of a hinge/slide kinematic tree with ``n`` links (one per dof), ``nb`` bodies.
+
+    Array fields are traced leaves (float, metres and radians); each may carry a leading agent
+    axis ``N`` (:func:`stack`). Static fields are the topology.
+
+    Attributes:
+        rot0: ``(n, 3, 3)`` fixed rotation of each link's frame in its parent link's frame.
+        pos0: ``(n, 3)`` fixed offset (m) of each link's frame in its parent link's frame.
+        axis: ``(n, 3)`` unit joint axis, link coordinates.
+        jpos: ``(n, 3)`` joint anchor (m), link coordinates (unused by slides).
+        qpos0: ``(n,)`` joint reference (MJCF ``ref``): the joint displacement is ``q - qpos0``.
+        armature: ``(n,)`` rotor inertia added to ``M``'s diagonal (kg m^2 or kg).
+        stiffness, qpos_spring, damping: ``(n,)`` linear joint springs (N m/rad or N/m) about
+            ``qpos_spring`` and dampers (N m s/rad or N s/m).
+        gravity: ``(3,)`` world gravity (m/s^2; zero when the MJCF disables it).
+        body_rot: ``(nb, 3, 3)`` each body's inertial (principal) frame in its link's frame.
+        body_pos: ``(nb, 3)`` each body's centre of mass (m) in its link's frame.
+        parent: ``(n,)`` parent link of each link, ``-1`` for the world (static).
+        hinge: ``(n,)`` True for a hinge, False for a slide (static).
+        body_link: ``(nb,)`` the link carrying each body, ``-1`` for bodies welded to the world.
+    """
+
+    rot0: jax.Array
+    pos0: jax.Array
+    axis: jax.Array
+    jpos: jax.Array
+    qpos0: jax.Array
+    armature: jax.Array
+    stiffness: jax.Array
+    qpos_spring: jax.Array
+    damping: jax.Array
+    gravity: jax.Array
+    body_rot: jax.Array
+    body_pos: jax.Array
+    parent: tuple = eqx.field(static=True)
+    hinge: tuple = eqx.field(static=True)
+    body_link: tuple = eqx.field(static=True)
+
+    # base ndim of each leaf (one agent)
+    leaf_ndim: ClassVar[dict] = {"rot0": 3, "pos0": 2, "axis": 2, "jpos": 2, "qpos0": 1, "armature": 1, "stiffness": 1,
+                 "qpos_spring": 1, "damping": 1, "gravity": 1, "body_rot": 3, "body_pos": 2}
+
+    @property
+    def nv(self) -> int:
+        return len(self.parent)
+
+    @property
+    def num_models(self) -> int | None:
+        """The leading agent axis of stacked geometry (:func:`stack`), or None when shared."""
+        return int(self.rot0.shape[0]) if self.rot0.ndim == 4 else None
+
+    def topology(self) -> tuple:
+        return (self.parent, self.hinge, self.body_link)
+
+    def agent(self, i: int) -> "RigidBodyTree":
+        """Agent ``i``'s geometry of stacked geometry (itself when shared)."""
+        if self.num_models is None:
+            return self
+        return jax.tree_util.tree_map(lambda x: x[i], self)
+
+    def astype(self, dtype) -> "RigidBodyTree":
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x).astype(dtype), self)
+
+    # ------------------------------------------------------------------ kinematics
+    def transforms(self, q: jax.Array):
+        """Link-to-parent rotations ``R (n, 3, 3)`` and translations ``t (n, 3)`` (m) at ``q (n,)``."""
+        hm = np.asarray(self.hinge, dtype=float)
+        th = q - self.qpos0
+        c, s = jnp.cos(th * hm), jnp.sin(th * hm)  # slides: the identity
+        a, p = self.axis, self.jpos
+        K = jnp.stack([jnp.stack([0 * a[:, 0], -a[:, 2], a[:, 1]], -1),
+                       jnp.stack([a[:, 2], 0 * a[:, 0], -a[:, 0]], -1),
+                       jnp.stack([-a[:, 1], a[:, 0], 0 * a[:, 0]], -1)], -2)
+        Rj = c[:, None, None] * _EYE3 + s[:, None, None] * K + (1 - c)[:, None, None] * _outer(a, a)
+        tj = p - _mv(Rj, p) + a * (th * (1 - hm))[:, None]
+        return _mm(self.rot0, Rj), _mv(self.rot0, tj) + self.pos0
+
+    def subspace(self):
+        """Motion subspaces ``(S_omega, S_v)``, each ``(n, 3)``: hinge ``(a, p x a)``, slide ``(0, a)``."""
+        hm = np.asarray(self.hinge, dtype=float)[:, None]
+        return self.axis * hm, _cross(self.jpos, self.axis) * hm + self.axis * (1 - hm)
+
+    def link_inertia(self, body_mass: jax.Array, body_inertia: jax.Array):
+        """Per link ``(m (n,), h (n, 3), Ibar (n, 3, 3))`` about the link origin, link coordinates.
+
+        ``body_mass (nb,)`` (kg), ``body_inertia (nb, 3)`` principal moments about each body's
+        centre of mass (kg m^2). ``Ibar_b = Rb diag(I_b) Rb^T + m_b (|c_b|^2 1 - c_b c_b^T)``.
+        """
+        P = np.zeros((self.nv, len(self.body_link)))
+        for b, l in enumerate(self.body_link):
+            if l >= 0:
+                P[l, b] = 1.0
+        P = jnp.asarray(P, body_mass.dtype)
+        Rb, c = self.body_rot, self.body_pos
+        Ic = _mm(Rb * body_inertia[:, None, :], jnp.swapaxes(Rb, -1, -2))
+        Ib = Ic + body_mass[:, None, None] * (_dot(c, c)[:, None, None] * _EYE3 - _outer(c, c))
+        m = (P * body_mass[None, :]).sum(1)
+        h = (P[:, :, None] * (body_mass[:, None] * c)[None]).sum(1)
+        Ibar = (P[:, :, None, None] * Ib[None]).sum(1)
+        return m, h, Ibar
+
+    def passive(self, q: jax.Array, v: jax.Array) -> jax.Array:
+        """``-stiffness (q - qpos_spring) - damping v``, ``(n,)`` (N m or N)."""
+        return -self.stiffness * (q - self.qpos_spring) - self.damping * v
+
+
+# ---------------------------------------------------------------------- spatial operations
+def _ancestors(parent: tuple) -> np.ndarray:
+    """``anc[l, j] = 1`` when link ``j`` is link ``l`` or one of its ancestors (static)."""
+    n = len(parent)
+    anc = np.eye(n)
+    for l in range(n):
+        j = parent[l]
+        while j >= 0:
+            anc[l, j] = 1.0
+            j = parent[j]
+    return anc
+
+
+def _mask_sum(P, X, tail: int):
+    """``out[..., l, *] = sum_j P[l, j] X[..., j, *]`` for ``X`` with ``tail`` trailing axes after the link axis."""
+    ax = X.ndim - 1 - tail  # the link axis
+    out = 0.0
+    for j in range(P.shape[1]):
+        if np.any(P[:, j]):
+            col = P[:, j].reshape((-1,) + (1,) * tail)
+            out = out + col * jax.lax.slice_in_dim(X, j, j + 1, axis=ax)
+    return out
+
+
+def _cross_m(V, W):
+    """``V x W = (w x w', w x v' + v x w')``."""
+    return _cross(V[0], W[0]), _cross(V[0], W[1]) + _cross(V[1], W[0])
+
+
+def _cross_f(V, F):
+    """``V x* F = (w x n + v x f, w x f)``."""
+    return _cross(V[0], F[0]) + _cross(V[1], F[1]), _cross(V[0], F[1])
+
+
+def _apply_inertia(I, V):
+    """``I (w, v) = (Ibar w + h x v, m v + w x h)`` for ``I = (m, h, Ibar)``."""
+    m, h, Ib = I
+    w, v = V
+    return _mv(Ib, w) + _cross(h, v), m[..., None] * v + _cross(w, h)
+
+
+def _inertia_to_parent(R, t, I):
+    """``X^T I X``: the inertia ``(m, h, Ibar)`` of a child frame in its parent's frame.
+
+    ``(R, t)`` the child-to-parent transform; ``Ibar' = R Ibar R^T - t hr^T - hr t^T +
+    (2 t.hr + m |t|^2) 1 - m t t^T``, ``h' = hr + m t`` with ``hr = R h``.
+    """
+    m, h, Ib = I
+    hr = _mv(R, h)
+    mm = m[..., None, None]
+    Ip = (_mm(_mm(R, Ib), jnp.swapaxes(R, -1, -2)) - _outer(t, hr) - _outer(hr, t)
+          + (2 * _dot(t, hr) + m * _dot(t, t))[..., None, None] * _EYE3 - mm * _outer(t, t))
+    return m, hr + m[..., None] * t, Ip
+
+
+class Kinematics(eqx.Module):
+    """What every pass shares at one ``q``, in world coordinates (reference point: the world
+    origin): motion subspaces ``Sw, Sv (n, 3)`` and link inertias ``m (n,)``, ``h (n, 3)``,
+    ``Ibar (n, 3, 3)``."""
+
+    Sw: jax.Array
+    Sv: jax.Array
+    m: jax.Array
+    h: jax.Array
+    Ibar: jax.Array
+
+
+def kinematics(tree: RigidBodyTree, q: jax.Array, body_mass: jax.Array, body_inertia: jax.Array) -> Kinematics:
+    """World poses at ``q (n,)`` (one loop over links), then subspaces and inertias in world
+    coordinates for all links at once; ``body_mass (nb,)``, ``body_inertia (nb, 3)``."""
+    tree = tree.astype(q.dtype)
+    R, t = tree.transforms(q)
+    Rw, pw = [None] * tree.nv, [None] * tree.nv
+    for l, p in enumerate(tree.parent):  # R_w = R_w,parent R, p_w = R_w,parent t + p_w,parent
+        Rw[l], pw[l] = (R[l], t[l]) if p < 0 else (_mm(Rw[p], R[l]), _mv(Rw[p], t[l]) + pw[p])
+    Rw, pw = jnp.stack(Rw), jnp.stack(pw)
+    sw, sv = tree.subspace()
+    Sw = _mv(Rw, sw)
+    Sv = _mv(Rw, sv) + _cross(pw, Sw)  # velocity of the point at the world origin
+    inertia = tree.link_inertia(body_mass.astype(q.dtype), body_inertia.astype(q.dtype))
+    m, h, Ib = _inertia_to_parent(Rw, pw, inertia)
+    return Kinematics(Sw, Sv, m, h, Ib)
+
+
+def rnea(tree: RigidBodyTree, kin: Kinematics, v: jax.Array, a: jax.Array, w: jax.Array,
+         gravity_scale: jax.Array) -> jax.Array:
+    """``M(q) a_k + C(q, v) w_k + s_k g(q)`` for ``K`` right-hand sides in one pass, ``(K, n)``.
+
+    In world coordinates the recursion of the module docstring is sums over ancestors and
+    subtrees (``Sdot_j = V_j x S_j``): ``V_l = sum_{j <= l} S_j v_j``, ``W_l = sum S_j w_j``,
+    ``A_l = (0, -s g) + sum_{j <= l} (S_j a_j + V_j x S_j w_j)``, ``F_l`` as there, and
+    ``tau_j = S_j . sum_{l >= j} F_l + armature_j a_j``: every link at once.
+
+    Args:
+        tree, kin: the geometry and its :func:`kinematics` at ``q``.
+        v: ``(n,)`` joint velocities (define ``C(q, v)``).
+        a: ``(K, n)`` joint accelerations.
+        w: ``(K, n)`` vectors ``C(q, v)`` multiplies.
+        gravity_scale: ``(K,)`` factor ``s_k`` on gravity (1: include ``g``, 0: leave it out).
+    """
+    anc = _ancestors(tree.parent)
+    dtype = v.dtype
+    S = (kin.Sw, kin.Sv)
+    I = (kin.m, kin.h, kin.Ibar)
+    V = tuple(_mask_sum(anc, s * v[:, None], 1) for s in S)  # (n, 3)
+    SW = tuple(s * w[:, :, None] for s in S)  # (K, n, 3)
+    W = tuple(_mask_sum(anc, x, 1) for x in SW)
+    VS = _cross_m((V[0][None], V[1][None]), SW)  # V_j x S_j w_j
+    g = tree.gravity.astype(dtype)
+    A0 = (jnp.zeros_like(SW[0]), -gravity_scale[:, None, None] * g)
+    A = tuple(_mask_sum(anc, s * a[:, :, None] + x, 1) + a0 for s, x, a0 in zip(S, VS, A0))
+    IV = _apply_inertia(I, V)
+    IW = _apply_inertia(I, W)
+    IC = _apply_inertia(I, _cross_m(V, W))
+    IA = _apply_inertia(I, A)
+    x1, x2 = _cross_f(V, IW), _cross_f(W, IV)
+    F = tuple(ia + 0.5 * (p + q - c) for ia, p, q, c in zip(IA, x1, x2, IC))  # (K, n, 3)
+    Fs = tuple(_mask_sum(anc.T, f, 1) for f in F)  # sum over each link's subtree
+    return _dot(Fs[0], S[0]) + _dot(Fs[1], S[1]) + tree.armature.astype(dtype) * a
+
+
+def crba(tree: RigidBodyTree, kin: Kinematics) -> jax.Array:
+    """``M(q)``, ``(n, n)``: ``M_ij = S_i . Ic_j S_j`` for ``i <= j`` (``Ic_j`` the composite
+    inertia of ``j``'s subtree), mirrored, zero between links on different branches, armature
+    on the diagonal."""
+    anc = _ancestors(tree.parent)
+    sub = anc.T  # sub[j, l] = 1 when l is in j's subtree
+    Ic = (_mask_sum(sub, kin.m, 0), _mask_sum(sub, kin.h, 1), _mask_sum(sub, kin.Ibar, 2))
+    F = _apply_inertia(Ic, (kin.Sw, kin.Sv))  # Ic_j S_j, (n, 3) each
+    G = _dot(kin.Sw[:, None, :], F[0][None, :, :]) + _dot(kin.Sv[:, None, :], F[1][None, :, :])  # S_i . F_j
+    upper = anc.T  # upper[i, j] = 1 when i <= j
+    lower = anc - np.eye(tree.nv)
+    return upper * G + lower * G.T + jnp.diag(tree.armature.astype(G.dtype))
+
+
+def cholesky_solve(M: jax.Array, b: jax.Array) -> jax.Array:
+    """``M^{-1} b`` for a small symmetric positive definite ``M (n, n)``, ``b (n,)``.
+
+    ``M = L L^T`` by ``n`` rank-one Schur updates, then two triangular solves, all as array
+    operations (no LAPACK call, which batches poorly on a CPU); a non-positive pivot gives
+    NaN (flagged by the rollout), never an exception.
+    """
+    n = M.shape[-1]
+    A = M
+    cols, inv = [], []
+    for j in range(n):
+        below = (np.arange(n) >= j).astype(float)
+        r = jax.lax.rsqrt(A[j, j])
+        col = A[:, j] * r * below
+        A = A - _outer(col, col)
+        cols.append(col)
+        inv.append(r)
+    y, res = [], b
+    for j in range(n):
+        yj = res[j] * inv[j]
+        res = res - cols[j] * yj
+        y.append(yj)
+    x = jnp.zeros_like(b)
+    for j in reversed(range(n)):
+        xj = (y[j] - _dot(cols[j], x)) * inv[j]
+        x = x + xj * np.eye(n)[j]
+    return x
+
+
+# ---------------------------------------------------------------------- one-agent dynamics
+def _ones(K, dtype):
+    return jnp.ones((K,), dtype)
+
+
+def mass_matrix(tree, q, body_mass, body_inertia) -> jax.Array:
+    """``M(q)``, ``(n, n)``."""
+    return crba(tree, kinematics(tree, q, body_mass, body_inertia))
+
+
+def inverse_dynamics(tree, q, v, a, w, body_mass, body_inertia, gravity: bool = True) -> jax.Array:
+    """``M(q) a + C(q, v) w + g(q)`` (``g`` only with ``gravity``), ``(n,)``."""
+    kin = kinematics(tree, q, body_mass, body_inertia)
+    s = _ones(1, q.dtype) * (1.0 if gravity else 0.0)
+    return rnea(tree, kin, v, a[None], w[None], s)[0]
+
+
+def coriolis_matrix(tree, q, v, body_mass, body_inertia) -> jax.Array:
+    """``C(q, v)``, ``(n, n)``: :func:`rnea` with ``w = e_j`` as ``n`` right-hand sides."""
+    n = tree.nv
+    kin = kinematics(tree, q, body_mass, body_inertia)
+    eye = jnp.eye(n, dtype=q.dtype)
+    return rnea(tree, kin, v, jnp.zeros_like(eye), eye, jnp.zeros((n,), q.dtype)).T
+
+
+def forward_dynamics(tree, q, v, tau, body_mass, body_inertia, passive: bool = True) -> jax.Array:
+    """``M^{-1} (tau + f_passive - C(q, v) v - g)``, ``(n,)``."""
+    kin = kinematics(tree, q, body_mass, body_inertia)
+    h = rnea(tree, kin, v, jnp.zeros((1, tree.nv), q.dtype), v[None], _ones(1, q.dtype))[0]
+    rhs = tau - h
+    if passive:
+        rhs = rhs + tree.astype(q.dtype).passive(q, v)
+    return cholesky_solve(crba(tree, kin), rhs)
+
+
+def computed_torque(tree, q, v, a_r, w, f, body_mass, body_inertia, passive: bool = True):
+    """``(tau, a)`` with ``tau = M a_r + C(q, v) w + g + f``, ``a = a_r + M^{-1}(C(q, v)(w - v) + f_p + f)``.
+
+    One kinematics pass, one two-column :func:`rnea` (``(a_r, w, g)`` and ``(0, w - v, 0)``),
+    one :func:`crba` and one Cholesky solve. All ``(n,)``; ``f_p`` the passive force.
+    """
+    kin = kinematics(tree, q, body_mass, body_inertia)
+    dt = q.dtype
+    out = rnea(tree, kin, v, jnp.stack([a_r, jnp.zeros_like(a_r)]), jnp.stack([w, w - v]),
+               jnp.asarray([1.0, 0.0], dt))
+    rhs = out[1] + f
+    if passive:
+        rhs = rhs + tree.astype(dt).passive(q, v)
+    return out[0] + f, a_r + cholesky_solve(crba(tree, kin), rhs)
+
+
+# ---------------------------------------------------------------------- from MuJoCo
+def _quat2mat(quat) -> np.ndarray:
+    import mujoco
+
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(quat, dtype=float))
+    return out.reshape(3, 3)
+
+
+def from_mujoco(mj) -> RigidBodyTree:
+    """The :class:`RigidBodyTree` of a compiled ``mujoco.MjModel`` with only hinge and slide joints."""
+    import mujoco
+
+    nbody, nv = mj.nbody, mj.nv
+    hinge_t = int(mujoco.mjtJoint.mjJNT_HINGE)
+    link_of_body = [-1] * nbody
+    # pose of each body's frame in its link's frame (the world's: identity)
+    T_rot, T_pos = [np.eye(3)] * nbody, [np.zeros(3)] * nbody
+    parent = [-1] * nv
+    hinge = [True] * nv
+    rot0, pos0 = np.tile(np.eye(3), (nv, 1, 1)), np.zeros((nv, 3))
+    axis, jpos = np.zeros((nv, 3)), np.zeros((nv, 3))
+    qpos0, stiffness, qpos_spring = np.zeros(nv), np.zeros(nv), np.zeros(nv)
+    for b in range(1, nbody):
+        par = int(mj.body_parentid[b])
+        Rb = T_rot[par] @ _quat2mat(mj.body_quat[b])
+        pb = T_rot[par] @ np.asarray(mj.body_pos[b]) + T_pos[par]
+        link = link_of_body[par]
+        joints = [j for j in range(mj.njnt) if int(mj.jnt_bodyid[j]) == b]
+        for i, j in enumerate(joints):
+            k = int(mj.jnt_dofadr[j])
+            parent[k] = link
+            link = k
+            if i == 0:
+                rot0[k], pos0[k] = Rb, pb
+            hinge[k] = int(mj.jnt_type[j]) == hinge_t
+            axis[k], jpos[k] = mj.jnt_axis[j], mj.jnt_pos[j]
+            adr = int(mj.jnt_qposadr[j])
+            qpos0[k], qpos_spring[k] = mj.qpos0[adr], mj.qpos_spring[adr]
+            stiffness[k] = mj.jnt_stiffness[j]
+        if joints:
+            Rb, pb = np.eye(3), np.zeros(3)
+        link_of_body[b], T_rot[b], T_pos[b] = link, Rb, pb
+    if any(parent[k] >= k for k in range(nv)):  # pragma: no cover - MuJoCo orders dofs by body
+        raise ValueError("dof order is not a topological order of the tree")
+    body_rot = np.stack([T_rot[b] @ _quat2mat(mj.body_iquat[b]) for b in range(1, nbody)])
+    body_pos = np.stack([T_rot[b] @ np.asarray(mj.body_ipos[b]) + T_pos[b] for b in range(1, nbody)])
+    flags = int(mj.opt.disableflags)
+    off = lambda bit: bool(flags & int(bit))  # noqa: E731
+    gravity = np.zeros(3) if off(mujoco.mjtDisableBit.mjDSBL_GRAVITY) else np.array(mj.opt.gravity, dtype=float)
+    if off(mujoco.mjtDisableBit.mjDSBL_SPRING):
+        stiffness = np.zeros(nv)
+    damping = np.zeros(nv) if off(mujoco.mjtDisableBit.mjDSBL_DAMPER) else np.array(mj.dof_damping, dtype=float)
+    arr = lambda x: jnp.asarray(np.asarray(x, dtype=float))  # noqa: E731
+    return RigidBodyTree(
+        rot0=arr(rot0), pos0=arr(pos0), axis=arr(axis), jpos=arr(jpos), qpos0=arr(qpos0),
+        armature=arr(mj.dof_armature), stiffness=arr(stiffness), qpos_spring=arr(qpos_spring),
+        damping=arr(damping), gravity=arr(gravity), body_rot=arr(body_rot), body_pos=arr(body_pos),
+        parent=tuple(parent), hinge=tuple(hinge), body_link=tuple(link_of_body[1:]),
+    )
+
+
+def describe_topology(tree: RigidBodyTree) -> str:
+    kinds = "".join("H" if h else "S" for h in tree.hinge)
+    return f"{tree.nv} joints ({kinds}), parents {list(tree.parent)}, {len(tree.body_link)} bodies on links {list(tree.body_link)}"
+
+
+def stack(trees: Sequence[RigidBodyTree], names: Sequence[str] | None = None) -> RigidBodyTree:
+    """Stack one-agent geometries along a leading agent axis ``N = len(trees)``.
+
+    Raises:
+        ValueError: the trees differ in topology (joint count, joint types, parents, bodies);
+            the message names the first one that differs.
+    """
+    names = list(names) if names is not None else [f"#{i}" for i in range(len(trees))]
+    first = trees[0]
+    for t, name in zip(trees[1:], names[1:]):
+        if t.topology() != first.topology():
+            raise ValueError(
+                f"models {names[0]!r} and {name!r} cannot share one network kernel: their kinematic trees "
+                f"differ ({describe_topology(first)} vs {describe_topology(t)}). Agents of one network may "
+                "differ in geometry and inertia, not in the number, type or tree of their joints and bodies."
+            )
+        if t.num_models is not None:
+            raise ValueError(f"model {name!r} is already stacked")
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def unsupported(mj) -> list[str]:
+    """Features of ``mj`` this kernel does not model (then the MJX backend is used)."""
+    out = []
+    if mj.ntendon:
+        out.append(f"{mj.ntendon} tendon(s)")
+    if np.any(mj.body_gravcomp != 0):
+        out.append("gravity compensation (gravcomp)")
+    if mj.opt.density != 0 or mj.opt.viscosity != 0:
+        out.append("fluid forces (density/viscosity)")
+    for name in ("jnt_stiffnesspoly", "dof_dampingpoly"):
+        if hasattr(mj, name) and np.any(getattr(mj, name) != 0):
+            out.append(f"nonlinear springs/dampers ({name})")
+    if mj.nmocap:
+        out.append("mocap bodies")
+    return out
