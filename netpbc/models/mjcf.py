@@ -351,11 +351,11 @@ class MJCFModel(Model):
     # ------------------------------------------------------------------ agents
     def validate_agents(self, N: int) -> None:
         """Shapes against ``N`` (see :class:`Model`) and full actuation (the laws need it)."""
-        super().validate_agents(N)
         k = self.tree.num_models if self.tree is not None else None
         if k is not None and k != N:
             raise MJCFError(f"MJCF models stacked for {k} agents ({', '.join(map(repr, self.mixed))}), but the "
                             f"network has N = {N} agents; stack one model per agent.")
+        super().validate_agents(N)
         if self.actuation == "actuators" and self.undriven:
             raise MJCFError(
                 f"MJCF model {self.name!r}: no actuator drives joint(s) {', '.join(map(repr, self.undriven))} "
@@ -390,8 +390,7 @@ class MJCFModel(Model):
         """Agent ``i``'s one-agent model (masses, inertias and stacked geometry indexed at ``i``)."""
         out = super().agent(i)
         if self.tree is not None and self.tree.num_models is not None:
-            out = eqx.tree_at(lambda m: m.tree, out, self.tree.agent(i))
-            out = eqx.tree_at(lambda m: m.mixed, out, ())
+            out = eqx.tree_at(lambda m: m.tree, out, self.tree.agent(i))  # keeps ``mixed``: its MJX model is not i's
         return out
 
     def _single_model(self, what: str) -> None:

@@ -373,7 +373,7 @@ def cholesky_solve(M: jax.Array, b: jax.Array) -> jax.Array:
         y.append(yj)
     x = jnp.zeros_like(b)
     for j in reversed(range(n)):
-        xj = (y[j] - _dot(cols[j], x)) * inv[j]
+        xj = (y[j] - (cols[j] * x).sum(-1)) * inv[j]
         x = x + xj * np.eye(n)[j]
     return x
 
