@@ -2,8 +2,9 @@
 
 Arms (MJCF written here from public datasheet-like parameters; no download): a planar 2-link
 arm (unit links), a UR5e-like 6-joint arm (Universal Robots' published link masses and DH
-lengths), a Panda-like 7-joint arm (the link inertias identified by Gaz et al. 2019, as in
-Franka's published model), and the same Panda with a hand and one slide finger (8 joints).
+lengths, cylinder inertias), a Panda-like 7-joint arm (the link inertias identified by Gaz et
+al. 2019, as in Franka's published model), and the same Panda with a hand and one slide finger
+(8 joints); the real arms with a rotor inertia (armature) of 0.1 kg m^2 per joint.
 
 Per arm, in ONE run (ratios are meaningful; the machine is shared, see its load line):
 
@@ -55,11 +56,12 @@ _HEAD = ('<mujoco model="{name}"><compiler angle="radian" inertiafromgeom="false
          '<option integrator="RK4"/><worldbody>')
 
 
-def _chain(name: str, links: list, extra: str = "", extra_joints: tuple = ()) -> str:
+def _chain(name: str, links: list, extra: str = "", extra_joints: tuple = (), armature: float = 0.0) -> str:
     """MJCF of a serial chain: ``links`` = (pos, quat, joint axis, mass, com, inertia attribute)."""
     body, close = "", ""
     for i, (pos, quat, axis, m, com, inertia) in enumerate(links):
-        body += (f'<body name="link{i + 1}" pos="{pos}" quat="{quat}"><joint name="j{i + 1}" axis="{axis}"/>'
+        body += (f'<body name="link{i + 1}" pos="{pos}" quat="{quat}"><joint name="j{i + 1}" axis="{axis}" '
+                 f'armature="{armature:g}"/>'
                  f'<inertial pos="{com}" mass="{m}" {inertia}/>')
         close += "</body>"
     joints = [f"j{i + 1}" for i in range(len(links))] + list(extra_joints)
@@ -78,14 +80,14 @@ def ur5e() -> str:
     a3 = 0.3922, d4 = 0.1333, d5 = 0.0997, d6 = 0.0996 m (Universal Robots' DH table)."""
     q90 = "0.7071068 0 0.7071068 0"
     cyl = lambda m, r, L: f'diaginertia="{m * (3 * r * r + L * L) / 12:.6g} {m * (3 * r * r + L * L) / 12:.6g} {m * r * r / 2:.6g}"'  # noqa: E731
-    return _chain("ur5e", [
+    return _chain("ur5e", armature=0.1, links=[
         ("0 0 0.1625", "1 0 0 0", "0 0 1", 3.761, "0 -0.02561 0.00193", cyl(3.761, 0.06, 0.15)),
         ("0 0.138 0", q90, "0 1 0", 8.058, "0 0 0.2125", cyl(8.058, 0.06, 0.425)),
         ("0 -0.131 0.425", "1 0 0 0", "0 1 0", 2.846, "0 0 0.196", cyl(2.846, 0.045, 0.392)),
         ("0 0 0.3922", q90, "0 1 0", 1.37, "0 0.127 0", cyl(1.37, 0.04, 0.12)),
         ("0 0.127 0", "1 0 0 0", "0 0 1", 1.3, "0 0 0.0997", cyl(1.3, 0.04, 0.12)),
         ("0 0 0.0997", "1 0 0 0", "0 1 0", 0.365, "0 0.0771 0", cyl(0.365, 0.04, 0.04)),
-    ])
+    ])  # rotor inertia reflected through the gears (armature) 0.1 kg m^2 per joint
 
 
 # Panda link inertials (Gaz, Cognetti, Oliva, Robuffo Giordano, De Luca 2019), Franka's kinematics
@@ -107,8 +109,8 @@ def panda(finger: bool = False) -> str:
             '<body name="finger" pos="0 0 0.0584"><joint name="finger" type="slide" axis="0 1 0"/>'
             '<inertial pos="0 0.01 0.02" mass="0.015" diaginertia="2.4e-6 2.4e-6 1.2e-6"/></body></body>')
     if finger:
-        return _chain("panda_finger", links, hand, ("finger",))
-    return _chain("panda", links)
+        return _chain("panda_finger", links, hand, ("finger",), armature=0.1)
+    return _chain("panda", links, armature=0.1)
 
 
 ARMS = {"2-link": two_link, "UR5e-like (6)": ur5e, "Panda-like (7)": panda, "Panda + finger (8)": lambda: panda(True)}

@@ -227,15 +227,31 @@ def _ancestors(parent: tuple) -> np.ndarray:
     return anc
 
 
-def _mask_sum(P, X, tail: int):
-    """``out[..., l, *] = sum_j P[l, j] X[..., j, *]`` for ``X`` with ``tail`` trailing axes after the link axis."""
-    ax = X.ndim - 1 - tail  # the link axis
-    out = 0.0
-    for j in range(P.shape[1]):
-        if np.any(P[:, j]):
-            col = P[:, j].reshape((-1,) + (1,) * tail)
-            out = out + col * jax.lax.slice_in_dim(X, j, j + 1, axis=ax)
-    return out
+def _stage(x):
+    """Materialise ``x`` (an optimisation barrier): keeps XLA from fusing a whole pass into one
+    loop that recomputes every link's ancestors for every output element."""
+    return jax.lax.optimization_barrier(x)
+
+
+def _tree_sum(parent: tuple, X, tail: int, up: bool):
+    """Sums over the tree along the link axis of ``X`` (``tail`` trailing axes after it).
+
+    ``up``: ``out[l] = X[l] + out[parent[l]]`` (each link's ancestors and itself, root first);
+    otherwise ``out[l] = X[l] + sum of out[c]`` over the children ``c`` (each link's subtree,
+    leaves first). ``n`` additions of slices, not an ``n x n`` mask product.
+    """
+    ax = X.ndim - 1 - tail
+    n = X.shape[ax]
+    out = [jax.lax.index_in_dim(X, l, axis=ax, keepdims=False) for l in range(n)]
+    if up:
+        for l in range(n):
+            if parent[l] >= 0:
+                out[l] = out[l] + out[parent[l]]
+    else:
+        for l in reversed(range(n)):
+            if parent[l] >= 0:
+                out[parent[l]] = out[parent[l]] + out[l]
+    return jnp.stack(out, axis=ax)
 
 
 def _cross_m(V, W):
@@ -295,7 +311,7 @@ def kinematics(tree: RigidBodyTree, q: jax.Array, body_mass: jax.Array, body_ine
     Sv = _mv(Rw, sv) + _cross(pw, Sw)  # velocity of the point at the world origin
     inertia = tree.link_inertia(body_mass.astype(q.dtype), body_inertia.astype(q.dtype))
     m, h, Ib = _inertia_to_parent(Rw, pw, inertia)
-    return Kinematics(Sw, Sv, m, h, Ib)
+    return Kinematics(*_stage((Sw, Sv, m, h, Ib)))
 
 
 def rnea(tree: RigidBodyTree, kin: Kinematics, v: jax.Array, a: jax.Array, w: jax.Array,
@@ -314,24 +330,37 @@ def rnea(tree: RigidBodyTree, kin: Kinematics, v: jax.Array, a: jax.Array, w: ja
         w: ``(K, n)`` vectors ``C(q, v)`` multiplies.
         gravity_scale: ``(K,)`` factor ``s_k`` on gravity (1: include ``g``, 0: leave it out).
     """
-    anc = _ancestors(tree.parent)
+    par = tree.parent
     dtype = v.dtype
+    K = a.shape[0]
     S = (kin.Sw, kin.Sv)
     I = (kin.m, kin.h, kin.Ibar)
-    V = tuple(_mask_sum(anc, s * v[:, None], 1) for s in S)  # (n, 3)
-    SW = tuple(s * w[:, :, None] for s in S)  # (K, n, 3)
-    W = tuple(_mask_sum(anc, x, 1) for x in SW)
-    VS = _cross_m((V[0][None], V[1][None]), SW)  # V_j x S_j w_j
+    # velocities V (from v) and W_k (from w_k) as K + 1 rows of one pass
+    U = jnp.concatenate([v[None], w])
+    SU = tuple(s * U[:, :, None] for s in S)  # S_j u_j, (K + 1, n, 3)
+    VW = _stage(tuple(_tree_sum(par, x, 1, up=True) for x in SU))
+    V = (VW[0][:1], VW[1][:1])
+    W = (VW[0][1:], VW[1][1:])
+    VS = _cross_m(V, (SU[0][1:], SU[1][1:]))  # V_j x S_j w_j
     g = tree.gravity.astype(dtype)
-    A0 = (jnp.zeros_like(SW[0]), -gravity_scale[:, None, None] * g)
-    A = tuple(_mask_sum(anc, s * a[:, :, None] + x, 1) + a0 for s, x, a0 in zip(S, VS, A0))
-    IV = _apply_inertia(I, V)
-    IW = _apply_inertia(I, W)
-    IC = _apply_inertia(I, _cross_m(V, W))
-    IA = _apply_inertia(I, A)
-    x1, x2 = _cross_f(V, IW), _cross_f(W, IV)
-    F = tuple(ia + 0.5 * (p + q - c) for ia, p, q, c in zip(IA, x1, x2, IC))  # (K, n, 3)
-    Fs = tuple(_mask_sum(anc.T, f, 1) for f in F)  # sum over each link's subtree
+    A = (_tree_sum(par, S[0] * a[:, :, None] + VS[0], 1, up=True),
+         _tree_sum(par, S[1] * a[:, :, None] + VS[1], 1, up=True) - gravity_scale[:, None, None] * g)
+    A = _stage(A)
+    # one inertia application for V, W_k, V x W_k and A_k (3K + 1 rows)
+    VxW = _cross_m(V, W)
+    rows = tuple(jnp.concatenate([VW[i], VxW[i], A[i]]) for i in range(2))
+    IX = _stage(_apply_inertia(I, rows))
+    IV = (IX[0][:1], IX[1][:1])
+    IW = (IX[0][1:K + 1], IX[1][1:K + 1])
+    IC = (IX[0][K + 1:2 * K + 1], IX[1][K + 1:2 * K + 1])
+    IA = (IX[0][2 * K + 1:], IX[1][2 * K + 1:])
+    # V x* (I W) + W x* (I V), as one product over 2K rows
+    X = _cross_f((jnp.concatenate([jnp.broadcast_to(V[0], W[0].shape), W[0]]),
+                  jnp.concatenate([jnp.broadcast_to(V[1], W[1].shape), W[1]])),
+                 (jnp.concatenate([IW[0], jnp.broadcast_to(IV[0], IW[0].shape)]),
+                  jnp.concatenate([IW[1], jnp.broadcast_to(IV[1], IW[1].shape)])))
+    F = _stage(tuple(IA[i] + 0.5 * (X[i][:K] + X[i][K:] - IC[i]) for i in range(2)))  # (K, n, 3)
+    Fs = tuple(_tree_sum(par, f, 1, up=False) for f in F)  # sum over each link's subtree
     return _dot(Fs[0], S[0]) + _dot(Fs[1], S[1]) + tree.armature.astype(dtype) * a
 
 
@@ -340,13 +369,13 @@ def crba(tree: RigidBodyTree, kin: Kinematics) -> jax.Array:
     inertia of ``j``'s subtree), mirrored, zero between links on different branches, armature
     on the diagonal."""
     anc = _ancestors(tree.parent)
-    sub = anc.T  # sub[j, l] = 1 when l is in j's subtree
-    Ic = (_mask_sum(sub, kin.m, 0), _mask_sum(sub, kin.h, 1), _mask_sum(sub, kin.Ibar, 2))
-    F = _apply_inertia(Ic, (kin.Sw, kin.Sv))  # Ic_j S_j, (n, 3) each
+    par = tree.parent
+    Ic = (_tree_sum(par, kin.m, 0, up=False), _tree_sum(par, kin.h, 1, up=False), _tree_sum(par, kin.Ibar, 2, up=False))
+    F = _stage(_apply_inertia(_stage(Ic), (kin.Sw, kin.Sv)))  # Ic_j S_j, (n, 3) each
     G = _dot(kin.Sw[:, None, :], F[0][None, :, :]) + _dot(kin.Sv[:, None, :], F[1][None, :, :])  # S_i . F_j
     upper = anc.T  # upper[i, j] = 1 when i <= j
     lower = anc - np.eye(tree.nv)
-    return upper * G + lower * G.T + jnp.diag(tree.armature.astype(G.dtype))
+    return _stage(upper * G + lower * G.T + jnp.diag(tree.armature.astype(G.dtype)))
 
 
 def cholesky_solve(M: jax.Array, b: jax.Array) -> jax.Array:
