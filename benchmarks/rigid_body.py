@@ -14,7 +14,8 @@ Per arm, in ONE run (ratios are meaningful; the machine is shared, see its load 
   same file and checked against netpbc (max |difference| printed);
 * MuJoCo's C API per state: ``mj_forward`` (forward dynamics, with ``qfrc_applied``) and
   ``mj_inverse``;
-* MJX vmapped over the batch: ``mjx.forward`` at batch 1,024 (per state) and its compile time;
+* MJX vmapped over the batch: ``mjx.forward`` at batch 128 (per state; milliseconds per state on
+  a CPU, so a smaller batch) and its compile time;
 * netpbc (``from_mjcf``, the recursive kernel ``netpbc.models.rigid_body``):
   ``computed_torque_dynamics`` vmapped at batch 1,024 (per state), at batch 1 (one jitted call
   per state from Python), ``inverse_dynamics`` at batch 1,024, and the compile time of the
@@ -49,6 +50,7 @@ import time
 import _bench as bench
 
 BATCH = 1024
+MJX_BATCH = 128  # MJX costs milliseconds per state on a CPU: a smaller batch keeps the run short
 TARGETS = {"ct_vs_pin": 1.0, "compile_7": 10.0, "ring_compile": 20.0, "ring_e2e": 30.0}
 
 # ---------------------------------------------------------------------- the arms
@@ -220,12 +222,13 @@ def bench_arm(name: str, xml: str, batch: int, mjx_on: bool) -> dict:
         mx = mjx.put_model(mj)
         dx = mjx.make_data(mx)
         fwd = jax.jit(jax.vmap(lambda q, v, u: mjx.forward(mx, dx.replace(qpos=q, qvel=v, qfrc_applied=u)).qacc))
-        Xb = [jnp.asarray(x[:batch]) for x in (Q, Vq, F)]
+        mb = min(batch, MJX_BATCH)
+        Xb = [jnp.asarray(x[:mb]) for x in (Q, Vq, F)]
         t0 = time.perf_counter()
         cf = fwd.lower(*Xb).compile()
         out["mjx_compile_s"] = time.perf_counter() - t0
         bench.block(cf(*Xb))
-        out["mjx_forward"] = per_state_batched(cf, Xb, batch, k=3)
+        out["mjx_forward"] = per_state_batched(cf, Xb, mb, k=3)
     return out
 
 
@@ -267,7 +270,7 @@ def ring(t_final: float) -> dict:
 def report(rows: list, ring_res: dict, machine: str) -> str:
     us = lambda s: bench.fmt(1e6 * s) if s is not None else "-"  # noqa: E731
     head = ["arm", "n", "pin rnea", "pin aba", "pin crba", "pin C(q,v)", "pin rnea+aba", "mj_forward", "mj_inverse",
-            f"MJX forward (B={BATCH})", f"netpbc ct (B={BATCH})", "netpbc ct (B=1)", f"netpbc ID (B={BATCH})",
+            f"MJX forward (B={min(BATCH, MJX_BATCH)})", f"netpbc ct (B={BATCH})", "netpbc ct (B=1)", f"netpbc ID (B={BATCH})",
             "ct / pin rnea+aba", "ct compile (s)", "MJX compile (s)", "max err vs pin"]
     body = []
     for r in rows:

@@ -15,17 +15,20 @@ Backend ``"mjx"`` (MJX's own pipeline):
 * ``g(q) = h(q, 0)``.
 * ``C(q, v) w = 1/2 d/de h(q, v + e w)|_{e=0}`` (a JVP; ``C`` is never formed). ``h - g`` is a
   quadratic form in ``v`` whose symmetric bilinear form is the Christoffel term
-  ``Gamma(v, w) = C(q, v) w`` of NOTES.md, so ``d/de h(v + e w) = 2 Gamma(v, w)``: this is the
+  ``Gamma(v, w) = C(q, v) w`` (docs/THEORY.md), so ``d/de h(v + e w) = 2 Gamma(v, w)``: this is the
   Christoffel ``C`` (``Mdot - 2C`` skew), not just any factorisation of the Coriolis vector.
   ``inverse_dynamics`` uses the equivalent polarisation ``1/4 [h(v + w) - h(v - w)]`` in one
   batched velocity stage together with ``g = h(0)``.
 
-Backend ``"tree"`` (the default whenever the model allows it): the same physics from the same
-compiled model, written by :mod:`netpbc.models.rigid_tree` as scalar expressions with the
-geometry folded in (``C w`` from the Christoffel symbols of ``dM/dq``). XLA compiles a rollout
-of six two-link arms about as fast as one of the closed-form ``TwoLinkArm`` (MJX's pipeline:
-about 15x slower to compile on a CPU, which dominates short studies). Both backends equal
-MuJoCo's C API to round-off (``tests/test_mjcf.py``).
+Backend ``"tree"`` (the default whenever the model allows it): the recursive rigid-body kernel
+of :mod:`netpbc.models.rigid_body` on the geometry of the same compiled model (Featherstone's
+algorithms on spatial vectors, as Pinocchio and MuJoCo use): a modified recursive Newton-Euler
+pass gives ``M a + C(q, v) w + g`` with the Christoffel ``C`` (``Mdot - 2C`` skew), the
+composite-rigid-body algorithm gives ``M``, and ``computed_torque_dynamics`` runs the
+kinematics once, a two-column RNEA, the CRBA and a Cholesky solve. ``O(n)`` to ``O(n^2)``
+array operations per agent: a 7-joint arm's ``computed_torque_dynamics`` compiles in a few
+seconds (the scalar expressions it replaces took about a minute). Equal to MuJoCo's C API and
+to Pinocchio to round-off (``tests/test_rigid_body.py``, ``tests/test_mjcf.py``).
 
 * ``passive(q, v)``: MuJoCo's ``qfrc_passive`` (joint ``damping`` and ``stiffness`` about
   ``springref``, tendon springs and dampers, gravity compensation, fluid forces). The *plant*
@@ -53,9 +56,11 @@ MJX plant only: the laws and ``plant="model"`` see ``M``, ``C``, ``g`` and the p
 Per-agent parameters: ``body_mass (nb,) or (N, nb)`` and ``body_inertia (nb, 3) or (N, nb, 3)``
 (principal moments about each body's centre of mass, kg m^2), ``nb = nbody - 1`` the bodies
 other than the world, in MuJoCo's body order. They are traced leaves, so a network of unequal
-arms is one vmapped call and new masses reuse a compiled rollout. The ``mjx.Model`` and the
-tree geometry are static fields, compile-time constants shared by every agent (as ``vmap``'s
-``in_axes=None`` would make them; a new MJCF recompiles). Changing a mass scales that body's
+arms is one vmapped call and new masses reuse a compiled rollout. The kernel's geometry
+(``tree``: joint frames, axes, offsets, armature, springs, gravity) is traced leaves too, shared
+by every agent (``vmap``'s ``in_axes=None``) or, for a network of different robots with the same
+kinematic tree (``from_mjcf([path_a, path_b, ...])``, :func:`stack_mjcf`), stacked per agent.
+The ``mjx.Model`` is a static field (a new MJCF recompiles the MJX backend). Changing a mass scales that body's
 inertia by the same factor (same shape, different density) unless ``body_inertia`` is given or
 ``scale_inertia=False``. MuJoCo's constraint-softness scaling (``dof_invweight0``) keeps the
 MJCF's masses.
@@ -157,8 +162,9 @@ class MJCFModel(Model):
             shared by all agents, a compile-time constant (XLA folds it, which compiles MJX's
             pipeline about 25% faster than passing it as traced arrays). Its masses are replaced
             by the traced ``body_mass`` / ``body_inertia`` at every evaluation.
-        tree: the compact :class:`~netpbc.models.rigid_tree.RigidTree` (static), or None when
-            the model has features only MJX handles.
+        tree: the kernel's :class:`~netpbc.models.rigid_body.RigidBodyTree` (traced geometry;
+            leaves ``(N, ...)`` when models are stacked), or None when the model has features
+            only MJX handles.
         body_mass: ``(nb,)`` or ``(N, nb)`` body masses (kg), world body excluded.
         body_inertia: ``(nb, 3)`` or ``(N, nb, 3)`` principal inertias about each body's centre
             of mass (kg m^2).
@@ -171,6 +177,8 @@ class MJCFModel(Model):
         timestep: the MJCF's timestep (s); ``simulate(..., plant="mjx")`` steps at its ``dt``.
         has_passive: the model has passive forces (damping, springs, gravcomp, fluid).
         num_constraints: MJX's constraint rows (limits, contacts, equality, friction loss).
+        mixed: for models stacked by :func:`stack_mjcf`, each agent's model name (static);
+            empty for one model. ``plant="mjx"`` refuses a mixed model.
     """
 
     body_mass: jax.Array
@@ -450,9 +458,10 @@ def from_mjcf(
             an ideal generalized force, actuators or not.
         backend: how ``M``, ``C w``, ``g`` are computed. ``"mjx"``: MJX's own pipeline
             (``kinematics, com_pos, crb`` then ``full_m``; ``qfrc_bias`` by ``fwd_velocity``,
-            ``C w`` by its JVP). ``"tree"``: netpbc's compact rigid-body code
-            (:mod:`netpbc.models.rigid_tree`) on the same compiled model, equal to MuJoCo's to
-            round-off and about 15x cheaper for XLA to compile. ``"auto"`` (default): ``"tree"``
+            ``C w`` by its JVP), the cross-check. ``"tree"``: netpbc's recursive rigid-body
+            kernel (:mod:`netpbc.models.rigid_body`: modified RNEA, CRBA) on the same compiled
+            model, equal to MuJoCo's and Pinocchio's to round-off, compiling in seconds.
+            ``"auto"`` (default): ``"tree"``
             unless the model has tendons, gravcomp, fluid forces, nonlinear springs or mocap
             bodies. ``plant="mjx"`` always steps with MJX.
         warn_constraints: warn when the model has joint limits, contacts, equality constraints

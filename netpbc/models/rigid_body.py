@@ -21,39 +21,47 @@ between), ``a`` the unit joint axis and ``p`` the joint anchor (MJCF ``joint pos
 coordinates. Motion subspace (constant in link coordinates): hinge ``S = (a, p x a)``,
 slide ``S = (0, a)``.
 
-**Spatial vectors** are pairs of 3-vectors in link coordinates: motions ``V = (omega, v)``
-(``v`` the velocity of the point at the link origin), forces ``F = (n, f)`` (moment about the
-origin, force). Inertia of a link: mass ``m``, first moment ``h = m c`` and rotational
-inertia ``Ibar`` about the link origin; ``I V = (Ibar omega + h x v, m v + omega x h)``.
-Cross products ``V x W = (w x w', w x v' + v x w')``, ``V x* F = (w x n + v x f, w x f)``.
+**Spatial vectors** in world coordinates with the world origin as reference point (one frame
+for every link, so sums over the tree need no transforms): motions ``V = (omega, v)`` (``v`` the
+velocity of the body-fixed point at the origin), forces ``F = (n, f)`` (moment about the origin,
+force). A link's inertia: mass ``m``, first moment ``h = m c`` and rotational inertia ``Ibar``
+about the origin; ``I V = (Ibar omega + h x v, m v + omega x h)``; cross products
+``V x W = (w x w', w x v' + v x w')``, ``V x* F = (w x n + v x f, w x f)``. The world poses
+``(R_w, p_w)`` come from one loop over the links (``R_w = R_w,parent R``, ``p_w = R_w,parent t +
+p_w,parent``); the subspaces ``S_l`` and inertias ``I_l`` are then mapped to world coordinates
+for all links at once.
 
 **Modified RNEA** (Niemeyer & Slotine 1991; Echeandia & Wensing 2021, "Numerical methods to
-compute the Coriolis matrix and Christoffel symbols for rigid-body systems"): with joint
-velocities ``v``, a second vector ``w`` and accelerations ``a``, per link (root: zero velocity,
-acceleration ``(0, -gravity)``)::
+compute the Coriolis matrix and Christoffel symbols for rigid-body systems"), the recursion
+``V_l = V_p + S_l v_l`` etc. written as sums over ancestors (``j <= l``) and subtrees
+(``l >= j``), with ``dS_j/dt = V_j x S_j``::
 
-    V_l = X_l V_p + S_l v_l,   W_l = X_l W_p + S_l w_l,   A_l = X_l A_p + S_l a_l + V_l x (S_l w_l)
-    F_l = I_l A_l + 1/2 [V_l x* (I_l W_l) + W_l x* (I_l V_l) - I_l (V_l x W_l)]
-    tau_l = S_l . F_l + armature_l a_l,   F_p += X_l^T F_l      (leaves to root)
+    V_l = sum_{j <= l} S_j v_j,   W_l = sum_{j <= l} S_j w_j,
+    A_l = (0, -gravity) + sum_{j <= l} (S_j a_j + V_j x S_j w_j),
+    F_l = I_l A_l + 1/2 [V_l x* (I_l W_l) + W_l x* (I_l V_l) - I_l (V_l x W_l)],
+    tau_j = S_j . sum_{l >= j} F_l + armature_j a_j
 
 gives ``tau = M(q) a + C(q, v) w + g(q)`` with the Christoffel ``C``
 (``C_ij = sum_k Gamma_ijk v_k``, ``Gamma_ijk = 1/2 (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i)``;
-so ``Mdot - 2C`` is skew). The body term ``B(V) = 1/2 [(V x*) I - I (V x) + (I V) xbar]`` is
-the Christoffel-consistent body Coriolis matrix; with ``w = v`` it is the usual ``V x* I V``.
-The recursion is linear in ``(a, w, gravity)`` at fixed ``(q, v)``: :func:`rnea` runs ``K``
-right-hand sides in one pass (leading axis ``K``), sharing the kinematics and ``V``.
+so ``Mdot - 2C`` is skew). ``B(V) = 1/2 [(V x*) I - I (V x) + (I V) xbar]`` is the
+Christoffel-consistent body Coriolis matrix; with ``w = v`` it is the usual ``V x* I V``. The
+pass is linear in ``(a, w, gravity)`` at fixed ``(q, v)``: :func:`rnea` runs ``K`` right-hand
+sides at once (leading axis ``K``), sharing the kinematics and ``V``.
 
-**CRBA**: composite inertias ``Ic_p += X_l^T Ic_l X_l`` (leaves to root),
-``M_ll = S_l . Ic_l S_l + armature_l``, ``M_lj = S_j . (X^T ... Ic_l S_l)`` up the ancestors
-``j`` of ``l`` (zero for other pairs). ``M^{-1} b`` by a Cholesky factorisation written out
-for the ``n`` of the model (no LAPACK call; ``n`` up to about 10).
+**CRBA**: composite inertias ``Ic_j = sum_{l >= j} I_l``; ``M_ij = S_i . Ic_j S_j`` for ``i``
+an ancestor of (or equal to) ``j``, mirrored, zero between links on different branches, plus
+``armature`` on the diagonal. ``M^{-1} b`` by a Cholesky factorisation written as ``n``
+rank-one updates (no LAPACK call; ``n`` up to about 10).
 
 Shapes: ``q, v, w, a: (n,)`` (rad and rad/s for hinges, m and m/s for slides); geometry in m;
 masses kg; inertias kg m^2; gravity m/s^2; outputs N m (hinges) or N (slides). Everything runs
-in ``q``'s dtype. Arithmetic is array operations on ``(3,)`` vectors and ``(3, 3)`` matrices,
-a short Python loop over links (``O(n)`` operations for RNEA, ``O(n depth)`` for CRBA): the
-graph stays small and compiles in seconds. Matrix products are written as broadcast products
-and sums (no ``dot``), which XLA fuses on a CPU when the function is vmapped.
+in ``q``'s dtype. Arithmetic is array operations on ``(n, 3)`` and ``(n, 3, 3)`` arrays (all
+links at once) and short Python loops over links for the world poses and the tree sums (``n``
+additions of slices): the graph grows linearly with ``n`` and compiles in seconds. On a CPU,
+under ``vmap``: 3x3 products are written as sums of three broadcast products (a ``reduce`` or
+``dot`` over a length-3 axis becomes a slow library call per sample), and optimisation barriers
+between the stages keep XLA from fusing a whole pass into loops that recompute each link's
+ancestors for every output element (2x faster).
 
 Geometry (:class:`RigidBodyTree`) is traced leaves, so agents of different robots with the
 same topology are one vmapped call (:func:`stack`); topology and joint types are static.
@@ -81,11 +89,6 @@ def _cross(a, b):
 def _mv(R, x):
     """``R x``."""
     return R[..., :, 0] * x[..., None, 0] + R[..., :, 1] * x[..., None, 1] + R[..., :, 2] * x[..., None, 2]
-
-
-def _mtv(R, x):
-    """``R^T x``."""
-    return R[..., 0, :] * x[..., 0, None] + R[..., 1, :] * x[..., 1, None] + R[..., 2, :] * x[..., 2, None]
 
 
 def _mm(A, B):
@@ -346,20 +349,20 @@ def rnea(tree: RigidBodyTree, kin: Kinematics, v: jax.Array, a: jax.Array, w: ja
     A = (_tree_sum(par, S[0] * a[:, :, None] + VS[0], 1, up=True),
          _tree_sum(par, S[1] * a[:, :, None] + VS[1], 1, up=True) - gravity_scale[:, None, None] * g)
     A = _stage(A)
-    # one inertia application for V, W_k, V x W_k and A_k (3K + 1 rows)
+    # F = I (A - 1/2 V x W) + 1/2 [V x* (I W) + W x* (I V)]: one inertia application on the
+    # 2K + 1 rows V, W_k, A_k - 1/2 V x W_k
     VxW = _cross_m(V, W)
-    rows = tuple(jnp.concatenate([VW[i], VxW[i], A[i]]) for i in range(2))
+    rows = tuple(jnp.concatenate([VW[i], A[i] - 0.5 * VxW[i]]) for i in range(2))
     IX = _stage(_apply_inertia(I, rows))
     IV = (IX[0][:1], IX[1][:1])
     IW = (IX[0][1:K + 1], IX[1][1:K + 1])
-    IC = (IX[0][K + 1:2 * K + 1], IX[1][K + 1:2 * K + 1])
-    IA = (IX[0][2 * K + 1:], IX[1][2 * K + 1:])
+    IA = (IX[0][K + 1:], IX[1][K + 1:])
     # V x* (I W) + W x* (I V), as one product over 2K rows
     X = _cross_f((jnp.concatenate([jnp.broadcast_to(V[0], W[0].shape), W[0]]),
                   jnp.concatenate([jnp.broadcast_to(V[1], W[1].shape), W[1]])),
                  (jnp.concatenate([IW[0], jnp.broadcast_to(IV[0], IW[0].shape)]),
                   jnp.concatenate([IW[1], jnp.broadcast_to(IV[1], IW[1].shape)])))
-    F = _stage(tuple(IA[i] + 0.5 * (X[i][:K] + X[i][K:] - IC[i]) for i in range(2)))  # (K, n, 3)
+    F = _stage(tuple(IA[i] + 0.5 * (X[i][:K] + X[i][K:]) for i in range(2)))  # (K, n, 3)
     Fs = tuple(_tree_sum(par, f, 1, up=False) for f in F)  # sum over each link's subtree
     return _dot(Fs[0], S[0]) + _dot(Fs[1], S[1]) + tree.armature.astype(dtype) * a
 
