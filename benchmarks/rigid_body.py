@@ -300,6 +300,16 @@ def report(rows: list, ring_res: dict, machine: str) -> str:
                      f"{ring_res['e2e_s']:.1f} s, of which the run alone {ring_res['run_s']:.2f} s; all samples ok: "
                      f"{ring_res['ok']}; max tracking error {ring_res['err_start']:.2f} rad at t = 0, "
                      f"{ring_res['err_end']:.1e} rad at t = {ring_res['t_final']:g} s.")
+    analysis = (
+        "\n\n**What limits `ct`.** It is one kinematics pass, a two-column modified RNEA (`(a_r, w, g)` and "
+        "`(0, w - v, 0)`), a CRBA and a Cholesky solve; `inverse_dynamics` alone (one column) costs about 0.7x "
+        "Pinocchio's `rnea + aba`. Under `vmap` JAX puts the batch axis first, so every kernel runs over "
+        "`(B, n, 3)` arrays with a length-3 innermost axis that does not vectorise; 3x3 products are written as "
+        "three broadcast products (a `reduce` or `dot` over the length-3 axis becomes a library call per sample, "
+        "4-6x slower), and optimisation barriers between the stages keep XLA from fusing a pass into loops that "
+        "recompute each link's ancestors (2x). Batch 1 is JAX's dispatch cost of one jitted call. MJX: "
+        "`jax.vmap(mjx.forward)` on a CPU, as measured (its general pipeline; milliseconds per state for the "
+        "6- to 8-joint arms).")
     return (f"## Rigid-body kernel of MJCF agents (`benchmarks/rigid_body.py`, issue 11)\n\n{machine}\n\n"
             "Microseconds per state (Pinocchio and MuJoCo: one call per state from a Python loop; MJX and netpbc "
             "batched: one vmapped call divided by the batch; netpbc B=1: one jitted call per state). `ct` is "
@@ -307,7 +317,7 @@ def report(rows: list, ring_res: dict, machine: str) -> str:
             "`ID` `Model.inverse_dynamics`. Max err: netpbc's inverse and forward dynamics against "
             "`pin.rnea` / `pin.aba` (N m, rad/s^2).\n\n"
             + bench.table(head, body) + "\n\n" + bench.table(["target", "measured", "target value", "verdict"], targets)
-            + ring_line)
+            + ring_line + analysis)
 
 
 def main() -> None:
@@ -315,10 +325,18 @@ def main() -> None:
     bench.add_output_args(ap, child=True)
     ap.add_argument("--no-mjx", action="store_true", help="skip MJX (its compile takes longest)")
     ap.add_argument("--t-final", type=float, default=10.0, help="ring horizon (s)")
+    ap.add_argument("--from-json", action="store_true", help="rewrite the table from _results/rigid_body.json")
     args = ap.parse_args()
     if args.child:
         kind, _, arg = args.child.partition(":")
         print(json.dumps(ring_child(float(arg))))
+        return
+    if args.from_json:
+        data = bench.load_json("rigid_body")
+        m = data["machine"]
+        machine = (f"{m['cores']} cores ({m['cpu']}), load average {m['load']} (1, 5, 15 min) at {m['date']}; "
+                   + ", ".join(f"{k} {v}" for k, v in m["versions"].items() if k != "python") + "; float64")
+        bench.write_section("rigid_body", report(data["arms"], data["ring"], machine))
         return
     bench.enable_x64()
     global BATCH
