@@ -9,7 +9,7 @@ from .base import Model, solve_spd
 from .checks import ModelReport, check_model
 from .lagrangian import LagrangianModel, from_lagrangian
 from .library import Pendulum, PointMass, TwoLinkArm
-from .mjcf import MJCFError, MJCFModel, from_mjcf
+from .mjcf import MJCFError, MJCFModel, from_mjcf, stack_mjcf
 from .urdf import from_urdf
 
 __all__ = [
@@ -26,4 +26,5 @@ __all__ = [
     "from_mjcf",
     "from_urdf",
     "solve_spd",
+    "stack_mjcf",
 ]

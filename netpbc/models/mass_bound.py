@@ -77,14 +77,12 @@ def chain_mass_bound(mjx_model, body_mass, body_inertia) -> np.ndarray | None:
 def mass_upper_bound(model, N: int) -> np.ndarray | None:
     """``(N,)`` per-agent rigorous bound of ``lambda_max(M_i(q))`` over all ``q``, or None.
 
-    :meth:`Model.mass_upper_bound` first; MuJoCo models (an ``mjx_model`` attribute) fall back to
-    :func:`chain_mass_bound`. None for traced parameters.
+    :meth:`Model.mass_upper_bound` (MuJoCo models: :func:`chain_mass_bound`). None for traced
+    parameters.
     """
     if not is_concrete(model):
         return None
     b = model.mass_upper_bound()
-    if b is None and hasattr(model, "mjx_model"):
-        b = chain_mass_bound(model.mjx_model.model, model.body_mass, model.body_inertia)
     if b is None:
         return None
     b = np.asarray(b, dtype=float)

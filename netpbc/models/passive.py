@@ -26,9 +26,5 @@ def mjcf_uncompensated(mjx_model, joint_names=()) -> tuple[str, ...]:
 
 
 def uncompensated_forces(model) -> tuple[str, ...]:
-    """:meth:`Model.uncompensated_forces`, or for MuJoCo models (an ``mjx_model`` attribute) their
-    friction loss."""
-    found = tuple(model.uncompensated_forces())
-    if not found and hasattr(model, "mjx_model"):
-        found = mjcf_uncompensated(model.mjx_model.model, getattr(model, "joint_names", ()))
-    return found
+    """:meth:`Model.uncompensated_forces` (MuJoCo models: their friction loss)."""
+    return tuple(model.uncompensated_forces())
