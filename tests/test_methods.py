@@ -135,10 +135,10 @@ def test_adaptive_divergent_sample_is_flagged_alone():
     assert np.all(np.asarray(good.status) == 0)
 
 
-def test_adaptive_failure_in_one_part_of_a_thread_split_stays_with_its_sample():
-    """With ``workers=2`` the parts are dispatched together and the per-sample re-solve runs after
-    the join: the sample that needs more steps than ``max_steps`` is flagged, the others keep
-    their own solution (equal to solving each alone)."""
+def test_adaptive_failure_stays_with_its_sample():
+    """The shared solve fails on the budget; the per-sample re-solve (inside the same jitted
+    program) flags the sample that needs more steps than ``max_steps``, the others keep their
+    own solution (equal to solving each alone)."""
     net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.0)
     q0 = np.array([[[0.1], [0.2], [0.3]], [[0.2], [0.1], [-0.1]], [[0.3], [0.0], [0.1]], [[0.1], [0.1], [0.2]]])
     v0 = np.zeros_like(q0)
@@ -146,7 +146,7 @@ def test_adaptive_failure_in_one_part_of_a_thread_split_stays_with_its_sample():
     kw = dict(t_final=1.0, dt=0.1, save_every=1, method="tsit5", rtol=1e-8, atol=1e-8)
     alone = [npc.simulate(net, q0[b], v0[b], **kw) for b in range(4)]
     # alone, the gentle samples take 43 to 47 steps and the fast one 82
-    tr = npc.simulate(net, q0, v0, max_steps=65, workers=2, **kw)
+    tr = npc.simulate(net, q0, v0, max_steps=65, **kw)
     status = np.asarray(tr.status)
     assert status[3] != 0 and np.all(status[:3] == 0), status
     for b in range(3):
@@ -154,14 +154,12 @@ def test_adaptive_failure_in_one_part_of_a_thread_split_stays_with_its_sample():
     assert np.all(np.isnan(np.asarray(tr.q[3, -1])))
 
 
-def test_split_over_threads_is_bit_identical():
+def test_transition_matrix_equals_sparse_on_130_samples():
     net = point_mass_net("artificial_spring")
     q0, v0 = initial(130)
-    one = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, workers=1, linear=False)
-    two = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, workers=2, linear=False)
-    three = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, workers=3, linear=True)
+    one = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, linear=False)
+    three = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, method=npc.steppers.TransitionMatrix())
     for f in ("q", "v", "zeta", "tau", "storage", "status"):
-        np.testing.assert_array_equal(np.asarray(getattr(one, f)), np.asarray(getattr(two, f)))
         np.testing.assert_allclose(np.asarray(getattr(one, f), float), np.asarray(getattr(three, f), float), rtol=0, atol=1e-13)
 
 

@@ -1,0 +1,107 @@
+"""The one rollout driver: graph -> model -> law -> **rollout** -> certificate / cost.
+
+:func:`drive` advances a batch-last state ``x: State`` (``q, v: (N, n, B)``) over
+``num_blocks`` blocks of ``block`` steps of ``dt`` seconds with a stepper
+(:mod:`netpbc.steppers`), and hands the state at the start of every block to an observer:
+
+``observe(acc, k, t, x, tau, status) -> (acc, out)``
+
+``k`` the step index (``t = t0 + k dt``), ``tau`` the law's torque at ``(t, x)`` ``(N, n, B)``
+(from the stepper when it computes it, else evaluated), ``status (B,)`` the samples' status
+before the block; ``acc`` is a running accumulator (the sweep's metrics) and ``out`` what the
+``lax.scan`` stacks (``simulate``'s saved points). Both are plain pure JAX: ``jit``, ``grad``
+and ``vmap`` apply to everything built on it, at every batch size.
+
+:func:`trajectory` is ``simulate``'s observer and finish: the saved states, torques, storage
+and status ``(T, ..., B)`` with NaN after a sample's failure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from .network import Network, State
+from .steppers import Stepper
+
+_TRACES = {"rollout": 0}
+
+
+def trace_count() -> int:
+    """How many times a rollout (``simulate``'s, the sweep's chunk) has been traced (compiled) in
+    this process: pins which changes recompile (sizes, step counts, the stepper) and which do
+    not (gains, masses, ``dt``, initial states)."""
+    return _TRACES["rollout"]
+
+
+def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, block: int, observe, acc0=None,
+          need_tau: bool = True):
+    """Run ``num_blocks`` blocks of ``block`` steps; returns ``(xT, tT, status, tfail, acc, outs)``.
+
+    Args:
+        stepper: a :class:`~netpbc.steppers.Stepper`.
+        net: the network.
+        x0: initial state, batch axis last.
+        t0, dt: initial time and step (s), traced scalars.
+        num_blocks, block: static counts (``num_steps = num_blocks * block``).
+        observe: the observer (module docstring).
+        acc0: its initial accumulator.
+        need_tau: evaluate ``tau`` at block starts when the stepper does not return it.
+
+    ``status (B,)`` int32 (0 ok, 1 diverged, 2 non-finite), ``tfail (B,)`` the failure time
+    (``inf`` when ok), ``outs`` the stacked observer outputs ``(num_blocks, ...)``.
+    """
+    B = x0.q.shape[-1]
+    aux = stepper.init(net, x0, t0, dt, block)
+
+    @jax.checkpoint
+    def one_block(carry, _):
+        x, aux, status, tfail, k, acc = carry
+        t = t0 + k.astype(dt.dtype) * dt
+        x_new, tau, aux, status_new, tfail = stepper.advance(net, aux, t, x, dt, block, status, tfail)
+        if tau is None and need_tau:
+            tau, _ = net.controller.closed_loop(net, t, x.q, x.v, x.zeta)
+        acc, out = observe(acc, k, t, x, tau, status)
+        return (x_new, aux, status_new, tfail, k + block, acc), out
+
+    status0 = jnp.zeros((B,), jnp.int32)
+    tfail0 = jnp.full((B,), jnp.inf, x0.q.dtype)
+    carry = (x0, aux, status0, tfail0, jnp.zeros((), jnp.int32), acc0)
+    (xT, _, status, tfail, k, acc), outs = jax.lax.scan(one_block, carry, None, length=num_blocks)
+    return xT, t0 + k.astype(dt.dtype) * dt, status, tfail, acc, outs
+
+
+def _save(net: Network, acc, k, t, x, tau, status):
+    return acc, (x, tau, net.storage(t, x), status)
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every"))
+def trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int, save_every: int):
+    """``simulate``'s rollout: ``(xs, taus (T, N, n, B), S (T, B), status (B,), tfail (B,))``
+    at the ``T = num_steps / save_every + 1`` saved points, NaN after a sample's failure."""
+    _TRACES["rollout"] += 1
+    xT, tT, status, tfail, _, (xs, taus, Ss, sts) = drive(
+        stepper, net, x0, t0, dt, num_steps // save_every, save_every, partial(_save, net))
+    tauT, _ = net.controller.closed_loop(net, tT, xT.q, xT.v, xT.zeta)
+    ST = net.storage(tT, xT)
+    cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
+    xs = jax.tree_util.tree_map(cat, xs, xT)
+    taus, Ss, sts = cat(taus, tauT), cat(Ss, ST), cat(sts, status)
+    # NaN after a failure: the frozen state is not a solution
+    failed = sts != 0  # (T, B): status as it was when the point was saved
+    nanify = lambda a: jnp.where(failed.reshape(failed.shape[:1] + (1,) * (a.ndim - 2) + failed.shape[1:]), jnp.nan, a)  # noqa: E731
+    return jax.tree_util.tree_map(nanify, xs), nanify(taus), jnp.where(failed, jnp.nan, Ss), status, tfail
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every"))
+def trajectory_with_fallback(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int, save_every: int):
+    """:func:`trajectory` of a shared-step adaptive solve; when a sample failed in it (the
+    shared step size was driven down by one sample, or the budget ran out), the batch is solved
+    again sample by sample (``lax.cond``: traced, so pure), so a failure stays with its sample."""
+    shared = trajectory(stepper, net, x0, t0, dt, num_steps, save_every)
+    alone = dataclasses.replace(stepper, per_sample=True)
+    return jax.lax.cond(jnp.all(shared[3] == 0), lambda: shared,
+                        lambda: trajectory(alone, net, x0, t0, dt, num_steps, save_every))

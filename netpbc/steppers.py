@@ -1,0 +1,366 @@
+"""Steppers: how a rollout advances the closed loop, as objects in the manner of diffrax solvers.
+
+Every rollout (``simulate``, the sweep's metrics chunk, ``tuning``) runs the one driver
+:func:`netpbc.rollout.drive`: a ``lax.scan`` over saved blocks in which the stepper advances the
+batch-last state ``x: State`` (``q, v: (N, n, B)``, ``zeta: (E, n, B)``) by ``block`` steps of
+``dt`` seconds. A stepper is an ``equinox.Module``: its class and static fields are part of the
+compiled program (changing them recompiles), its array fields are traced.
+
+* :class:`RK4`: classical Runge-Kutta with step ``dt`` on the model's ODE (the default).
+* :class:`Plant`: another plant steps the physics (``Plant("mjx")``: MuJoCo MJX, :mod:`netpbc.plants`).
+* :class:`TransitionMatrix`: RK4 of an affine closed loop as one ``S x S`` matmul per step
+  (:mod:`netpbc.linear`), the same trajectory as :class:`RK4` to round-off.
+* :class:`Exact`: exact discretisation ``expm(block dt A)`` of an affine closed loop with a
+  constant reference, one matmul per saved block.
+* :class:`Diffrax`: an adaptive diffrax solver (``Diffrax(diffrax.Tsit5(), rtol, atol)``, also
+  implicit ones such as ``diffrax.Kvaerno5()`` for stiff arms), one shared step size for the
+  batch, or one per sample (``per_sample=True``).
+
+The contract (what :func:`netpbc.rollout.drive` calls):
+
+* ``init(net, x0, t0, dt, block) -> aux``: precomputation (a transition matrix, a solver state);
+* ``advance(net, aux, t, x, dt, block, status, tfail) -> (x_new, tau, aux, status, tfail)``:
+  ``block`` steps from time ``t``; ``tau`` is the law's torque at ``(t, x)`` ``(N, n, B)`` or
+  None when the stepper does not compute it. A sample whose state becomes non-finite or exceeds
+  :data:`DIVERGENCE_BOUND` is frozen at its last good state and flagged (:func:`guard`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .network import Network, State
+
+DIVERGENCE_BOUND = 1e10
+
+
+# ---------------------------------------------------------------------- shared pieces
+def _axpy(a, x: State, y: State) -> State:
+    """``y + a x`` over the state pytree."""
+    return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def rk4_increment(net: Network, t, x: State, dt) -> tuple[State, jax.Array]:
+    """The classical Runge-Kutta increment ``dt/6 (k1 + 2 k2 + 2 k3 + k4)`` and ``tau(t, x)``."""
+    f = net.vector_field
+    k1, tau = f(t, x)
+    k2, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, x))
+    k3, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, x))
+    k4, _ = f(t + dt, _axpy(dt, k3, x))
+    incr = jax.tree_util.tree_map(lambda a, b, c, d: (dt / 6.0) * (a + 2 * b + 2 * c + d), k1, k2, k3, k4)
+    return incr, tau
+
+
+def rk4_step(net: Network, t, x: State, dt) -> tuple[State, jax.Array]:
+    """One classical Runge-Kutta step of the closed loop; returns ``(x(t+dt), tau(t, x))``."""
+    incr, tau = rk4_increment(net, t, x, dt)
+    return jax.tree_util.tree_map(jnp.add, x, incr), tau
+
+
+def sample_max(x) -> jax.Array:
+    """``max |state|`` per sample (last axis), ``(B,)``; NaN if any entry is NaN."""
+    maxes = [jnp.max(jnp.abs(leaf.reshape(-1, leaf.shape[-1])), axis=0) for leaf in jax.tree_util.tree_leaves(x)
+             if leaf.size]  # an edge state of a graph without edges is empty
+    out = maxes[0]
+    for m in maxes[1:]:
+        out = jnp.maximum(out, m)  # NaN propagates
+    return out
+
+
+def guard(t, dt, x_old, x_new, status, tfail, failed=None):
+    """Divergence freezing: returns ``(x_new or x_old per sample, status, tfail)``.
+
+    A sample whose new state is non-finite or exceeds ``DIVERGENCE_BOUND`` (or whose ``failed``
+    flag ``(B,)`` is set: a solver that gave up) gets status 1 (diverged) or 2 (non-finite) and
+    ``tfail = t + dt`` the first time, and keeps its last good state from then on.
+    ``status (B,)`` int, ``tfail (B,)``; ``x`` any pytree, batch axis last.
+    """
+    m = sample_max(x_new)
+    bad = ~(m <= DIVERGENCE_BOUND)
+    code = jnp.where(jnp.isfinite(m), 1, 2).astype(status.dtype)
+    if failed is not None:
+        bad = bad | failed
+        code = jnp.where(failed, 1, code).astype(status.dtype)
+    fresh = bad & (status == 0)
+    status = jnp.where(fresh, code, status)
+    tfail = jnp.where(fresh, t + dt, tfail)
+    keep = status != 0
+    x_new = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), x_old, x_new)
+    return x_new, status, tfail
+
+
+# ---------------------------------------------------------------------- the stepper interface
+class Stepper(eqx.Module):
+    """Base class of the steppers (see the module docstring for the contract)."""
+
+    def init(self, net: Network, x0: State, t0, dt, block: int) -> Any:
+        """Precomputation before the first block (default: nothing)."""
+        return None
+
+    def advance(self, net: Network, aux, t, x: State, dt, block: int, status, tfail):
+        raise NotImplementedError
+
+    def check(self, net: Network) -> None:
+        """Refuse a network this stepper cannot integrate (a ValueError naming the fix)."""
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+
+class FixedStep(Stepper):
+    """A stepper with a one-step map ``step(net, aux, t, x, dt) -> (x_new, tau)``, guarded at
+    every step (so a failure time is exact to the step)."""
+
+    def step(self, net: Network, aux, t, x: State, dt) -> tuple[State, jax.Array]:
+        raise NotImplementedError
+
+    def advance(self, net, aux, t, x, dt, block, status, tfail):
+        # remat: under reverse-mode AD a block stores one state per step and each step's stages
+        # are recomputed (memory O(T + block), about 3 forward passes plus one backward)
+        @jax.checkpoint
+        def one(carry, j):
+            x, status, tfail, tau_keep = carry
+            tj = t + j.astype(dt.dtype) * dt
+            x_new, tau = self.step(net, aux, tj, x, dt)
+            x_new, status, tfail = guard(tj, dt, x, x_new, status, tfail)
+            tau_keep = jnp.where(j == 0, tau, tau_keep)
+            return (x_new, status, tfail, tau_keep), None
+
+        carry = (x, status, tfail, jnp.zeros_like(x.q))
+        (x, status, tfail, tau), _ = jax.lax.scan(one, carry, jnp.arange(block))
+        return x, tau, aux, status, tfail
+
+
+class RK4(FixedStep):
+    """Classical fourth-order Runge-Kutta on the model's ODE, step ``dt``; ``tau`` from stage 1."""
+
+    def step(self, net, aux, t, x, dt):
+        return rk4_step(net, t, x, dt)
+
+
+class Plant(FixedStep):
+    """Another plant steps the physics: ``Plant("mjx")`` (:func:`netpbc.plants.mjx_step`)."""
+
+    plant: str = eqx.field(static=True, default="mjx")
+
+    def check(self, net):
+        from .plants import check_plant
+
+        check_plant(net, self.plant)
+
+    def step(self, net, aux, t, x, dt):
+        from .plants import step_for
+
+        return step_for(self.plant)(net, t, x, dt)
+
+    @property
+    def name(self) -> str:
+        return f"Plant({self.plant!r})"
+
+
+class TransitionMatrix(Stepper):
+    """RK4 of an affine closed loop (:func:`netpbc.linear.is_affine`) as ``z + D z + c(t)`` per
+    step on the flattened batch ``z: (S, B)`` (``D = R(dt A) - I``): the :class:`RK4`
+    trajectory to round-off. Samples are columns, so the guard runs once per block (a failure
+    time is the end of the block in which the sample failed). Returns no ``tau``."""
+
+    time_varying: bool = eqx.field(static=True, default=False)
+
+    def check(self, net):
+        from . import linear
+
+        if not linear.is_affine(net):
+            raise ValueError(
+                f"linear=True needs an affine closed loop on plant='model' (TransitionMatrix); "
+                f"{type(net.model).__name__} under {type(net.controller).__name__} is not. Drop linear=True (RK4)."
+            )
+
+    def init(self, net, x0, t0, dt, block):
+        from . import linear
+
+        return linear.rk4_transition(net, t0, dt, x0, rk4_increment)
+
+    def advance(self, net, aux, t, x, dt, block, status, tfail):
+        from . import linear
+
+        D, c0 = aux
+
+        @jax.checkpoint
+        def one(z, j):
+            c = linear.rk4_offset(net, t + j.astype(dt.dtype) * dt, dt, x, rk4_increment) if self.time_varying else c0
+            return z + (D @ z + c[:, None]), None
+
+        z0 = linear.flatten(x)
+        z, _ = jax.lax.scan(one, z0, jnp.arange(block))
+        z, status, tfail = guard(t, block * dt, z0, z, status, tfail)
+        return linear.unflatten(z, x), None, aux, status, tfail
+
+
+class Exact(Stepper):
+    """Exact discretisation of an affine closed loop with a constant reference: one block is
+    ``x + (E - I) x + F`` with ``E = expm(block dt A)`` (:func:`netpbc.linear.exact_transition`),
+    the solution at the saved times to round-off whatever ``dt``. Returns no ``tau``."""
+
+    def check(self, net):
+        from .linear import check_exact
+
+        check_exact(net)
+
+    def init(self, net, x0, t0, dt, block):
+        from . import linear
+
+        return linear.exact_transition(net, t0, block * dt, x0)
+
+    def advance(self, net, aux, t, x, dt, block, status, tfail):
+        from . import linear
+
+        D, c = aux
+        z0 = linear.flatten(x)
+        z = z0 + (D @ z0 + c[:, None])
+        z, status, tfail = guard(t, block * dt, z0, z, status, tfail)
+        return linear.unflatten(z, x), None, aux, status, tfail
+
+
+class Diffrax(Stepper):
+    """An adaptive diffrax solver with a PID step-size controller, ``rtol``, ``atol``.
+
+    Each saved block ``[t, t + block dt]`` is one ``diffrax.diffeqsolve`` in the block's own
+    time ``s = (t' - t) / (block dt) in [0, 1]`` (errors are measured in state units, so the
+    rescaling changes nothing, and ``s``'s bounds are Python constants diffrax checks while
+    tracing); the last step size and the solver's own state (FSAL stage) carry over to the
+    next block. ``max_steps`` bounds the steps of the whole rollout (checked after each block;
+    a block itself may take up to ``max_steps``).
+
+    ``per_sample=False``: the batch is one system with one shared step size (wide vector
+    operations; the stiffest sample sets the step of all). ``True``: every sample is solved on
+    its own (``vmap``), so a failure stays with the sample that caused it.
+
+    Implicit solvers (``diffrax.Kvaerno5()``, ``diffrax.KenCarp5()``) solve a stiff arm at a
+    step set by accuracy instead of RK4's stability limit; their Newton iteration uses a dense
+    Jacobian of the solved system, so pair them with ``per_sample=True`` (``S x S`` per sample
+    instead of ``SB x SB``).
+    """
+
+    solver: Any = eqx.field(static=True)
+    rtol: Any = 1e-10
+    atol: Any = 1e-10
+    max_steps: int = eqx.field(static=True, default=100_000)
+    per_sample: bool = eqx.field(static=True, default=False)
+
+    @property
+    def name(self) -> str:
+        return f"Diffrax({type(self.solver).__name__})"
+
+    def _controller(self):
+        import diffrax
+
+        return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
+
+    def _term(self, net, t, h):
+        import diffrax
+
+        def field(s, y, args):
+            dy = net.vector_field(t + h * s, y)[0]
+            return jax.tree_util.tree_map(lambda a: h * a, dy)
+
+        return diffrax.ODETerm(field)
+
+    def _init_one(self, net, x, t0, h):
+        term = self._term(net, t0, h)
+        ctrl = self._controller()
+        err_order = self.solver.error_order(term) if hasattr(self.solver, "error_order") else None
+        tnext, cstate = ctrl.init(term, 0.0, 1.0, x, None, None, self.solver.func, err_order)
+        ds = jnp.asarray(tnext, x.q.dtype)
+        sstate = self.solver.init(term, 0.0, ds, x, None)
+        return ds, sstate, cstate, jnp.zeros((), jnp.int32)
+
+    def _solve_one(self, net, carry, t, x, h):
+        import diffrax
+
+        ds, sstate, cstate, used = carry
+        term = self._term(net, t, h)
+        sol = diffrax.diffeqsolve(
+            term, self.solver, 0.0, 1.0, ds, x,
+            saveat=diffrax.SaveAt(t1=True, solver_state=True, controller_state=True),
+            stepsize_controller=self._controller(), max_steps=self.max_steps, throw=False,
+            solver_state=sstate, controller_state=cstate,
+        )
+        steps = sol.stats["num_steps"]
+        used = used + steps
+        ok = (sol.result == diffrax.RESULTS.successful) & (used <= self.max_steps)
+        y1 = jax.tree_util.tree_map(lambda a: a[0], sol.ys)
+        # next block's first step: the mean accepted step of this one (in units of the block)
+        ds = jnp.asarray(1.0, x.q.dtype) / jnp.maximum(steps, 1).astype(x.q.dtype)
+        return (ds, sol.solver_state, sol.controller_state, used), y1, ok
+
+    def _per_sample(self, fn, *args):
+        """Run ``fn(x1, ...)`` on every sample: batch axis last in, per-sample leaves out."""
+        def one(x, *rest):
+            x = jax.tree_util.tree_map(lambda a: a[..., None], x)
+            return fn(x, *rest)
+
+        return jax.vmap(one, in_axes=(-1,) + (0,) * (len(args) - 1), out_axes=0)(*args)
+
+    def init(self, net, x0, t0, dt, block):
+        h = block * dt
+        if not self.per_sample:
+            return self._init_one(net, x0, t0, h)
+        return self._per_sample(lambda x: self._init_one(net, x, t0, h), x0)
+
+    def advance(self, net, aux, t, x, dt, block, status, tfail):
+        h = block * dt
+        if not self.per_sample:
+            aux, y1, ok = self._solve_one(net, aux, t, x, h)
+            failed = jnp.broadcast_to(~ok, status.shape)
+        else:
+            aux, y1, ok = self._per_sample(lambda xx, c: self._solve_one(net, c, t, xx, h), x, aux)
+            y1 = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1)[..., 0, :], y1)
+            failed = ~ok
+        x_new, status, tfail = guard(t, h, x, y1, status, tfail, failed)
+        return x_new, None, aux, status, tfail
+
+
+# ---------------------------------------------------------------------- the method= strings
+ADAPTIVE = ("tsit5", "dopri5", "dopri8", "kvaerno5")
+METHODS = ("rk4", "exact") + ADAPTIVE
+
+
+def diffrax_solver(name: str):
+    """The diffrax solver behind ``method=name`` (``"tsit5"``, ``"dopri5"``, ``"dopri8"``, ``"kvaerno5"``)."""
+    import diffrax
+
+    return {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
+            "kvaerno5": diffrax.Kvaerno5}[name]()
+
+
+def from_method(net: Network, method: str = "rk4", plant: str = "model", linear: bool | None = None,
+                rtol=1e-10, atol=1e-10, max_steps: int = 100_000) -> Stepper:
+    """The stepper object that ``simulate(method=..., plant=..., linear=...)`` names.
+
+    ``"rk4"`` on an affine closed loop of state size ``<= netpbc.linear.LINEAR_MAX_STATE`` maps
+    to :class:`TransitionMatrix` unless ``linear=False``; ``"kvaerno5"`` is solved per sample.
+    """
+    from . import linear as lin
+    from .reference import Constant
+
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r} is not available; use one of {METHODS} or pass a stepper object.")
+    if plant != "model":
+        if method != "rk4":
+            raise ValueError(f"plant = {plant!r} steps the physics itself: use method='rk4' (got {method!r}).")
+        return Plant(plant)
+    if method == "exact":
+        return Exact()
+    if method in ADAPTIVE:
+        return Diffrax(diffrax_solver(method), rtol, atol, int(max_steps), per_sample=method == "kvaerno5")
+    if linear is None:
+        linear = lin.is_affine(net) and net.state_size <= lin.LINEAR_MAX_STATE
+    if linear:
+        return TransitionMatrix(time_varying=not isinstance(net.reference, Constant))
+    return RK4()
