@@ -14,7 +14,7 @@ from .certify import Certificate, certify
 from .graph import Graph
 from .network import Network, State
 from .simulation import Status, Trajectory, simulate, trace_count
-from .montecarlo import sweep
+from .sweeps import sweep
 
 __version__ = "0.1.0"
 

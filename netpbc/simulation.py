@@ -19,7 +19,6 @@ from __future__ import annotations
 import enum
 import math
 import warnings
-from functools import partial
 from typing import Any
 
 import equinox as eqx
@@ -27,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_float, check_finite, float_dtype, is_concrete
+from ._checks import as_float, check_finite, is_concrete
 from .network import Network, State
 
 class Status(enum.IntEnum):

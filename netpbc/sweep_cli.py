@@ -127,7 +127,7 @@ def run(args) -> str:
 
     from . import plotting, sampling
     from .scenario import load
-    from .montecarlo import sweep
+    from .sweeps import sweep
 
     sc = load(args.scenario)
     st = _settings(sc, args)

@@ -406,7 +406,7 @@ def test_cli_sweep_writes_table_and_figure_and_resumes(tmp_path, capsys):
 
 
 def test_package_exports():
-    assert callable(npc.sweep) and npc.sweep.__module__ == "netpbc.montecarlo"
+    assert callable(npc.sweep) and npc.sweep.__module__ == "netpbc.sweeps.api"
     assert npc.sampling.grid is sampling.grid and npc.sampling.product is sampling.product
     assert npc.sampling.initial_conditions is sampling.initial_conditions
     assert "sweep" in npc.__all__ and "sampling" in npc.__all__

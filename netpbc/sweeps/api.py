@@ -1,0 +1,173 @@
+"""``sweep``: the public entry point (validation, chunking, resume, the table). See :mod:`netpbc.sweeps`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import math
+import os
+from typing import Any, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import float_dtype
+from ..network import Network
+from ..sampling import SampleSet
+from ..simulation import num_steps_for
+from .executors import _is_dask_client, _local_workers, _run_dask, _run_executor, _run_local, _width
+from .hashing import _describe, _problem_hash
+from .metrics import Metric
+from .problem import STATUS_LABELS, _Problem, _resolve, _resolve_metrics, _to_numpy
+from .store import _Store
+
+def _chunk_frame(samples: SampleSet, lo: int, hi: int, res: dict, order: Sequence[str]):
+    import pandas as pd
+
+    cols = dict(samples[lo:hi].columns())
+    cols["status"] = pd.Categorical.from_codes(np.asarray(res["status"], dtype=np.int64), categories=list(STATUS_LABELS))
+    cols["failure_time"] = np.asarray(res["failure_time"], dtype=float)
+    for name in order:
+        cols[name] = res[name]
+    df = pd.DataFrame(cols, index=pd.RangeIndex(lo, hi, name="sample"))
+    return df
+
+def _normalise(df):
+    import pandas as pd
+
+    df["status"] = pd.Categorical(df["status"].astype(str), categories=list(STATUS_LABELS))
+    df.index = pd.RangeIndex(int(df.index[0]), int(df.index[0]) + len(df), name="sample")
+    return df
+
+def sweep(
+    net: Network,
+    samples: SampleSet,
+    t_final: float = 10.0,
+    dt: float = 1e-3,
+    metrics: Sequence[str | Metric] | None = None,
+    chunk_size: int = 1024,
+    executor: Any = None,
+    out: str | os.PathLike | None = None,
+    progress: bool = True,
+    *,
+    t0: float = 0.0,
+    num_workers: int | None = None,
+    retries: int = 3,
+    rtol: float | None = None,
+    rate_rtol: float | None = None,
+    floor: float | None = None,
+):
+    """Simulate every sample and return one row of metrics per sample (see the module docstring).
+
+    Args:
+        net: the :class:`~netpbc.Network`; its gains and parameters are the defaults that the
+            samples override.
+        samples: a :class:`~netpbc.sampling.SampleSet` with at least ``q0`` (``v0`` defaults to
+            zero), plus any gains of the law and model parameters.
+        t_final: horizon (s), a whole number of steps of ``dt``.
+        dt: RK4 step (s). Never refused: samples it does not keep stable are ``diverged`` rows.
+        metrics: column names from :data:`DEFAULT_METRICS` and/or :class:`Metric` objects
+            (default: all of :data:`DEFAULT_METRICS`).
+        chunk_size: samples per jitted call (memory is ``O(chunk_size)``).
+        executor: None (this process, all cores), a ``dask.distributed.Client`` (one task per
+            chunk on its cluster) or a :class:`concurrent.futures.Executor`.
+        out: directory for resumable results (manifest + one Parquet file per chunk).
+        progress: show a progress bar (tqdm).
+        t0: initial time (s).
+        num_workers: threads of a local sweep (default: the cores this process may use).
+        retries: Dask retries of a chunk whose task raises (a lost worker's chunk is
+            rescheduled by the scheduler in any case).
+        rtol, rate_rtol, floor: the certificate's tolerances, defaults as
+            :func:`~netpbc.certify` (1e-6, 1e-8, 1e-20 in float64; 1e-4, 1e-3, 1e-8 in float32).
+
+    Returns:
+        A :class:`pandas.DataFrame` indexed by ``sample`` (0..S-1) with the sample columns,
+        ``status`` (categorical ``ok``/``diverged``/``nonfinite``), ``failure_time`` and the
+        metrics. ``df.attrs`` holds ``problem_hash``, ``chunks_computed`` and ``chunks_reused``.
+
+    Raises:
+        ValueError: a sample name the network lacks, a shape or value it refuses, a bad
+            horizon, or an ``out`` directory holding a different sweep.
+    """
+    import pandas as pd
+
+    if not isinstance(net, Network):
+        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
+    if not isinstance(samples, SampleSet):
+        raise ValueError(
+            f"samples must be a netpbc.sampling.SampleSet (e.g. sampling.initial_conditions(net, num=100)), got {type(samples).__name__}."
+        )
+    if not (isinstance(dt, (int, float, np.floating)) and math.isfinite(float(dt)) and float(dt) > 0):
+        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}.")
+    if not (isinstance(t_final, (int, float, np.floating)) and math.isfinite(float(t_final))):
+        raise ValueError(f"t_final must be a finite number of seconds, got {t_final!r}.")
+    num_steps = num_steps_for(t_final, dt)
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}.")
+    if isinstance(retries, bool) or not isinstance(retries, (int, np.integer)) or retries < 0:
+        raise ValueError(f"retries must be a non-negative integer, got {retries!r}.")
+    workers = _local_workers(num_workers)
+    if executor is not None and not (_is_dask_client(executor) or isinstance(executor, cf.Executor)):
+        hint = " (pass a Client: executor=Client(cluster))" if "Cluster" in type(executor).__name__ else ""
+        raise ValueError(
+            f"executor must be None, a dask.distributed.Client or a concurrent.futures.Executor, got {type(executor).__name__}{hint}."
+        )
+    columns, custom = _resolve_metrics(metrics)
+    kinds = _resolve(net, samples)
+    x64 = float_dtype() == jnp.float64
+    problem = _Problem(
+        net=_to_numpy(net),
+        kinds=kinds,
+        t0=float(t0),
+        dt=float(dt),
+        num_steps=int(num_steps),
+        columns=columns,
+        custom=custom,
+        x64=bool(x64),
+        rtol=float((1e-6 if x64 else 1e-4) if rtol is None else rtol),
+        rate_rtol=float((1e-8 if x64 else 1e-3) if rate_rtol is None else rate_rtol),
+        floor=float((1e-20 if x64 else 1e-8) if floor is None else floor),
+    )
+    S = len(samples)
+    C = int(min(chunk_size, S))
+    chunks = [(i, lo, min(lo + C, S)) for i, lo in enumerate(range(0, S, C))]
+    digest = _problem_hash(problem, samples, int(chunk_size))
+    order = list(columns) + [m.name for m in custom]
+
+    frames: dict[int, Any] = {}
+    store = None
+    if out is not None:
+        store = _Store(out, digest, _describe(problem, samples, int(chunk_size)), len(chunks))
+        for i, lo, hi in chunks:
+            df = store.load(i, lo, hi)
+            if df is not None:
+                frames[i] = _normalise(df)
+    todo = [c for c in chunks if c[0] not in frames]
+    reused = len(frames)
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=S, initial=sum(len(f) for f in frames.values()), disable=not progress, desc="sweep", unit="sample",
+               dynamic_ncols=True)
+    bounds = {i: (lo, hi) for i, lo, hi in chunks}
+    try:
+        if todo:
+            if executor is None:
+                width = _width(C, workers)
+                results = _run_local(problem, samples, todo, width, workers)
+            elif _is_dask_client(executor):
+                results = _run_dask(executor, problem, samples, todo, _width(C), int(retries), digest)
+            else:
+                results = _run_executor(executor, problem, samples, todo, _width(C), digest)
+            for i, res in results:
+                lo, hi = bounds[i]
+                df = _chunk_frame(samples, lo, hi, res, order)
+                if store is not None:
+                    store.write(i, df)
+                frames[i] = df
+                bar.update(hi - lo)
+    finally:
+        bar.close()
+    table = pd.concat([frames[i] for i, _, _ in chunks], axis=0) if len(chunks) > 1 else frames[0]
+    table.attrs.update({"problem_hash": digest, "chunks_computed": len(todo), "chunks_reused": reused})
+    return table
