@@ -6,8 +6,12 @@ Classical RK4 applied to ``x' = lambda x`` multiplies ``x`` by
 ``|z| = 2 sqrt 2``). :func:`max_stable_dt` linearizes one sample's closed loop (Jacobian by
 ``jax.jacfwd``) at the equilibrium ``(q_d(0), q_d'(0), zeta_d)`` and at the first initial
 condition, and returns the largest ``dt`` that keeps every eigenvalue ``lambda dt`` inside the
-region. For state sizes above ``max_dense`` the Jacobian is not formed: its spectral radius is
-estimated by power iteration on JVPs and the real-axis limit is used.
+region. The Jacobian ``(S, S)`` (``S = 2 N n (+ E n)``, 84 for a ring of six 7-joint arms) is
+one JVP of the vector field with the ``S`` tangents on the batch axis (:func:`_jacobian`: the
+compile of one batched field evaluation, no LAPACK inside XLA); its eigenvalues are computed on
+the host with numpy (small dense eigenproblems inside big XLA programs can deadlock XLA's CPU
+threads). For state sizes above ``max_dense`` the Jacobian is not formed: its spectral radius
+is estimated by power iteration on JVPs and the real-axis limit is used.
 """
 
 from __future__ import annotations
@@ -87,8 +91,25 @@ def _equilibrium(net: Network, x0: State) -> State:
 
 @jax.jit
 def _jacobian(net: Network, x: State, t):
-    f, z0 = _flat_field(net, x, t)
-    return jax.jacfwd(f)(z0)
+    """The closed loop's Jacobian ``(S, S)`` at one sample ``x`` (batch size 1), column by column.
+
+    The rollout's layout puts samples on the last axis, and the vector field acts on each
+    sample alone, so the ``S`` tangent directions ride on that axis: one JVP of the field at a
+    batch of ``S`` copies of ``x`` gives every column. The compiled program is one JVP of the
+    field (the size of one RK4 stage of a batch of ``S``), not a ``vmap`` of it, and holds no
+    linear algebra: the eigenvalues are computed on the host (numpy).
+    """
+    S = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(x))
+    xs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, a.shape[:-1] + (S,)), x)
+    eye = jnp.eye(S, dtype=x.q.dtype)
+    tangents, i = [], 0
+    for leaf in jax.tree_util.tree_leaves(x):
+        k = int(np.prod(leaf.shape[:-1]))
+        tangents.append(eye[i : i + k].reshape(leaf.shape[:-1] + (S,)))
+        i += k
+    tx = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(x), tangents)
+    _, dy = jax.jvp(lambda y: net.vector_field(t, y)[0], (xs,), (tx,))
+    return jnp.concatenate([leaf.reshape(-1, S) for leaf in jax.tree_util.tree_leaves(dy)], axis=0)
 
 
 @jax.jit

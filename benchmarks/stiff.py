@@ -1,0 +1,152 @@
+"""Stiff wrists: the implicit stepper against RK4 at equal accuracy, and check_dt at robot scale
+(issue 11, item 6).
+
+Problem: a ring of ``--agents`` arms under Slotine-Li sync (Cor. 1: Pi = 3.5, Delta = 1, K), one
+initial condition, float64, ``--t-final`` seconds. The arm is ``examples/three_link_arm.xml``
+with a very light wrist (mass ``--wrist-mass`` kg, inertia scaled with it, armature
+``--wrist-armature``), which puts a fast mode ``|lambda| ~ K / m_wrist`` into the closed loop as
+the wrists of real 7-joint arms do (RK4's step limit 2e-4 s for an iiwa14, 3e-5 s for an xarm7).
+``--xml PATH`` takes any MJCF arm instead (e.g. a 7-joint arm once the recursive kernel lands:
+``--xml iiwa14.xml --agents 6 --t-final 10``), with its own wrist.
+
+Measured, each in this process (compile excluded, best of ``--repeats``; compile reported):
+
+* ``check_dt``: :func:`netpbc.stability.max_stable_dt` at the equilibrium and the IC (the limit
+  and the fastest rate), wall time including its compile;
+* the reference: ``scipy.integrate.solve_ivp(method="Radau", rtol=atol=1e-12)`` of netpbc's
+  own vector field (jitted; its Jacobian by ``jax.jacfwd``) at the saved times;
+* RK4 at ``dt = 1e-4`` (or half the stability limit when that is smaller), and
+  ``method="kvaerno5"`` (diffrax's L-stable ESDIRK, per sample) at ``rtol = atol`` from
+  ``--tols``: max error against the reference over the saved points, and wall time.
+
+Target: Kvaerno5 reaches RK4-at-1e-4's error for less than RK4-at-1e-4's time.
+
+    python benchmarks/stiff.py                      # 3 three-link arms, 1 s, ~2 min
+    python benchmarks/stiff.py --agents 6 --t-final 10 --xml path/to/7dof.xml
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+
+import netpbc as npc  # noqa: E402
+from netpbc.network import State  # noqa: E402
+from netpbc.simulation import _prepare_state  # noqa: E402
+from netpbc.stability import max_stable_dt  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def light_wrist_xml(mass: float, armature: float) -> str:
+    """examples/three_link_arm.xml with its wrist (link 3) made light."""
+    xml = (ROOT / "examples" / "three_link_arm.xml").read_text()
+    scale = mass / 0.6
+    xml = xml.replace('<joint name="wrist" armature="0.005"/>', f'<joint name="wrist" armature="{armature:g}"/>')
+    xml = xml.replace('<inertial pos="0.2 0.02 0" mass="0.6" diaginertia="0.0002 0.008 0.008"/>',
+                      f'<inertial pos="0.2 0.02 0" mass="{mass:g}" diaginertia="{0.0002 * scale:g} {0.008 * scale:g} {0.008 * scale:g}"/>')
+    return re.sub(r"<!--.*?-->", "", xml, flags=re.S)
+
+
+def build(args):
+    model = npc.models.from_mjcf(Path(args.xml) if args.xml else light_wrist_xml(args.wrist_mass, args.wrist_armature))
+    law = npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=args.K)
+    net = npc.Network(npc.Graph.ring(args.agents), model, law, npc.reference.Sinusoid(0.3, 1.0))
+    rng = np.random.default_rng(0)
+    q0 = rng.uniform(-0.5, 0.5, (args.agents, model.dim))
+    v0 = rng.uniform(-0.3, 0.3, (args.agents, model.dim))
+    return net, q0, v0
+
+
+def timed(fn, repeats):
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    first = time.perf_counter() - t
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return out, best, first - best
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, default=3)
+    ap.add_argument("--t-final", type=float, default=1.0)
+    ap.add_argument("--save", type=float, default=0.05, help="output spacing (s)")
+    ap.add_argument("--K", type=float, default=12.0)
+    ap.add_argument("--wrist-mass", type=float, default=0.01)
+    ap.add_argument("--wrist-armature", type=float, default=1e-5)
+    ap.add_argument("--xml", default=None)
+    ap.add_argument("--tols", default="1e-6,1e-8")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--json", default=None, help="write the results here")
+    args = ap.parse_args(argv)
+    res = {"args": vars(args)}
+    t = time.perf_counter()
+    net, q0, v0 = build(args)
+    res["build_s"] = time.perf_counter() - t
+    x0, _ = _prepare_state(net, q0, v0, None)
+    t = time.perf_counter()
+    limit, rate = max_stable_dt(net, x0)
+    res["check_dt"] = {"limit_s": limit, "rate": rate, "wall_s": time.perf_counter() - t, "state_size": net.state_size}
+    print("check_dt:", res["check_dt"], flush=True)
+
+    # reference: Radau on netpbc's own vector field
+    S = net.state_size
+    f = jax.jit(lambda t, z: net.vector_field(t, State(z[: S // 2].reshape(x0.q.shape[:-1] + (1,)),
+                                                        z[S // 2:].reshape(x0.q.shape[:-1] + (1,)), None))[0])
+
+    def rhs_flat(t, z):
+        dx = f(t, jnp.asarray(z))
+        return np.concatenate([np.asarray(dx.q).ravel(), np.asarray(dx.v).ravel()])
+
+    jac = jax.jit(jax.jacfwd(lambda t, z: jnp.concatenate([a.ravel() for a in jax.tree_util.tree_leaves(f(t, z))]), argnums=1))
+    n_saves = int(round(args.t_final / args.save))
+    ts = np.arange(n_saves + 1) * args.save
+    z0 = np.concatenate([q0.ravel(), v0.ravel()])
+    t = time.perf_counter()
+    ref = solve_ivp(rhs_flat, (0.0, args.t_final), z0, method="Radau", t_eval=ts, rtol=1e-12, atol=1e-12,
+                    jac=lambda t, z: np.asarray(jac(t, jnp.asarray(z))))
+    res["reference"] = {"method": "Radau 1e-12", "wall_s": time.perf_counter() - t, "nfev": int(ref.nfev)}
+    Zref = ref.y.T  # (T, S)
+
+    def err(tr):
+        Z = np.concatenate([np.asarray(tr.q).reshape(len(ts), -1), np.asarray(tr.v).reshape(len(ts), -1)], axis=1)
+        return float(np.abs(Z - Zref).max())
+
+    rows = []
+    dt = min(1e-4, 0.5 * limit)
+    steps = int(round(args.t_final / dt))
+    dt = args.t_final / steps
+    every = int(round(args.save / dt))
+    tr, wall, comp = timed(lambda: npc.simulate(net, q0, v0, dt=dt, num_steps=every * n_saves, save_every=every,
+                                                check_dt="off"), args.repeats)
+    rows.append({"method": f"rk4 dt={dt:.3g}", "error": err(tr), "wall_s": wall, "compile_s": comp})
+    print(rows[-1], flush=True)
+    for tol in [float(x) for x in args.tols.split(",")]:
+        tr, wall, comp = timed(lambda tol=tol: npc.simulate(net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1,
+                                                            method="kvaerno5", rtol=tol, atol=tol), args.repeats)
+        rows.append({"method": f"kvaerno5 tol={tol:g}", "error": err(tr), "wall_s": wall, "compile_s": comp,
+                     "status": int(np.asarray(tr.status))})
+        print(rows[-1], flush=True)
+    res["rows"] = rows
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

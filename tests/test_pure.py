@@ -1,0 +1,193 @@
+"""The pure core: jit, grad and vmap of ``simulate`` at every batch size and for every stepper,
+gradients against central finite differences on the nonlinear path, and which changes recompile.
+
+References: central finite differences of the same (plain, un-jitted) cost for gradients; a
+plain call for jit and vmap; ``netpbc.trace_count()`` for recompilation.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import netpbc as npc
+from netpbc import steppers
+
+ROOT = Path(__file__).resolve().parent.parent
+ARM = dict(m1=np.array([2.0, 1.5, 2.5]), m2=np.array([1.5, 2.0, 1.8]), lc1=0.5, lc2=0.5, I1=0.4,
+           I2=np.array([0.4, 0.5, 0.3]))
+STEPS, DT = 8, 0.02  # small horizons: compile time dominates
+
+
+def arm_net(K=3.0):
+    return npc.Network(npc.Graph.ring(3), npc.models.TwoLinkArm(**ARM),
+                       npc.controllers.BacksteppingSync(Pi=2.0, Delta=1.0, K=K), npc.reference.Sinusoid(0.4, 1.5))
+
+
+def arm_ics(B, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-0.6, 0.6, (B, 3, 2)), rng.uniform(-0.5, 0.5, (B, 3, 2))
+
+
+def _cost(net, q0, v0, K, method):
+    tr = npc.simulate(net.replace(K=K), q0, v0, dt=DT, num_steps=STEPS, save_every=STEPS // 2, method=method,
+                      rtol=1e-11, atol=1e-11, check_dt="off")
+    return jnp.mean(jnp.sum(tr.q[..., -1, :, :] ** 2, axis=(-1, -2))) + jnp.mean(tr.storage)
+
+
+def _fd(f, x, h):
+    return (f(x + h) - f(x - h)) / (2 * h)
+
+
+@pytest.mark.parametrize("B, method", [(1, "rk4"), (128, "rk4"), (1000, "rk4"), (128, "tsit5")])
+def test_grad_through_simulate_equals_finite_differences(B, method):
+    """jax.jit(jax.grad) of a rollout cost of a ring of two-link arms w.r.t. the gain K, at batch
+    sizes 1, 128 and 1000 (128 used to raise UnexpectedTracerError: threads inside simulate),
+    equals central differences of the plain cost; the jitted value equals the plain one."""
+    net = arm_net()
+    q0, v0 = arm_ics(B)
+    f = lambda K: _cost(net, q0, v0, K, method)  # noqa: E731
+    K0 = 3.0
+    val, g = jax.jit(jax.value_and_grad(f))(K0)
+    plain = float(f(K0))
+    np.testing.assert_allclose(float(val), plain, rtol=1e-13)
+    fd = _fd(lambda k: float(f(k)), K0, 1e-4)
+    np.testing.assert_allclose(float(g), fd, rtol=2e-6 if method == "rk4" else 1e-5)
+    assert abs(float(g)) > 1e-4
+
+
+def test_vmap_over_gains_masses_and_initial_states_equals_a_loop():
+    """jax.vmap of simulate over gains, a model parameter (pendulum masses) and the initial
+    state (and of its gradient) gives the numbers of one plain call per value."""
+    net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(mass=np.ones(3)),
+                      npc.controllers.BacksteppingSync(Pi=2.0, Delta=1.0, K=3.0), npc.reference.Sinusoid(0.4, 1.5))
+    q0, v0 = arm_ics(2)
+    q0, v0 = q0[..., :1], v0[..., :1]
+    Ks = jnp.array([2.0, 3.0, 4.5])
+    m1s = jnp.array([[2.0, 1.5, 2.5], [1.0, 1.2, 3.0], [2.2, 2.2, 2.2]])
+    q0s = jnp.stack([q0, 0.5 * q0, -q0])
+
+    def run(K, m1, q):
+        n = net.replace(K=K, model=npc.models.Pendulum(mass=m1))
+        return npc.simulate(n, q, v0, dt=DT, num_steps=STEPS, save_every=STEPS, check_dt="off").q
+
+    batched = jax.vmap(run)(Ks, m1s, q0s)
+    for j in range(3):
+        np.testing.assert_allclose(np.asarray(batched[j]), np.asarray(run(Ks[j], m1s[j], q0s[j])), rtol=0, atol=1e-13)
+    grads = jax.vmap(jax.grad(lambda K, q: jnp.sum(run(K, m1s[0], q)[..., -1, :, :] ** 2)))(Ks, q0s)
+    for j in range(3):
+        one = jax.grad(lambda K: jnp.sum(run(K, m1s[0], q0s[j])[..., -1, :, :] ** 2))(Ks[j])
+        np.testing.assert_allclose(float(grads[j]), float(one), rtol=1e-12)
+
+
+@pytest.mark.parametrize("stepper", [steppers.TransitionMatrix(), steppers.Exact(), steppers.RK4()],
+                         ids=lambda s: s.name)
+def test_jit_and_grad_of_every_linear_stepper(stepper):
+    """Point masses (affine closed loop) at a batch of 128: jit equals the plain call and grad
+    w.r.t. a per-agent gain equals central differences, for each stepper."""
+    net = npc.Network(npc.Graph.ring(4), npc.models.PointMass(mass=np.array([1.0, 1.5, 0.7, 1.2]), dim=1),
+                      npc.controllers.ArtificialSpring(Pi=3.5, K=12.0, K_zeta=5.0), 0.36)
+    rng = np.random.default_rng(1)
+    q0, v0 = rng.uniform(-1, 1, (128, 4, 1)), rng.uniform(-0.5, 0.5, (128, 4, 1))
+
+    def f(Pi):
+        tr = npc.simulate(net.replace(Pi=Pi), q0, v0, dt=0.01, num_steps=20, save_every=10, method=stepper)
+        return jnp.mean(tr.storage)
+
+    Pi0 = np.array([3.5, 2.0, 4.0, 3.0])
+    val, g = jax.jit(jax.value_and_grad(f))(Pi0)
+    np.testing.assert_allclose(float(val), float(f(Pi0)), rtol=1e-13)
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = 1e-5
+        np.testing.assert_allclose(float(g[i]), _fd(lambda x: float(f(Pi0 + x * e / 1e-5)), 0.0, 1e-5), rtol=1e-7)
+
+
+def test_grad_through_an_mjcf_agent_equals_finite_differences():
+    """A ring of three examples/two_link_arm.xml agents (the MJCF kernel on the nonlinear path):
+    jit(grad) w.r.t. K and a body mass scale equals central differences (batch of 4)."""
+    model = npc.models.from_mjcf(ROOT / "examples" / "two_link_arm.xml")
+    net = npc.Network(npc.Graph.ring(3), model, npc.controllers.SlotineLiSync(Pi=2.0, Delta=1.0, K=3.0), 0.3)
+    q0, v0 = arm_ics(4, seed=2)
+    q0 = q0[..., : model.dim]
+    v0 = v0[..., : model.dim]
+
+    def f(K):
+        tr = npc.simulate(net.replace(K=K), q0, v0, dt=DT, num_steps=STEPS, save_every=STEPS, check_dt="off")
+        return jnp.mean(tr.q[..., -1, :, :] ** 2)
+
+    val, g = jax.jit(jax.value_and_grad(f))(3.0)
+    np.testing.assert_allclose(float(val), float(f(3.0)), rtol=1e-13)
+    np.testing.assert_allclose(float(g), _fd(lambda k: float(f(k)), 3.0, 1e-4), rtol=2e-6)
+
+
+def test_what_recompiles():
+    """Values (gain values, masses, dt, q0, tolerances) reuse the compiled rollout; sizes (N,
+    batch), the step count and the stepper recompile it."""
+    net = npc.Network(npc.Graph.ring(4), npc.models.Pendulum(mass=np.ones(4)),
+                      npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.1)
+    q0 = np.array([[0.1], [0.4], [-0.2], [0.3]])
+
+    def run(n=net, q=q0, dt=1e-2, steps=10, method="rk4", **kw):
+        return npc.simulate(n, q, 0 * q, dt=dt, num_steps=steps, save_every=5, method=method, check_dt="off", **kw)
+
+    run()
+    run(method="tsit5")
+    count = npc.trace_count()
+    run(net.replace(K=20.0, Pi=1.0))
+    run(net.replace(model=npc.models.Pendulum(mass=np.array([1.0, 2.0, 1.5, 0.5]))))
+    run(dt=2e-3)
+    run(q=-q0)
+    run(method="tsit5", rtol=1e-6, atol=1e-6)
+    assert npc.trace_count() == count
+    changes = [
+        lambda: run(steps=20),  # step count
+        lambda: run(q=np.stack([q0, q0])),  # batch
+        lambda: run(npc.Network(npc.Graph.ring(5), npc.models.Pendulum(mass=np.ones(5)), net.controller, 0.1),
+                    q=np.zeros((5, 1))),  # N
+        lambda: run(method="dopri5"),  # stepper
+    ]
+    for change in changes:
+        before = npc.trace_count()
+        change()
+        assert npc.trace_count() > before
+
+
+def test_sharded_over_cpu_devices_equals_one_device():
+    """netpbc.parallel: in a process given two CPU devices (use_cpu_devices before JAX starts),
+    simulate_sharded of an odd batch equals the plain call sample by sample."""
+    code = textwrap.dedent("""
+        import sys
+        import netpbc.parallel as par
+        par.use_cpu_devices(2)
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        import netpbc as npc
+        assert jax.device_count() == 2
+        net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.1)
+        rng = np.random.default_rng(0)
+        q0 = rng.uniform(-1, 1, (7, 3, 1))
+        a = npc.simulate(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
+        b = par.simulate_sharded(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
+        assert b.q.shape == a.q.shape, (a.q.shape, b.q.shape)
+        print(float(np.abs(np.asarray(a.q) - np.asarray(b.q)).max()))
+        try:
+            par.use_cpu_devices(3)
+        except RuntimeError as err:
+            print("refused:", "already initialised" in str(err))
+    """)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.strip().splitlines()
+    assert float(lines[0]) <= 1e-14
+    assert lines[1] == "refused: True"
