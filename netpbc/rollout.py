@@ -57,7 +57,6 @@ def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, bl
     B = x0.q.shape[-1]
     aux = stepper.init(net, x0, t0, dt, block)
 
-    @jax.checkpoint
     def one_block(carry, _):
         x, aux, status, tfail, k, acc = carry
         t = t0 + k.astype(dt.dtype) * dt
@@ -67,6 +66,10 @@ def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, bl
         acc, out = observe(acc, k, t, x, tau, status)
         return (x_new, aux, status_new, tfail, k + block, acc), out
 
+    if stepper.remat_block:
+        # remat: under reverse-mode AD only the block-start states are stored (with FixedStep's
+        # per-step remat: memory O(T + block), about 3 forward passes plus one backward)
+        one_block = jax.checkpoint(one_block)
     status0 = jnp.zeros((B,), jnp.int32)
     tfail0 = jnp.full((B,), jnp.inf, x0.q.dtype)
     carry = (x0, aux, status0, tfail0, jnp.zeros((), jnp.int32), acc0)

@@ -27,7 +27,7 @@ The contract (what :func:`netpbc.rollout.drive` calls):
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -95,7 +95,13 @@ def guard(t, dt, x_old, x_new, status, tfail, failed=None):
 
 # ---------------------------------------------------------------------- the stepper interface
 class Stepper(eqx.Module):
-    """Base class of the steppers (see the module docstring for the contract)."""
+    """Base class of the steppers (see the module docstring for the contract).
+
+    ``remat_block``: the driver wraps each block in ``jax.checkpoint`` (reverse mode stores
+    block-start states only); False for steppers that checkpoint themselves (diffrax's adjoint).
+    """
+
+    remat_block: ClassVar[bool] = True
 
     def init(self, net: Network, x0: State, t0, dt, block: int) -> Any:
         """Precomputation before the first block (default: nothing)."""
@@ -246,6 +252,7 @@ class Diffrax(Stepper):
     instead of ``SB x SB``).
     """
 
+    remat_block: ClassVar[bool] = False  # diffrax's RecursiveCheckpointAdjoint checkpoints the solve
     solver: Any = eqx.field(static=True)
     rtol: Any = 1e-10
     atol: Any = 1e-10

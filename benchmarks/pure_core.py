@@ -1,0 +1,158 @@
+"""Throughput of the pure core against the threaded one it replaced (issue 12, item 1).
+
+Before: ``simulate`` split a batch of 128+ samples over one Python thread per core inside the
+call (``workers``). Now ``simulate`` is one pure JAX program (one core's worth of XLA CPU
+work), and several cores come from an explicit layer: :func:`netpbc.parallel.simulate_sharded`
+in a process with one CPU device per core (``netpbc.parallel.use_cpu_devices``), or the sweep's
+executor (threads over devices, unchanged).
+
+Each measurement runs in a fresh process (``--impl``): ``old`` imports the tree of commit
+``--old`` (default a5d71fd, extracted with ``git archive`` into a temporary directory) and calls
+``simulate`` with its default ``workers`` (all cores); ``new`` is this checkout's ``simulate``
+(one device); ``new-sharded`` is ``simulate_sharded`` over ``--devices`` CPU devices. Old and
+new alternate ``--repeats`` times (the machine may be shared: compare within a round); each
+process reports the best of 3 timed calls after one compiling call. Throughput =
+trajectories per second of wall time, compile excluded.
+
+Cases (float64):
+
+* ``pm``: the paper's Section 5 ring of six point masses, Prop. 1, 4096 samples, 2 s at
+  dt = 1e-3, saved every 0.1 s (the transition-matrix stepper);
+* ``pm-sparse``: the same with ``linear=False`` (the RK4 stepper);
+* ``arms``: six unequal TwoLinkArms on a ring, Prop. 2, sinusoid, 1024 samples, 1 s at 1e-3;
+* ``arms-tsit5``: the same with ``method="tsit5"``, rtol = atol = 1e-8;
+* ``sweep``: ``netpbc.sweep`` of 2048 point-mass samples, 1 s at 1e-3, all default metrics.
+
+    python benchmarks/pure_core.py                   # all cases, 2 rounds, ~6 min on 2 cores
+    python benchmarks/pure_core.py --cases arms --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CASES = ("pm", "pm-sparse", "arms", "arms-tsit5", "sweep")
+
+
+def worker(case: str, impl: str, devices: int) -> dict:
+    if impl == "new-sharded":
+        import netpbc.parallel as par
+
+        par.use_cpu_devices(devices)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import netpbc as npc
+
+    rng = np.random.default_rng(0)
+    if case.startswith("pm") or case == "sweep":
+        net = npc.Network(npc.Graph.ring(6), npc.models.PointMass(dim=1),
+                          npc.controllers.ArtificialSpring(Pi=3.5, K=12.0, K_zeta=5.0, zeta_d=0.05), 0.36)
+        B, tf, every, kw = 4096, 2.0, 100, ({"linear": False} if case == "pm-sparse" else {})
+        q0, v0 = rng.uniform(-1, 1, (B, 6, 1)), rng.uniform(-0.5, 0.5, (B, 6, 1))
+    else:
+        m1 = np.array([1.0, 1.3, 0.8, 1.1, 1.2, 0.9])
+        model = npc.models.TwoLinkArm(m1=m1, m2=0.8 * m1, lc1=0.5, lc2=0.45, I1=0.1 * m1, I2=0.07 * m1)
+        net = npc.Network(npc.Graph.ring(6), model, npc.controllers.BacksteppingSync(Pi=3.5, Delta=1.0, K=12.0),
+                          npc.reference.Sinusoid(0.5, 1.0))
+        B, tf, every = 1024, 1.0, 100
+        kw = {"method": "tsit5", "rtol": 1e-8, "atol": 1e-8} if case == "arms-tsit5" else {}
+        q0, v0 = rng.uniform(-1, 1, (B, 6, 2)), rng.uniform(-0.5, 0.5, (B, 6, 2))
+    if case == "sweep":
+        from netpbc import sampling
+
+        samples = sampling.initial_conditions(net, num=2048, seed=0)
+        call = lambda: npc.sweep(net, samples, t_final=1.0, dt=1e-3, progress=False)  # noqa: E731
+        B = 2048
+    elif impl == "new-sharded":
+        import netpbc.parallel as par
+
+        call = lambda: par.simulate_sharded(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
+    else:
+        call = lambda: npc.simulate(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
+    t = time.perf_counter()
+    jax.block_until_ready(call())
+    first = time.perf_counter() - t
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        jax.block_until_ready(call())
+        best = min(best, time.perf_counter() - t)
+    return {"case": case, "impl": impl, "traj_per_s": B / best, "wall_s": best, "compile_s": first - best,
+            "devices": jax.device_count()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--devices", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--old", default="a5d71fd")
+    ap.add_argument("--worker", nargs=2, metavar=("CASE", "IMPL"))
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args(argv)
+    if args.worker:
+        print("RESULT " + json.dumps(worker(*args.worker, args.devices)), flush=True)
+        return
+    old = Path(tempfile.mkdtemp(prefix="netpbc-old-"))
+    subprocess.run(f"git -C {ROOT} archive {args.old} netpbc | tar -x -C {old}", shell=True, check=True)
+    res: dict = {}
+    for case in args.cases.split(","):
+        for _ in range(args.repeats):
+            for impl in ("old", "new", "new-sharded"):
+                if case == "sweep" and impl == "new-sharded":
+                    continue
+                env = dict(os.environ, EQX_ON_ERROR="nan", PYTHONPATH=str(old if impl == "old" else ROOT))
+                out = subprocess.run([sys.executable, __file__, "--worker", case, impl, "--devices", str(args.devices)],
+                                     capture_output=True, text=True, env=env, cwd=str(ROOT))
+                line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+                if not line:
+                    print(case, impl, "FAILED", out.stderr[-1500:], flush=True)
+                    continue
+                r = json.loads(line[0][7:])
+                print(r, flush=True)
+                res.setdefault((case, impl), []).append(r)
+    rows = ["| case | implementation | devices | trajectories/s (median of rounds) | compile (s) | vs old |",
+            "|---|---|---|---|---|---|"]
+    for case in args.cases.split(","):
+        base = res.get((case, "old"))
+        b = statistics.median(r["traj_per_s"] for r in base) if base else None
+        for impl in ("old", "new", "new-sharded"):
+            rs = res.get((case, impl))
+            if not rs:
+                continue
+            tp = statistics.median(r["traj_per_s"] for r in rs)
+            label = {"old": f"old `simulate` ({args.old}, threads inside, default workers)", "new": "new `simulate` (pure, one device)",
+                     "new-sharded": "new `parallel.simulate_sharded`"}[impl]
+            if case == "sweep":
+                label = {"old": f"old `sweep` ({args.old})", "new": "new `sweep` (driver, same thread executor)"}[impl]
+            rows.append(f"| {case} | {label} | {rs[0]['devices']} | {tp:,.0f} | {statistics.median(r['compile_s'] for r in rs):.1f} | "
+                        f"{'' if b is None else f'{tp / b:.2f}x'} |")
+    table = "\n".join(rows)
+    print(table)
+    if not args.no_write:
+        p = ROOT / "benchmarks" / "RESULTS.md"
+        text = p.read_text()
+        block = ("<!-- pure_core:start -->\n" + "Written by `benchmarks/pure_core.py` (" + time.strftime("%Y-%m-%d") +
+                 f", {os.cpu_count()} cores, shared machine).\n\n" + table + "\n<!-- pure_core:end -->")
+        if "<!-- pure_core:start -->" in text:
+            a, rest = text.split("<!-- pure_core:start -->", 1)
+            text = a + block + rest.split("<!-- pure_core:end -->", 1)[1]
+        else:
+            text = text.rstrip() + "\n\n## Pure core: throughput against the threaded simulate\n\n" + block + "\n"
+        p.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
