@@ -35,7 +35,9 @@ Methods (peers written here, in the most natural way for each):
   step size) and *vmapped*: ``jax.vmap`` of a per-trajectory solve; Tsit5 and Dopri8.
 * ``netpbc``: ``npc.simulate`` with ``method="exact"``, ``"rk4"``, ``"tsit5"`` (arms: ``"tsit5"``;
   ``--netpbc-methods`` selects others, e.g. ``"rk4,dopri5,dopri8"``), default ``workers``
-  (all cores), ``check_dt="off"``; the winner is also timed on one core (``workers=1``).
+  ``check_dt="off"`` (all cores when the process has one CPU device per core: run with
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=2``; older checkouts: default ``workers``);
+  the winner is also timed on one core (``workers=1``) where the checkout has ``workers``.
 
 Wall times exclude compilation (the "first call" column has it); each is the best of up to 3 calls.
 CPU/wall is the number of cores a method kept busy. Writes its tables between
@@ -769,20 +771,26 @@ def profile_arms(case: Case, results, log, B: int = 1000) -> dict:
         out[name] = {"us_per_call": w * 1e6, "ns_per_agent": w / (B * N) * 1e9,
                      "flop_per_agent": cost["flops"] / (B * N), "transcendentals_per_agent": cost["transcendentals"] / (B * N),
                      "bytes_per_agent": cost["bytes accessed"] / (B * N), "kernels": txt[txt.index("ENTRY"):].count(" fusion(")}
-    # adaptive steps at each solver's chosen setting
+    # adaptive steps at each solver's chosen setting: a diffrax solve of the same problem as
+    # netpbc's shared-step Diffrax stepper (one system, batch last), which reports them
     try:
-        from netpbc.adaptive import rollout_adaptive
+        import diffrax
+
         from netpbc.simulation import _prepare_state
+        from netpbc.steppers import diffrax_solver
 
         x0, _ = _prepare_state(net, case.q0[:B], case.v0[:B], None)
         for r in results:
             if r["family"] == "netpbc" and r["kind"] == "adaptive" and r.get("setting_value"):
                 meth = r["label"].split('"')[1]
                 tol = r["setting_value"]
-                _, _, steps = rollout_adaptive(net, x0, jnp.asarray(0.0), jnp.asarray(H), case.T - 1, meth, tol, tol, 100000)
-                r["steps"] = int(np.asarray(steps))
+                term = diffrax.ODETerm(lambda t, y, a: net.vector_field(t, y)[0])
+                sol = diffrax.diffeqsolve(term, diffrax_solver(meth), 0.0, H * (case.T - 1), H, x0,
+                                          stepsize_controller=diffrax.PIDController(rtol=tol, atol=tol),
+                                          max_steps=100000, throw=False)
+                r["steps"] = int(np.asarray(sol.stats["num_steps"]))
                 out[f"steps_{meth}"] = r["steps"]
-    except Exception as exc:  # noqa: BLE001 -- internal API, profile only
+    except Exception as exc:  # noqa: BLE001 -- profile only
         out["steps_error"] = f"{type(exc).__name__}: {exc}"[:100]
     log(f"  profile arms: {out}")
     return out

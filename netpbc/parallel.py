@@ -7,11 +7,13 @@ batch over CPU devices:
    array is created): :func:`use_cpu_devices` (``jax.config.update("jax_num_cpu_devices", n)``),
    or ``XLA_FLAGS=--xla_force_host_platform_device_count=n`` in the environment, or
    ``python -m netpbc ... --cpu-devices n``; netpbc never does this on import;
-2. call :func:`simulate_sharded`: the batch axis of ``q0, v0`` is sharded over the devices
-   (``jax.sharding.NamedSharding``), and XLA's partitioner runs each device's share of the one
-   jitted rollout on its own core. Every sample's trajectory is the one of a plain
-   ``simulate`` call (fixed-step steppers act per sample; adaptive ones share the step size
-   over the whole batch, as they do unsharded).
+2. then ``simulate`` (``shard=None``, the default) splits the batch axis over the devices
+   (:func:`shard_state`) and each device runs the jitted rollout on its share with no
+   communication (:func:`per_device`, ``jax.shard_map``). Every sample's trajectory is the one
+   of an unsharded call for every fixed-step and per-sample stepper. A shared-step adaptive
+   solve (``Diffrax(per_sample=False)``) is sharded only with ``shard=True``
+   (:func:`simulate_sharded`): then each device's share has its own step size, so samples
+   agree with the unsharded call to the tolerance, not to round-off.
 
 The sweep (:func:`netpbc.sweep`) has its own explicit executors (threads over devices, Dask).
 """
@@ -54,6 +56,48 @@ def use_cpu_devices(n: int | None = None) -> int:
     return int(n)
 
 
+def _last(a):
+    from jax.sharding import PartitionSpec
+
+    return PartitionSpec(*([None] * (a.ndim - 1)), "batch")
+
+
+def shard_state(x0, shard: bool | None = None):
+    """Pad and place a batch-last rollout state ``x0`` (leaves ``(..., B)``) over the process's
+    CPU devices; returns ``(x0, B, mesh)`` (``B`` the batch before padding, ``mesh`` None when
+    not sharded).
+
+    Not sharded (``x0`` returned as it is): one device, ``shard=False``, a batch smaller than
+    twice the device count, traced leaves (inside a user's ``jit``/``grad``/``vmap``, where the
+    caller's program decides placement), or a backend other than CPU. Padding repeats sample 0.
+    """
+    from jax.sharding import Mesh, NamedSharding
+
+    from ._checks import is_concrete
+
+    B = x0.q.shape[-1]
+    if shard is False or jax.default_backend() != "cpu" or not is_concrete(x0):
+        return x0, B, None
+    devices = jax.local_devices()
+    d = len(devices)
+    if d < 2 or B < 2 * d:
+        return x0, B, None
+    pad = (-B) % d
+    if pad:
+        x0 = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1), x0)
+    mesh = Mesh(np.array(devices), ("batch",))
+    return jax.tree_util.tree_map(lambda a: jax.device_put(a, NamedSharding(mesh, _last(a))), x0), B, mesh
+
+
+def per_device(fn, x0, mesh):
+    """``fn(x0)`` with every device running ``fn`` on its own share of the batch (``shard_map``:
+    no communication between devices). ``fn`` maps a batch-last state to a pytree of batch-last
+    arrays; the outputs are joined along their last axis."""
+    out_shape = jax.eval_shape(fn, x0)
+    return jax.shard_map(fn, mesh=mesh, in_specs=(jax.tree_util.tree_map(_last, x0),),
+                         out_specs=jax.tree_util.tree_map(_last, out_shape), check_vma=False)(x0)
+
+
 def batch_sharding(devices=None):
     """A ``NamedSharding`` that splits axis 0 over ``devices`` (default: all local devices)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -75,24 +119,17 @@ def shard_batch(x: Any, devices=None) -> tuple[jax.Array, int]:
     return jax.device_put(x, sharding), B
 
 
-def simulate_sharded(net, q0, v0, *args, devices=None, **kwargs):
-    """:func:`netpbc.simulate` with the batch ``q0, v0: (B, N, n)`` sharded over CPU devices.
+def simulate_sharded(net, q0, v0, *args, **kwargs):
+    """:func:`netpbc.simulate` with its batch sharded over the process's CPU devices (what
+    ``simulate`` does by default, ``shard=None``, whenever the process has several); refuses to
+    run on a single device so a benchmark or a script cannot silently use one core.
 
-    Same arguments and result as ``simulate`` (one batch axis); with one device it is
-    ``simulate``. Returns a :class:`~netpbc.Trajectory` of batch ``(B,)``.
+    Raises:
+        RuntimeError: the process has one device (call :func:`use_cpu_devices` first).
     """
     from .simulation import simulate
 
-    devices = list(jax.local_devices() if devices is None else devices)
-    q0, v0 = np.asarray(q0), np.asarray(v0)
-    q0, v0 = np.broadcast_arrays(q0, v0)
-    if q0.ndim != 3:
-        raise ValueError(f"q0 has shape {q0.shape}; simulate_sharded takes one batch axis: (B, N, n).")
-    if len(devices) == 1:
-        return simulate(net, q0, v0, *args, **kwargs)
-    q, B = shard_batch(q0, devices)
-    v, _ = shard_batch(v0, devices)
-    if kwargs.get("zeta0") is not None and np.ndim(kwargs["zeta0"]) == 3:
-        kwargs["zeta0"], _ = shard_batch(kwargs["zeta0"], devices)
-    traj = simulate(net, q, v, *args, **kwargs)
-    return traj[:B] if q.shape[0] != B else traj
+    if jax.local_device_count() < 2:
+        raise RuntimeError("simulate_sharded: this process has one device; call netpbc.parallel.use_cpu_devices(n) "
+                           "before JAX starts, or set XLA_FLAGS=--xla_force_host_platform_device_count=n.")
+    return simulate(net, q0, v0, *args, shard=True, **kwargs)

@@ -187,14 +187,16 @@ def simulate(
     max_steps: int = 100_000,
     linear: bool | None = None,
     stepper: Stepper | None = None,
+    shard: bool | None = None,
 ) -> Trajectory:
     """Simulate the closed loop from a batch of initial conditions in one jitted call.
 
     A pure JAX function of its array arguments: ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (over
     gains, model parameters, initial states) apply at every batch size and for every stepper and
     give the numbers of a plain call. Multi-core throughput comes from outside it: shard the
-    batch over CPU devices (:func:`netpbc.parallel.simulate_sharded`) or run batches on an
-    executor (the sweep's).
+    batch over CPU devices (give the process several, :func:`netpbc.parallel.use_cpu_devices`
+    or ``XLA_FLAGS``, and ``simulate`` shards a concrete batch over them) or run batches on
+    an executor (the sweep's).
 
     Args:
         net: the :class:`~netpbc.Network`.
@@ -232,6 +234,11 @@ def simulate(
         rtol, atol, max_steps: tolerances and step budget of the adaptive methods.
         linear: None (auto), True or False: use the transition-matrix rollout of ``"rk4"``.
         stepper: a stepper object (same as passing it as ``method``).
+        shard: None (default): split a concrete batch of at least two samples per device over
+            the process's CPU devices when it has several, each device running its share
+            (:mod:`netpbc.parallel`; same numbers as unsharded), except a shared-step adaptive
+            solve; True: also that one (each device's share then has its own step size);
+            False: never.
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
@@ -291,8 +298,16 @@ def simulate(
             if check_dt == "raise":
                 raise ValueError(msg)
             warnings.warn(msg, stacklevel=2)
-    run = trajectory_with_fallback if isinstance(stepper, Diffrax) and not stepper.per_sample else trajectory
-    xs, taus, Ss, status, tfail = run(stepper, net, x0, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))
+    from .parallel import per_device, shard_state
+
+    shared_step = isinstance(stepper, Diffrax) and not stepper.per_sample
+    x0, B, mesh = shard_state(x0, (shard is True) if shared_step else shard)
+    run = trajectory_with_fallback if shared_step else trajectory
+    go = lambda x: run(stepper, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
+    out = go(x0) if mesh is None else per_device(go, x0, mesh)
+    if x0.q.shape[-1] != B:  # drop the padding of a sharded batch
+        out = jax.tree_util.tree_map(lambda a: a[..., :B], out)
+    xs, taus, Ss, status, tfail = out
     T = num_steps // save_every + 1
     t = jnp.asarray(t0, dtype) + jnp.arange(T, dtype=dtype) * save_every * dt_arr
     return Trajectory(

@@ -74,6 +74,9 @@ def register(subparsers, add_common) -> None:
     p.add_argument("--dt", type=float, default=None, help="RK4 step in s (default: [sweep] or [simulation])")
     p.add_argument("--chunk-size", type=int, default=None, help="samples per jitted chunk (default 1024)")
     p.add_argument("--workers", type=int, default=None, help="threads of a local sweep (default: all cores)")
+    p.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                   help="give this process N CPU devices before JAX starts (netpbc.parallel.use_cpu_devices); "
+                        "the local sweep's threads spread over them")
     add_common(p, out_default="sweep")
     p.set_defaults(func=run)
 
@@ -129,6 +132,10 @@ def run(args) -> str:
     from .scenario import load
     from .sweeps import sweep
 
+    if getattr(args, "cpu_devices", None):
+        from .parallel import use_cpu_devices
+
+        use_cpu_devices(args.cpu_devices)
     sc = load(args.scenario)
     st = _settings(sc, args)
     out = Path(args.out)

@@ -175,7 +175,7 @@ def test_sharded_over_cpu_devices_equals_one_device():
         net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.1)
         rng = np.random.default_rng(0)
         q0 = rng.uniform(-1, 1, (7, 3, 1))
-        a = npc.simulate(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
+        a = npc.simulate(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5, shard=False)
         b = par.simulate_sharded(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
         assert b.q.shape == a.q.shape, (a.q.shape, b.q.shape)
         print(float(np.abs(np.asarray(a.q) - np.asarray(b.q)).max()))

@@ -63,3 +63,29 @@ def test_kvaerno5_matches_radau_on_a_stiff_ring():
                     rtol=1e-12, atol=1e-12)
     Z = np.concatenate([np.asarray(tr.q).reshape(7, -1), np.asarray(tr.v).reshape(7, -1)], axis=1)
     np.testing.assert_allclose(Z, ref.y.T, rtol=0, atol=1e-6)
+
+
+def test_check_dt_on_a_ring_of_six_mjcf_arms():
+    """max_stable_dt of six examples/three_link_arm.xml arms (state size 36) finishes (one batched
+    JVP of the field, eigenvalues on the host) and its fastest rate equals that of a central
+    finite-difference Jacobian of the jitted vector field."""
+    from pathlib import Path
+
+    from netpbc.network import State
+    from netpbc.stability import _equilibrium, closed_loop_eigenvalues
+
+    model = npc.models.from_mjcf(Path(__file__).resolve().parent.parent / "examples" / "three_link_arm.xml")
+    net = npc.Network(npc.Graph.ring(6), model, npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.2)
+    rng = np.random.default_rng(0)
+    q0 = rng.uniform(-0.5, 0.5, (6, 3))
+    x0, _ = _prepare_state(net, q0, 0 * q0, None)
+    limit, rate = max_stable_dt(net, x0)
+    assert np.isfinite(limit) and limit > 0
+    x = _equilibrium(net, x0)
+    lam = closed_loop_eigenvalues(net, x)
+    f = jax.jit(lambda z: jnp.concatenate([a.ravel() for a in jax.tree_util.tree_leaves(
+        net.vector_field(0.0, State(z[:18].reshape(6, 3, 1), z[18:].reshape(6, 3, 1), None))[0])]))
+    z0 = np.concatenate([np.asarray(x.q).ravel(), np.asarray(x.v).ravel()])
+    h = 1e-6
+    J = np.stack([(np.asarray(f(z0 + h * e)) - np.asarray(f(z0 - h * e))) / (2 * h) for e in np.eye(36)], axis=1)
+    np.testing.assert_allclose(np.sort(np.abs(lam)), np.sort(np.abs(np.linalg.eigvals(J))), rtol=1e-5)

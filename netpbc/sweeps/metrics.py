@@ -78,7 +78,7 @@ class Observation:
 
     @cached_property
     def storage_rate(self) -> jax.Array:
-        """The law's closed form of ``dS/dt`` (NOTES.md), ``(B,)``."""
+        """The law's closed form of ``dS/dt`` (docs/THEORY.md, one section per law), ``(B,)``."""
         return self.net.storage_rate(self.t, self.x)
 
     @cached_property
