@@ -93,6 +93,7 @@ def main(argv=None):
     ap.add_argument("--tols", default="1e-6,1e-8")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (stiff block)")
     args = ap.parse_args(argv)
     res = {"args": vars(args)}
     t = time.perf_counter()
@@ -143,9 +144,33 @@ def main(argv=None):
                      "status": int(np.asarray(tr.status))})
         print(rows[-1], flush=True)
     res["rows"] = rows
+    if args.write:
+        write_block(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     print(json.dumps(res, indent=2))
+
+
+def write_block(res):
+    a = res["args"]
+    c = res["check_dt"]
+    arm = a["xml"] or f"three_link_arm.xml, wrist {a['wrist_mass']:g} kg, armature {a['wrist_armature']:g}"
+    lines = [f"Written by `benchmarks/stiff.py` ({time.strftime('%Y-%m-%d')}): ring of {a['agents']} arms ({arm}), "
+             f"Cor. 1 (K = {a['K']:g}), {a['t_final']:g} s, one initial condition, outputs every {a['save']:g} s. "
+             f"check_dt: RK4 limit {c['limit_s']:.3g} s (fastest rate {c['rate']:.3g} 1/s), {c['wall_s']:.1f} s "
+             f"including its compile (state size {c['state_size']}). Reference: Radau, rtol = atol = 1e-12.", "",
+             "| method | max error vs Radau | wall (s) | compile (s) |", "|---|---|---|---|"]
+    for r in res["rows"]:
+        lines.append(f"| {r['method']} | {r['error']:.2e} | {r['wall_s']:.3f} | {r['compile_s']:.1f} |")
+    block = "<!-- stiff:start -->\n" + "\n".join(lines) + "\n<!-- stiff:end -->"
+    p = ROOT / "benchmarks" / "RESULTS.md"
+    text = p.read_text()
+    if "<!-- stiff:start -->" in text:
+        head, rest = text.split("<!-- stiff:start -->", 1)
+        text = head + block + rest.split("<!-- stiff:end -->", 1)[1]
+    else:
+        text = text.rstrip() + "\n\n## Stiff wrists: implicit Kvaerno5 against RK4\n\n" + block + "\n"
+    p.write_text(text)
 
 
 if __name__ == "__main__":

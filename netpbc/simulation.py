@@ -16,6 +16,7 @@ operation acts per sample), and its saved values after the failure are NaN.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import warnings
@@ -302,9 +303,16 @@ def simulate(
 
     shared_step = isinstance(stepper, Diffrax) and not stepper.per_sample
     x0, B, mesh = shard_state(x0, (shard is True) if shared_step else shard)
-    run = trajectory_with_fallback if shared_step else trajectory
-    go = lambda x: run(stepper, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
+    # a shared-step adaptive solve in which a sample failed is solved again sample by sample:
+    # decided on the host for a concrete call (compiles the per-sample solve only when needed),
+    # by lax.cond inside the program when traced (jit, grad, vmap): the same numbers either way
+    concrete = is_concrete((net, x0, dt_arr))
+    run = trajectory_with_fallback if shared_step and not concrete else trajectory
+    go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
     out = go(x0) if mesh is None else per_device(go, x0, mesh)
+    if shared_step and concrete and not bool(np.all(np.asarray(out[3]) == 0)):
+        alone = dataclasses.replace(stepper, per_sample=True)
+        out = go(x0, alone) if mesh is None else per_device(lambda x: go(x, alone), x0, mesh)
     if x0.q.shape[-1] != B:  # drop the padding of a sharded batch
         out = jax.tree_util.tree_map(lambda a: a[..., :B], out)
     xs, taus, Ss, status, tfail = out

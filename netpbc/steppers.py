@@ -137,6 +137,10 @@ class FixedStep(Stepper):
             tau_keep = jnp.where(j == 0, tau, tau_keep)
             return (x_new, status, tfail, tau_keep), None
 
+        if block == 1:  # the sweep's per-step blocks: no inner loop
+            x_new, tau = self.step(net, aux, t, x, dt)
+            x_new, status, tfail = guard(t, dt, x, x_new, status, tfail)
+            return x_new, tau, aux, status, tfail
         carry = (x, status, tfail, jnp.zeros_like(x.q))
         (x, status, tfail, tau), _ = jax.lax.scan(one, carry, jnp.arange(block))
         return x, tau, aux, status, tfail

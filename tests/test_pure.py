@@ -38,6 +38,10 @@ def arm_ics(B, seed=0):
 
 
 def _cost(net, q0, v0, K, method):
+    if method == "tsit5-per-sample":  # the adaptive stepper, one solve per sample
+        import diffrax
+
+        method = steppers.Diffrax(diffrax.Tsit5(), 1e-11, 1e-11, per_sample=True)
     tr = npc.simulate(net.replace(K=K), q0, v0, dt=DT, num_steps=STEPS, save_every=STEPS // 2, method=method,
                       rtol=1e-11, atol=1e-11, check_dt="off")
     return jnp.mean(jnp.sum(tr.q[..., -1, :, :] ** 2, axis=(-1, -2))) + jnp.mean(tr.storage)
@@ -47,11 +51,13 @@ def _fd(f, x, h):
     return (f(x + h) - f(x - h)) / (2 * h)
 
 
-@pytest.mark.parametrize("B, method", [(1, "rk4"), (128, "rk4"), (1000, "rk4"), (128, "tsit5")])
+@pytest.mark.parametrize("B, method", [(1, "rk4"), (128, "rk4"), (1000, "rk4"), (128, "tsit5-per-sample")])
 def test_grad_through_simulate_equals_finite_differences(B, method):
     """jax.jit(jax.grad) of a rollout cost of a ring of two-link arms w.r.t. the gain K, at batch
     sizes 1, 128 and 1000 (128 used to raise UnexpectedTracerError: threads inside simulate),
-    equals central differences of the plain cost; the jitted value equals the plain one."""
+    equals central differences of the plain cost; the jitted value equals the plain one. The
+    adaptive case solves per sample (the shared-step solve under jit is the same driver plus a
+    lax.cond, exercised by test_jit_of_a_shared_step_adaptive_solve_with_a_failing_sample)."""
     net = arm_net()
     q0, v0 = arm_ics(B)
     f = lambda K: _cost(net, q0, v0, K, method)  # noqa: E731
@@ -62,6 +68,21 @@ def test_grad_through_simulate_equals_finite_differences(B, method):
     fd = _fd(lambda k: float(f(k)), K0, 1e-4)
     np.testing.assert_allclose(float(g), fd, rtol=2e-6 if method == "rk4" else 1e-5)
     assert abs(float(g)) > 1e-4
+
+
+def test_jit_of_a_shared_step_adaptive_solve_with_a_failing_sample():
+    """Under jit the re-solve of a failed shared-step solve is a lax.cond inside the program: the
+    jitted call gives the plain call's numbers, the failing sample flagged alone."""
+    net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.0)
+    q0 = np.array([[[0.1], [0.2], [0.3]], [[0.2], [0.1], [-0.1]], [[0.3], [0.0], [0.1]]])
+    v0 = np.zeros_like(q0)
+    v0[2, 0, 0] = 300.0  # needs many more steps than the budget allows
+    run = lambda q: npc.simulate(net, q, v0, t_final=1.0, dt=0.1, save_every=1, method="tsit5", rtol=1e-8,  # noqa: E731
+                                 atol=1e-8, max_steps=65)
+    plain = run(q0)
+    jitted = jax.jit(run)(q0)
+    assert list(np.asarray(plain.status)) == [0, 0, 1] and list(np.asarray(jitted.status)) == [0, 0, 1]
+    np.testing.assert_array_equal(np.asarray(jitted.q), np.asarray(plain.q))
 
 
 def test_vmap_over_gains_masses_and_initial_states_equals_a_loop():
