@@ -7,13 +7,14 @@ batch over CPU devices:
    array is created): :func:`use_cpu_devices` (``jax.config.update("jax_num_cpu_devices", n)``),
    or ``XLA_FLAGS=--xla_force_host_platform_device_count=n`` in the environment, or
    ``python -m netpbc ... --cpu-devices n``; netpbc never does this on import;
-2. then ``simulate`` (``shard=None``, the default) splits the batch axis over the devices
-   (:func:`shard_state`) and each device runs the jitted rollout on its share with no
-   communication (:func:`per_device`, ``jax.shard_map``). Every sample's trajectory is the one
-   of an unsharded call for every fixed-step and per-sample stepper. A shared-step adaptive
-   solve (``Diffrax(per_sample=False)``) is sharded only with ``shard=True``
-   (:func:`simulate_sharded`): then each device's share has its own step size, so samples
-   agree with the unsharded call to the tolerance, not to round-off.
+2. then ``simulate`` (``shard=None``, the default) places the batch axis of the rollout state
+   sharded over the devices (:func:`shard_state`, ``jax.sharding.NamedSharding``) and XLA's
+   partitioner runs each device's share of the one jitted rollout on its own core; fixed-step
+   and per-sample steppers act on each sample alone, so the program needs no communication and
+   every sample's trajectory is the unsharded one. A shared-step adaptive solve
+   (``Diffrax(per_sample=False)``) needs the devices to agree on every step (an all-reduce
+   per step, slower than one device on a small machine): it is sharded only with ``shard=True``
+   (:func:`simulate_sharded`), with the unsharded numbers.
 
 The sweep (:func:`netpbc.sweep`) has its own explicit executors (threads over devices, Dask).
 """
@@ -87,15 +88,6 @@ def shard_state(x0, shard: bool | None = None):
         x0 = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1), x0)
     mesh = Mesh(np.array(devices), ("batch",))
     return jax.tree_util.tree_map(lambda a: jax.device_put(a, NamedSharding(mesh, _last(a))), x0), B, mesh
-
-
-def per_device(fn, x0, mesh):
-    """``fn(x0)`` with every device running ``fn`` on its own share of the batch (``shard_map``:
-    no communication between devices). ``fn`` maps a batch-last state to a pytree of batch-last
-    arrays; the outputs are joined along their last axis."""
-    out_shape = jax.eval_shape(fn, x0)
-    return jax.shard_map(fn, mesh=mesh, in_specs=(jax.tree_util.tree_map(_last, x0),),
-                         out_specs=jax.tree_util.tree_map(_last, out_shape), check_vma=False)(x0)
 
 
 def batch_sharding(devices=None):

@@ -235,11 +235,11 @@ def simulate(
         rtol, atol, max_steps: tolerances and step budget of the adaptive methods.
         linear: None (auto), True or False: use the transition-matrix rollout of ``"rk4"``.
         stepper: a stepper object (same as passing it as ``method``).
-        shard: None (default): split a concrete batch of at least two samples per device over
-            the process's CPU devices when it has several, each device running its share
-            (:mod:`netpbc.parallel`; same numbers as unsharded), except a shared-step adaptive
-            solve; True: also that one (each device's share then has its own step size);
-            False: never.
+        shard: None (default): shard a concrete batch of at least two samples per device over
+            the process's CPU devices when it has several (:mod:`netpbc.parallel`; the same
+            numbers as unsharded), except a shared-step adaptive solve, whose step-size
+            control would need the devices to agree at every step; True: that one too; False:
+            never.
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
@@ -299,7 +299,7 @@ def simulate(
             if check_dt == "raise":
                 raise ValueError(msg)
             warnings.warn(msg, stacklevel=2)
-    from .parallel import per_device, shard_state
+    from .parallel import shard_state
 
     shared_step = isinstance(stepper, Diffrax) and not stepper.per_sample
     x0, B, mesh = shard_state(x0, (shard is True) if shared_step else shard)
@@ -309,10 +309,9 @@ def simulate(
     concrete = is_concrete((net, x0, dt_arr))
     run = trajectory_with_fallback if shared_step and not concrete else trajectory
     go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
-    out = go(x0) if mesh is None else per_device(go, x0, mesh)
+    out = go(x0)  # sharded input: XLA partitions the one program along the batch axis
     if shared_step and concrete and not bool(np.all(np.asarray(out[3]) == 0)):
-        alone = dataclasses.replace(stepper, per_sample=True)
-        out = go(x0, alone) if mesh is None else per_device(lambda x: go(x, alone), x0, mesh)
+        out = go(x0, dataclasses.replace(stepper, per_sample=True))
     if x0.q.shape[-1] != B:  # drop the padding of a sharded batch
         out = jax.tree_util.tree_map(lambda a: a[..., :B], out)
     xs, taus, Ss, status, tfail = out
