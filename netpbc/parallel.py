@@ -9,9 +9,10 @@ batch over CPU devices:
    ``python -m netpbc ... --cpu-devices n``; netpbc never does this on import;
 2. then ``simulate`` (``shard=None``, the default) places the batch axis of the rollout state
    sharded over the devices (:func:`shard_state`, ``jax.sharding.NamedSharding``) and XLA's
-   partitioner runs each device's share of the one jitted rollout on its own core; fixed-step
-   and per-sample steppers act on each sample alone, so the program needs no communication and
-   every sample's trajectory is the unsharded one. A shared-step adaptive solve
+   partitioner runs each device's share of the one jitted rollout on its own core
+   (:data:`per_device_trajectory`: ``shard_map``; fixed-step and per-sample steppers act on
+   each sample alone, so the program needs no communication and every sample's trajectory is
+   the unsharded one). A shared-step adaptive solve
    (``Diffrax(per_sample=False)``) needs the devices to agree on every step (an all-reduce
    per step, slower than one device on a small machine): it is sharded only with ``shard=True``
    (:func:`simulate_sharded`), with the unsharded numbers.
@@ -125,3 +126,26 @@ def simulate_sharded(net, q0, v0, *args, **kwargs):
         raise RuntimeError("simulate_sharded: this process has one device; call netpbc.parallel.use_cpu_devices(n) "
                            "before JAX starts, or set XLA_FLAGS=--xla_force_host_platform_device_count=n.")
     return simulate(net, q0, v0, *args, shard=True, **kwargs)
+
+
+def _replicated(tree):
+    from jax.sharding import PartitionSpec
+
+    return jax.tree_util.tree_map(lambda _: PartitionSpec(), tree)
+
+
+def _per_device_impl(stepper, net, x0, t0, dt, num_steps, save_every, mesh):
+    """:func:`netpbc.rollout.trajectory` with each device of ``mesh`` running its own share of
+    the batch (``shard_map`` inside one jitted program, the network replicated: no
+    communication between devices)."""
+    from .rollout import trajectory
+
+    def body(net, x):
+        return trajectory(stepper, net, x, t0, dt, num_steps, save_every)
+
+    out_shape = jax.eval_shape(body, net, x0)
+    return jax.shard_map(body, mesh=mesh, in_specs=(_replicated(net), jax.tree_util.tree_map(_last, x0)),
+                         out_specs=jax.tree_util.tree_map(_last, out_shape), check_vma=False)(net, x0)
+
+
+per_device_trajectory = jax.jit(_per_device_impl, static_argnames=("num_steps", "save_every", "mesh"))

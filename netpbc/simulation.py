@@ -309,7 +309,12 @@ def simulate(
     concrete = is_concrete((net, x0, dt_arr))
     run = trajectory_with_fallback if shared_step and not concrete else trajectory
     go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
-    out = go(x0)  # sharded input: XLA partitions the one program along the batch axis
+    if mesh is not None and not shared_step:  # every device runs its share (netpbc.parallel)
+        from .parallel import per_device_trajectory
+
+        go = lambda x, s=stepper: per_device_trajectory(s, net, x, jnp.asarray(t0, dtype), dt_arr,  # noqa: E731
+                                                        int(num_steps), int(save_every), mesh)
+    out = go(x0)  # a shared-step solve on sharded input: XLA partitions it (all-reduce per step)
     if shared_step and concrete and not bool(np.all(np.asarray(out[3]) == 0)):
         out = go(x0, dataclasses.replace(stepper, per_sample=True))
     if x0.q.shape[-1] != B:  # drop the padding of a sharded batch
