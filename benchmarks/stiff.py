@@ -161,7 +161,8 @@ def write_block(res):
              f"including its compile (state size {c['state_size']}). Reference: Radau, rtol = atol = 1e-12.", "",
              "| method | max error vs Radau | wall (s) | compile (s) |", "|---|---|---|---|"]
     for r in res["rows"]:
-        lines.append(f"| {r['method']} | {r['error']:.2e} | {r['wall_s']:.3f} | {r['compile_s']:.1f} |")
+        comp = f"{r['compile_s']:.1f}" if r["compile_s"] > 0.5 else "reused (tolerances are traced)"
+        lines.append(f"| {r['method']} | {r['error']:.2e} | {r['wall_s']:.3f} | {comp} |")
     block = "<!-- stiff:start -->\n" + "\n".join(lines) + "\n<!-- stiff:end -->"
     p = ROOT / "benchmarks" / "RESULTS.md"
     text = p.read_text()
