@@ -142,17 +142,11 @@ def main(argv=None):
     table = "\n".join(rows)
     print(table)
     if not args.no_write:
-        p = ROOT / "benchmarks" / "RESULTS.md"
-        text = p.read_text()
-        block = ("<!-- pure_core:start -->\n" + "Written by `benchmarks/pure_core.py` (" + time.strftime("%Y-%m-%d") +
-                 f", {os.cpu_count()} cores, shared machine).\n\n" + table + "\n<!-- pure_core:end -->")
-        if "<!-- pure_core:start -->" in text:
-            a, rest = text.split("<!-- pure_core:start -->", 1)
-            text = a + block + rest.split("<!-- pure_core:end -->", 1)[1]
-        else:
-            text = text.rstrip() + "\n\n## Pure core: throughput against the threaded simulate\n\n" + block + "\n"
-        p.write_text(text)
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+        import _bench as bench
 
+        bench.write_section("pure_core", f"Written by `benchmarks/pure_core.py` ({time.strftime('%Y-%m-%d')}, "
+                                         f"{os.cpu_count()} cores, shared machine).\n\n" + table)
 
 if __name__ == "__main__":
     main()

@@ -163,16 +163,12 @@ def write_block(res):
     for r in res["rows"]:
         comp = f"{r['compile_s']:.1f}" if r["compile_s"] > 0.5 else "reused (tolerances are traced)"
         lines.append(f"| {r['method']} | {r['error']:.2e} | {r['wall_s']:.3f} | {comp} |")
-    block = "<!-- stiff:start -->\n" + "\n".join(lines) + "\n<!-- stiff:end -->"
-    p = ROOT / "benchmarks" / "RESULTS.md"
-    text = p.read_text()
-    if "<!-- stiff:start -->" in text:
-        head, rest = text.split("<!-- stiff:start -->", 1)
-        text = head + block + rest.split("<!-- stiff:end -->", 1)[1]
-    else:
-        text = text.rstrip() + "\n\n## Stiff wrists: implicit Kvaerno5 against RK4\n\n" + block + "\n"
-    p.write_text(text)
+    import sys
 
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import _bench as bench
+
+    bench.write_section("stiff", "\n".join(lines))
 
 if __name__ == "__main__":
     main()
