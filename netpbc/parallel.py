@@ -1,0 +1,151 @@
+"""Multi-core throughput as an explicit layer around the pure rollouts.
+
+``simulate`` is one pure JAX program; it never starts threads. To use several cores, split the
+batch over CPU devices:
+
+1. give the process several CPU devices *before JAX initialises its backend* (before the first
+   array is created): :func:`use_cpu_devices` (``jax.config.update("jax_num_cpu_devices", n)``),
+   or ``XLA_FLAGS=--xla_force_host_platform_device_count=n`` in the environment, or
+   ``python -m netpbc ... --cpu-devices n``; netpbc never does this on import;
+2. then ``simulate`` (``shard=None``, the default) places the batch axis of the rollout state
+   sharded over the devices (:func:`shard_state`, ``jax.sharding.NamedSharding``) and XLA's
+   partitioner runs each device's share of the one jitted rollout on its own core
+   (:data:`per_device_trajectory`: ``shard_map``; fixed-step and per-sample steppers act on
+   each sample alone, so the program needs no communication and every sample's trajectory is
+   the unsharded one). A shared-step adaptive solve
+   (``Diffrax(per_sample=False)``) needs the devices to agree on every step (an all-reduce
+   per step, slower than one device on a small machine): it is sharded only with ``shard=True``
+   (:func:`simulate_sharded`), with the unsharded numbers.
+
+The sweep (:func:`netpbc.sweep`) has its own explicit executors (threads over devices, Dask).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def use_cpu_devices(n: int | None = None) -> int:
+    """Give this process ``n`` CPU devices (default: the cores it may use). Must run before JAX
+    initialises its backend; returns ``n``.
+
+    Raises:
+        ValueError: ``n`` is not a positive integer.
+        RuntimeError: JAX's backend is already initialised (an array was created); call this
+            first thing in the script, or set ``XLA_FLAGS=--xla_force_host_platform_device_count=n``.
+    """
+    from jax._src import xla_bridge
+
+    if n is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer (CPU devices), got {n!r}.")
+    if xla_bridge.backends_are_initialized():
+        have = jax.device_count("cpu") if jax.default_backend() == "cpu" else 0
+        if have == n:
+            return int(n)
+        raise RuntimeError(
+            f"use_cpu_devices({n}): JAX's backend is already initialised with {have} CPU device(s). Call it "
+            "before any JAX array is created, or set XLA_FLAGS=--xla_force_host_platform_device_count="
+            f"{n} in the environment before Python starts."
+        )
+    jax.config.update("jax_num_cpu_devices", int(n))
+    return int(n)
+
+
+def _last(a):
+    from jax.sharding import PartitionSpec
+
+    return PartitionSpec(*([None] * (a.ndim - 1)), "batch")
+
+
+def shard_state(x0, shard: bool | None = None):
+    """Pad and place a batch-last rollout state ``x0`` (leaves ``(..., B)``) over the process's
+    CPU devices; returns ``(x0, B, mesh)`` (``B`` the batch before padding, ``mesh`` None when
+    not sharded).
+
+    Not sharded (``x0`` returned as it is): one device, ``shard=False``, a batch smaller than
+    twice the device count, traced leaves (inside a user's ``jit``/``grad``/``vmap``, where the
+    caller's program decides placement), or a backend other than CPU. Padding repeats sample 0.
+    """
+    from jax.sharding import Mesh, NamedSharding
+
+    from ._checks import is_concrete
+
+    B = x0.q.shape[-1]
+    if shard is False or jax.default_backend() != "cpu" or not is_concrete(x0):
+        return x0, B, None
+    devices = jax.local_devices()
+    d = len(devices)
+    if d < 2 or B < 2 * d:
+        return x0, B, None
+    pad = (-B) % d
+    if pad:
+        x0 = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1), x0)
+    mesh = Mesh(np.array(devices), ("batch",))
+    return jax.tree_util.tree_map(lambda a: jax.device_put(a, NamedSharding(mesh, _last(a))), x0), B, mesh
+
+
+def batch_sharding(devices=None):
+    """A ``NamedSharding`` that splits axis 0 over ``devices`` (default: all local devices)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(jax.local_devices() if devices is None else devices)
+    return NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+
+def shard_batch(x: Any, devices=None) -> tuple[jax.Array, int]:
+    """``x: (B, ...)`` padded to a multiple of the device count (copies of sample 0) and placed
+    sharded over the devices; returns ``(x_sharded, B)``."""
+    sharding = batch_sharding(devices)
+    d = sharding.mesh.devices.size
+    x = jnp.asarray(x)
+    B = x.shape[0]
+    pad = (-B) % d
+    if pad:
+        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)], axis=0)
+    return jax.device_put(x, sharding), B
+
+
+def simulate_sharded(net, q0, v0, *args, **kwargs):
+    """:func:`netpbc.simulate` with its batch sharded over the process's CPU devices (what
+    ``simulate`` does by default, ``shard=None``, whenever the process has several); refuses to
+    run on a single device so a benchmark or a script cannot silently use one core.
+
+    Raises:
+        RuntimeError: the process has one device (call :func:`use_cpu_devices` first).
+    """
+    from .simulation import simulate
+
+    if jax.local_device_count() < 2:
+        raise RuntimeError("simulate_sharded: this process has one device; call netpbc.parallel.use_cpu_devices(n) "
+                           "before JAX starts, or set XLA_FLAGS=--xla_force_host_platform_device_count=n.")
+    return simulate(net, q0, v0, *args, shard=True, **kwargs)
+
+
+def _replicated(tree):
+    from jax.sharding import PartitionSpec
+
+    return jax.tree_util.tree_map(lambda _: PartitionSpec(), tree)
+
+
+def _per_device_impl(stepper, net, x0, t0, dt, num_steps, save_every, mesh):
+    """:func:`netpbc.rollout.trajectory` with each device of ``mesh`` running its own share of
+    the batch (``shard_map`` inside one jitted program, the network replicated: no
+    communication between devices)."""
+    from .rollout import trajectory
+
+    def body(net, x):
+        return trajectory(stepper, net, x, t0, dt, num_steps, save_every)
+
+    out_shape = jax.eval_shape(body, net, x0)
+    return jax.shard_map(body, mesh=mesh, in_specs=(_replicated(net), jax.tree_util.tree_map(_last, x0)),
+                         out_specs=jax.tree_util.tree_map(_last, out_shape), check_vma=False)(net, x0)
+
+
+per_device_trajectory = jax.jit(_per_device_impl, static_argnames=("num_steps", "save_every", "mesh"))
