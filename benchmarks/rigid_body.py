@@ -135,7 +135,7 @@ def per_state_loop(fn, states, budget_s: float = 3.0) -> float:
     return best
 
 
-def per_state_batched(fn, args, batch: int, k: int = 5) -> float:
+def per_state_batched(fn, args, batch: int, k: int = 20) -> float:
     _, wall, _, _ = bench.best_of(lambda: fn(*args), k=k, budget_s=5.0, min_reps=2)
     return wall / batch
 
