@@ -45,6 +45,7 @@ import numpy as np
 
 from . import certificate_math as cm
 from .controllers.base import EXPONENTIAL, agent_map, mass_bounds
+from .models.base import lambda_max_upper
 from .models.mass_bound import mass_upper_bound
 from .network import Network, State
 from .simulation import Status, Trajectory
@@ -102,13 +103,7 @@ class Certificate:
 def _mass_lambda(m, q):
     """``lambda_max(M(q))`` exactly in jnp for ``n <= 2``; the matrix itself (flattened) above."""
     M = m.mass(q)
-    n = M.shape[-1]
-    if n == 1:
-        return M[0, 0][None]
-    if n == 2:
-        a, b, d = M[0, 0], 0.5 * (M[0, 1] + M[1, 0]), M[1, 1]
-        return (0.5 * (a + d) + jnp.sqrt(0.25 * (a - d) ** 2 + b * b))[None]
-    return M.reshape(-1)
+    return lambda_max_upper(M)[None] if M.shape[-1] <= 2 else M.reshape(-1)
 
 
 @partial(jax.jit, static_argnames=("want_mass",))

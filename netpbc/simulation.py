@@ -100,18 +100,6 @@ from .steppers import (  # noqa: E402,F401
 )
 
 
-def guarded_step(net: Network, t, x: State, dt, status, tfail, plant: str = "model"):
-    """One :func:`rk4_step` (or plant step) with :func:`guard`; returns ``(x_next, tau(t, x), status, tfail)``."""
-    if plant == "model":
-        x_new, tau = rk4_step(net, t, x, dt)
-    else:  # another plant steps the physics (netpbc.plants), e.g. "mjx"
-        from .plants import step_for
-
-        x_new, tau = step_for(plant)(net, t, x, dt)
-    x_new, status, tfail = guard(t, dt, x, x_new, status, tfail)
-    return x_new, tau, status, tfail
-
-
 # ---------------------------------------------------------------------- public entry point
 def _batch_last(x: jax.Array, tail: tuple[int, ...]) -> tuple[jax.Array, tuple[int, ...]]:
     batch = x.shape[: x.ndim - len(tail)]

@@ -207,16 +207,14 @@ class Model(eqx.Module):
         return f"{type(self).__name__}({', '.join(parts)})"
 
 
-UNROLLED_CHOLESKY_MAX = 12  #: up to this n, :func:`solve_spd` is an unrolled Cholesky in plain jnp ops
-
-
 def solve_spd(M: jax.Array, b: jax.Array) -> jax.Array:
     """Solve ``M x = b`` for a small symmetric positive definite ``M``: ``(n, n)``, ``(n,)``.
 
-    Closed form for ``n <= 2``; an unrolled Cholesky factorisation and two triangular solves in
-    plain element-wise jnp ops up to ``UNROLLED_CHOLESKY_MAX``, so that vmapped over thousands of
-    states it is one fused XLA loop body and never a batched LAPACK call (those serialise, and on
-    a 2-core machine can deadlock, inside one large program); LAPACK above that.
+    Closed form for ``n <= 2``; above, ``M = L L^T`` by ``n`` rank-one Schur updates and two
+    triangular solves, all as array operations: vmapped over thousands of states it is a few
+    fused XLA loops and never a batched LAPACK call (those serialise, and on a 2-core machine can
+    deadlock, inside one large program). A non-positive pivot gives NaN (flagged by the rollout),
+    never an exception.
     """
     n = M.shape[-1]
     if n == 1:
@@ -225,19 +223,40 @@ def solve_spd(M: jax.Array, b: jax.Array) -> jax.Array:
         a, c, d = M[0, 0], M[0, 1], M[1, 1]
         det = a * d - c * c
         return jnp.stack([d * b[0] - c * b[1], a * b[1] - c * b[0]]) / det
-    if n <= UNROLLED_CHOLESKY_MAX:
-        L = [[None] * n for _ in range(n)]
-        for j in range(n):
-            d = M[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros((), M.dtype))
-            L[j][j] = jnp.sqrt(d)
-            for i in range(j + 1, n):
-                L[i][j] = (M[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), M.dtype))) / L[j][j]
-        y = []
-        for i in range(n):
-            y.append((b[i] - sum((L[i][k] * y[k] for k in range(i)), jnp.zeros((), b.dtype))) / L[i][i])
-        x = [None] * n
-        for i in reversed(range(n)):
-            x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), jnp.zeros((), b.dtype))) / L[i][i]
-        return jnp.stack(x)
-    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), b)
+    A = M
+    cols, inv = [], []
+    for j in range(n):
+        below = (np.arange(n) >= j).astype(float)
+        r = jax.lax.rsqrt(A[j, j])
+        col = A[:, j] * r * below
+        A = A - col[:, None] * col[None, :]
+        cols.append(col)
+        inv.append(r)
+    y, res = [], b
+    for j in range(n):
+        yj = res[j] * inv[j]
+        res = res - cols[j] * yj
+        y.append(yj)
+    x = jnp.zeros_like(b)
+    for j in reversed(range(n)):
+        xj = (y[j] - (cols[j] * x).sum(-1)) * inv[j]
+        x = x + xj * np.eye(n)[j]
+    return x
 
+
+def lambda_max_upper(M: jax.Array) -> jax.Array:
+    """``lambda_max(M)`` of a symmetric positive semi-definite ``M (n, n)``, without LAPACK:
+    exact for ``n <= 2``; above, the rigorous upper bound ``tr(M) tr(A^16)^(1/16)``,
+    ``A = M / tr(M)`` (``sum_i lambda_i^16 >= lambda_max^16``, and ``<= n lambda_max^16``, so
+    at most ``n^(1/16)`` times ``lambda_max``), from four matrix squarings."""
+    n = M.shape[-1]
+    if n == 1:
+        return M[0, 0]
+    if n == 2:
+        a, b, d = M[0, 0], 0.5 * (M[0, 1] + M[1, 0]), M[1, 1]
+        return 0.5 * (a + d) + jnp.sqrt(0.25 * (a - d) ** 2 + b * b)
+    tr = jnp.trace(M)
+    A = 0.5 * (M + M.T) / tr
+    for _ in range(4):
+        A = (A[:, :, None] * A[None, :, :]).sum(1)  # A @ A as a broadcast sum (fuses on a CPU)
+    return tr * jnp.trace(A) ** (1.0 / 16.0)

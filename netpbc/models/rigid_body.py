@@ -76,6 +76,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .base import solve_spd
+
 # ---------------------------------------------------------------------- 3-vector algebra
 # (..., 3) vectors and (..., 3, 3) matrices; leading axes broadcast.
 
@@ -381,35 +383,6 @@ def crba(tree: RigidBodyTree, kin: Kinematics) -> jax.Array:
     return _stage(upper * G + lower * G.T + jnp.diag(tree.armature.astype(G.dtype)))
 
 
-def cholesky_solve(M: jax.Array, b: jax.Array) -> jax.Array:
-    """``M^{-1} b`` for a small symmetric positive definite ``M (n, n)``, ``b (n,)``.
-
-    ``M = L L^T`` by ``n`` rank-one Schur updates, then two triangular solves, all as array
-    operations (no LAPACK call, which batches poorly on a CPU); a non-positive pivot gives
-    NaN (flagged by the rollout), never an exception.
-    """
-    n = M.shape[-1]
-    A = M
-    cols, inv = [], []
-    for j in range(n):
-        below = (np.arange(n) >= j).astype(float)
-        r = jax.lax.rsqrt(A[j, j])
-        col = A[:, j] * r * below
-        A = A - _outer(col, col)
-        cols.append(col)
-        inv.append(r)
-    y, res = [], b
-    for j in range(n):
-        yj = res[j] * inv[j]
-        res = res - cols[j] * yj
-        y.append(yj)
-    x = jnp.zeros_like(b)
-    for j in reversed(range(n)):
-        xj = (y[j] - (cols[j] * x).sum(-1)) * inv[j]
-        x = x + xj * np.eye(n)[j]
-    return x
-
-
 # ---------------------------------------------------------------------- one-agent dynamics
 def _ones(K, dtype):
     return jnp.ones((K,), dtype)
@@ -442,7 +415,7 @@ def forward_dynamics(tree, q, v, tau, body_mass, body_inertia, passive: bool = T
     rhs = tau - h
     if passive:
         rhs = rhs + tree.astype(q.dtype).passive(q, v)
-    return cholesky_solve(crba(tree, kin), rhs)
+    return solve_spd(crba(tree, kin), rhs)
 
 
 def computed_torque(tree, q, v, a_r, w, f, body_mass, body_inertia, passive: bool = True):
@@ -458,7 +431,7 @@ def computed_torque(tree, q, v, a_r, w, f, body_mass, body_inertia, passive: boo
     rhs = out[1] + f
     if passive:
         rhs = rhs + tree.astype(dt).passive(q, v)
-    return out[0] + f, a_r + cholesky_solve(crba(tree, kin), rhs)
+    return out[0] + f, a_r + solve_spd(crba(tree, kin), rhs)
 
 
 # ---------------------------------------------------------------------- from MuJoCo

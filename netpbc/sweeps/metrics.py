@@ -16,6 +16,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from ..models.base import lambda_max_upper
 from ..network import Network, State
 from .certificate import _cert_final, _cert_init, _cert_update
 
@@ -89,14 +90,7 @@ class Observation:
         from ..controllers.base import agent_map
 
         def lam(m, q):
-            M = m.mass(q)
-            n = M.shape[-1]
-            if n == 1:
-                return M[0, 0]
-            if n == 2:
-                a, b, d = M[0, 0], 0.5 * (M[0, 1] + M[1, 0]), M[1, 1]
-                return 0.5 * (a + d) + jnp.sqrt(0.25 * (a - d) ** 2 + b * b)
-            return _lambda_max_upper(M)
+            return lambda_max_upper(m.mass(q))
 
         return agent_map(self.net, lam, self.x.q).max(0)
 
@@ -110,16 +104,6 @@ class Observation:
         """``max_{i,d} |tau|``, ``(B,)``."""
         a = jnp.abs(self.tau)
         return a.reshape(-1, a.shape[-1]).max(0)
-
-def _lambda_max_upper(M: jax.Array) -> jax.Array:
-    """``lambda_max(M) <= tr(M) tr(A^16)^(1/16)``, ``A = M / tr(M)``, for a symmetric positive
-    semi-definite ``M (n, n)``: ``sum_i lambda_i^16 >= lambda_max^16`` (and ``<= n lambda_max^16``)."""
-    tr = jnp.trace(M)
-    A = 0.5 * (M + M.T) / tr
-    for _ in range(4):
-        A = (A[:, :, None] * A[None, :, :]).sum(1)  # A @ A as a broadcast sum (fuses on a CPU)
-    return tr * jnp.trace(A) ** (1.0 / 16.0)
-
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Metric:
