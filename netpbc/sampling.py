@@ -7,7 +7,9 @@ axis of length ``S``. A name is one of
   laws with an edge state);
 * a gain or set point of the network's law (``Pi``, ``K``, ``K_zeta``, ``Delta``, ``zeta_d``,
   ...): ``(S,)`` for one value shared by all agents (edges), ``(S, N)`` / ``(S, E)`` per agent
-  (edge), ``(S, N, n)`` / ``(S, E, n)`` per agent (edge) and dof;
+  (edge), ``(S, N, n)`` / ``(S, E, n)`` per agent (edge) and dof, and for the law's matrix gains
+  ``(S, N, n, n)`` / ``(S, E, n, n)`` (or ``(S, 1, n, n)``, one shared matrix), every sample
+  checked symmetric positive definite;
 * a parameter of the agent model, by field name (``m``, ``length``, ``m1``, ...) or by the
   constructor's name where it differs (``mass`` for ``m``, ``gravity`` for ``g0``): ``(S,)``
   shared by all agents or ``(S, N)`` one per agent.

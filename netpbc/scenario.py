@@ -377,8 +377,8 @@ def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
         tables = {"law": dict(data["law"])}
     else:
         tables = {f"laws.{name}": dict(t) | {"kind": t.get("kind", name)} for name, t in data["laws"].items()}
-    out = {}
-    for table, t in tables.items():
+    out = {}  # keyed by the table's name ([laws.<name>]; kind for a single [law]), so two
+    for table, t in tables.items():  # tables of one kind with different options both stay
         kind = t.pop("kind", None)
         if kind not in LAWS:
             raise ctx.fail(table, "kind" if table == "law" else None, f"expected a law in {list(LAWS)}, got {kind!r}")
@@ -386,7 +386,8 @@ def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
         allowed = {k: NUMS for k in cls.node_gains + cls.edge_gains + cls.setpoints} | dict(cls.options)
         ctx.check(table, t, allowed)
         try:
-            out[kind] = cls(**{k: (v if k in cls.options else _arr(v)) for k, v in t.items()})
+            out[kind if table == "law" else table[len("laws."):]] = cls(
+                **{k: (v if k in cls.options else _arr(v)) for k, v in t.items()})
         except ValueError as err:
             raise ctx.fail(table, None, str(err)) from err
     return out

@@ -7,7 +7,8 @@
 
 Samples ``--samples`` initial conditions uniformly from the scenario's ``[initial]`` ranges (or
 ``[sweep]``'s), crossed with the optional gain / model-parameter grid of ``[sweep.grid]``, runs
-:func:`netpbc.sweep` for each law of the file (or ``--law``; the same samples for every law) on
+:func:`netpbc.sweep` for each law of the file (or ``--law``; the same samples for every law; each
+``[laws.<name>]`` table with its own options, and the ``[simulation]`` plant) on
 all cores of this machine (or, with ``--scheduler``, on that Dask cluster), and writes to
 ``--out``: ``sweep.parquet`` and ``sweep.csv`` (the table, a ``law`` column first),
 ``sweep.png`` (histograms of settling time and effort; the certified rate against the
@@ -157,7 +158,7 @@ def run(args) -> str:
             if not args.quiet and len(st["laws"]) > 1:
                 print(f"{law}:")
             df = sweep(net, samples, t_final=st["t_final"], dt=st["dt"], chunk_size=st["chunk_size"], executor=client,
-                       out=out / law, progress=not args.quiet, num_workers=args.workers)
+                       out=out / law, progress=not args.quiet, num_workers=args.workers, plant=sc.plant)
             if not args.quiet:
                 print(summary_text(df))
             df.insert(0, "law", law)

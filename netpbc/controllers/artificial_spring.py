@@ -105,7 +105,8 @@ class ArtificialSpring(Controller):
 
     def _edge_args(self, zeta):
         E, n, _ = zeta.shape
-        Kz = self.K_zeta if self.K_zeta.ndim == 3 else jnp.broadcast_to(edge(self.K_zeta), (E, n, 1))[..., 0]
+        Kz = (jnp.broadcast_to(self.K_zeta, (E, n, n)) if self.K_zeta.ndim == 3
+              else jnp.broadcast_to(edge(self.K_zeta), (E, n, 1))[..., 0])
         zd = jnp.broadcast_to(edge_setpoint(self.zeta_d), (E, n, 1))[..., 0]
         return Kz, zd
 

@@ -111,6 +111,12 @@ class Controller(eqx.Module):
         elif arr.ndim == 3:  # a matrix gain: SPD here, its shape against N, n in validate()
             if key in self.matrix_gains and arr.shape[-1] == arr.shape[-2]:
                 check_spd(arr, key)
+        elif key in self.matrix_gains and arr.ndim == 2 and arr.shape[0] == arr.shape[1] and is_concrete(arr) \
+                and np.any(np.asarray(arr) <= 0) and np.allclose(np.asarray(arr), np.asarray(arr).T):
+            raise ValueError(
+                f"{key} has shape {tuple(arr.shape)} and reads as one value per agent (edge) and dof, but some are <= 0; "
+                f"a symmetric matrix shared by every agent is (1, n, n): pass {key}=G[None] (or one per agent, (N, n, n))."
+            )
         else:
             check_positive(arr, key)
         return arr
@@ -272,11 +278,14 @@ class Controller(eqx.Module):
 
 # ---------------------------------------------------------------------- gains
 def check_gain_shape(x: jax.Array, name: str, count: int, n: int, what: str, matrix: bool) -> None:
-    """A gain is a scalar, ``(count,)``, ``(count, n)`` or (node matrix gains) ``(count, n, n)``."""
+    """A gain is a scalar, ``(count,)``, ``(count, n)`` or (matrix gains) ``(count, n, n)``, one
+    symmetric positive definite matrix per agent (edge), or ``(1, n, n)``, one matrix shared by
+    all (a bare ``(n, n)`` is refused: it reads as ``(count, n)`` when ``count == n``)."""
     symbol = "N" if what == "agent" else "E"
-    ok = ((), (count,), (count, n)) + (((count, n, n),) if matrix else ())
+    ok = ((), (count,), (count, n)) + (((count, n, n), (1, n, n)) if matrix else ())
     if tuple(x.shape) not in ok:
-        extra = f" or ({symbol}, n, n) = ({count}, {n}, {n}) (a symmetric positive definite matrix per {what})" if matrix else ""
+        extra = (f", ({symbol}, n, n) = ({count}, {n}, {n}) (a symmetric positive definite matrix per {what}) "
+                 f"or (1, n, n) = (1, {n}, {n}) (one matrix shared by every {what}: pass G[None])") if matrix else ""
         raise ValueError(
             f"{name} has shape {tuple(x.shape)}; expected a scalar, ({symbol},) = ({count},) "
             f"(one per {what}), ({symbol}, n) = ({count}, {n}) (one per {what} and dof){extra}."
@@ -313,9 +322,10 @@ def node(x: jax.Array) -> jax.Array:
 
 
 def apply_node(G: jax.Array, x: jax.Array) -> jax.Array:
-    """``G_i x_i`` per agent (or edge) for ``x: (N, n, B)``: ``G`` scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``."""
+    """``G_i x_i`` per agent (or edge) for ``x: (N, n, B)``: ``G`` scalar, ``(N,)``, ``(N, n)``,
+    ``(N, n, n)`` or ``(1, n, n)`` (one shared matrix)."""
     if G.ndim == 3:
-        return jnp.einsum("ijk,ikb->ijb", G, x)
+        return jnp.matmul(G, x)
     return node(G) * x
 
 

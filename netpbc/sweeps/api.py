@@ -39,6 +39,24 @@ def _normalise(df):
     df.index = pd.RangeIndex(int(df.index[0]), int(df.index[0]) + len(df), name="sample")
     return df
 
+def _sweep_stepper(net: Network, stepper: Any, plant: str):
+    """The sweep's stepper (None: RK4, the compiled default), checked against ``net`` before tracing."""
+    from ..steppers import RK4, Plant, Stepper
+
+    if plant not in ("model", "mjx"):
+        raise ValueError(f"plant must be 'model' or 'mjx', got {plant!r}.")
+    if stepper is None and plant == "mjx":
+        stepper = Plant("mjx")
+    if stepper is None:
+        return None
+    if not isinstance(stepper, Stepper):
+        raise ValueError(f"stepper must be a netpbc.steppers.Stepper (e.g. netpbc.steppers.RK4()), got {type(stepper).__name__}.")
+    if plant == "mjx" and not isinstance(stepper, Plant):
+        raise ValueError("plant = 'mjx' steps the physics itself: drop plant= or pass stepper=netpbc.steppers.Plant('mjx').")
+    stepper.check(net)
+    return None if type(stepper) is RK4 else stepper
+
+
 def sweep(
     net: Network,
     samples: SampleSet,
@@ -56,6 +74,8 @@ def sweep(
     rtol: float | None = None,
     rate_rtol: float | None = None,
     floor: float | None = None,
+    stepper: Any = None,
+    plant: str = "model",
 ):
     """Simulate every sample and return one row of metrics per sample (see the module docstring).
 
@@ -79,6 +99,12 @@ def sweep(
             rescheduled by the scheduler in any case).
         rtol, rate_rtol, floor: the certificate's tolerances, defaults as
             :func:`~netpbc.certify` (1e-6, 1e-8, 1e-20 in float64; 1e-4, 1e-3, 1e-8 in float32).
+        stepper: the stepper of every sample's rollout (:mod:`netpbc.steppers`): default
+            :class:`~netpbc.steppers.RK4` with step ``dt``; e.g. ``TransitionMatrix()`` for an
+            affine loop, ``Diffrax(diffrax.Kvaerno5(), per_sample=True)`` for stiff arms (the metrics
+            see every ``t_k = t0 + k dt`` in any case). Part of the problem hash.
+        plant: ``"model"`` (default) or ``"mjx"`` (MJX steps the physics; the same as
+            ``stepper=Plant("mjx")``).
 
     Returns:
         A :class:`pandas.DataFrame` indexed by ``sample`` (0..S-1) with the sample columns,
@@ -114,6 +140,7 @@ def sweep(
         )
     columns, custom = _resolve_metrics(metrics)
     kinds = _resolve(net, samples)
+    stepper = _sweep_stepper(net, stepper, plant)
     x64 = float_dtype() == jnp.float64
     problem = _Problem(
         net=_to_numpy(net),
@@ -127,6 +154,7 @@ def sweep(
         rtol=float((1e-6 if x64 else 1e-4) if rtol is None else rtol),
         rate_rtol=float((1e-8 if x64 else 1e-3) if rate_rtol is None else rate_rtol),
         floor=float((1e-20 if x64 else 1e-8) if floor is None else floor),
+        stepper=stepper,
     )
     S = len(samples)
     C = int(min(chunk_size, S))

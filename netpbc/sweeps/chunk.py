@@ -63,24 +63,28 @@ def _rollout_core(net: Network, x0: State, t0, dt, num_steps: int, metrics: tupl
 
 
 @partial(jax.jit, static_argnames=("num_steps", "metrics", "batched", "group"))
-def _metrics_rollout(net: Network, x0: State, t0, dt, num_steps: int, metrics: tuple[Metric, ...], batched, group: int):
+def _metrics_rollout(net: Network, x0: State, t0, dt, num_steps: int, metrics: tuple[Metric, ...], batched, group: int,
+                     stepper: Stepper | None = None):
     """One chunk: ``(status (B,), failure_time (B,), {metric: (B,)})``; no trajectory is kept.
 
     ``batched`` is None (every sample shares ``net``; state ``(N, n, B)``) or a tuple of bools,
     one per leaf of ``net``, marking the leaves with a leading axis of ``G = B / group`` network
     values; then the rollout is vmapped over those leaves and over groups of ``group``
     consecutive samples, each group a batch-last ``(N, n, group)`` state that shares one network.
+    ``stepper`` (a PyTree: its class and static fields are part of the compiled program) defaults
+    to RK4.
     """
     _TRACES["rollout"] += 1
     if batched is None:
-        return _rollout_core(net, x0, t0, dt, num_steps, metrics)
+        return _rollout_core(net, x0, t0, dt, num_steps, metrics, stepper)
     B = x0.q.shape[-1]
     G = B // group
     treedef = jax.tree_util.tree_structure(net)
     axes = jax.tree_util.tree_unflatten(treedef, [0 if b else None for b in batched])
     # (..., B) -> (..., group, G): sample G_idx * group + j sits at [..., j, G_idx]
     split = lambda a: jnp.swapaxes(a.reshape(a.shape[:-1] + (G, group)), -1, -2)  # noqa: E731
-    run = jax.vmap(lambda nn, xx: _rollout_core(nn, xx, t0, dt, num_steps, metrics), in_axes=(axes, -1), out_axes=-1)
+    run = jax.vmap(lambda nn, xx: _rollout_core(nn, xx, t0, dt, num_steps, metrics, stepper), in_axes=(axes, -1),
+                   out_axes=-1)
     out = run(net, jax.tree_util.tree_map(split, x0))
     return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, -1, -2).reshape(a.shape[:-2] + (B,)), out)
 
@@ -141,7 +145,7 @@ def _run_piece(problem: _Problem, values: dict[str, np.ndarray], width: int) -> 
     metrics = _metric_objects(problem)
     status, tfail, outs = _metrics_rollout(
         net, x0, jnp.asarray(problem.t0, dtype), jnp.asarray(problem.dt, dtype), problem.num_steps, metrics, batched,
-        group,
+        group, problem.stepper,
     )
     status = np.asarray(status)[:b]
     res = {"status": status, "failure_time": np.asarray(tfail, dtype=float)[:b]}

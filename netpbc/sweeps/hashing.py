@@ -84,6 +84,8 @@ def _problem_hash(problem: _Problem, samples: SampleSet, chunk_size: int) -> str
     _canon((problem.columns, problem.x64, problem.rtol, problem.rate_rtol, problem.floor), h)
     for m in problem.custom:
         _canon((m.name, m.init, m.update, m.finalize), h)
+    if problem.stepper is not None:  # the default (RK4) keeps the hashes of older stores
+        _canon(problem.stepper, h)
     return h.hexdigest()
 
 def _describe(problem: _Problem, samples: SampleSet, chunk_size: int) -> dict:
@@ -107,4 +109,5 @@ def _describe(problem: _Problem, samples: SampleSet, chunk_size: int) -> dict:
         "rtol": problem.rtol,
         "rate_rtol": problem.rate_rtol,
         "floor": problem.floor,
+        "stepper": "rk4" if problem.stepper is None else problem.stepper.name,
     }

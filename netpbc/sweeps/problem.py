@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_positive, float_dtype
+from ..controllers.base import check_spd
 from ..network import Network
 from ..sampling import INITIAL_KEYS, SampleSet
 from .metrics import DEFAULT_METRICS, Metric
@@ -39,6 +40,7 @@ class _Problem:
     rtol: float
     rate_rtol: float
     floor: float
+    stepper: object = None  # a netpbc.steppers.Stepper; None is RK4
 
 def _to_numpy(tree):
     return jax.tree_util.tree_map(lambda a: np.asarray(a) if isinstance(a, (jax.Array, np.ndarray)) else a, tree)
@@ -88,7 +90,9 @@ def _resolve(net: Network, samples: SampleSet) -> dict:
                 )
             kinds[name] = ("initial", name)
         elif name in gains:
-            if name not in ctrl.setpoints:
+            if name in ctrl.matrix_gains and len(shape) == 3 and shape[-1] == shape[-2]:
+                check_spd(arr.reshape((-1,) + shape[-2:]), f"samples[{name!r}]")  # every sample, not only the first
+            elif name not in ctrl.setpoints:
                 check_positive(arr, f"samples[{name!r}]")
             try:
                 net.replace(**{name: arr[0]})
