@@ -22,6 +22,7 @@ from .bounds import default_upper, fastest_rate_estimate, resolve_bounds
 from .objectives import OBJECTIVES, Evaluation, cost, effort_scale, evaluate, reference_gains
 from .optim import irprop_minus
 from .tuner import (
+    BoundWarning,
     History,
     IntegrationAccuracyWarning,
     TuneResult,
@@ -33,6 +34,7 @@ from .tuner import (
 )
 
 __all__ = [
+    "BoundWarning",
     "OBJECTIVES",
     "Evaluation",
     "History",

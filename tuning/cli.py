@@ -49,6 +49,26 @@ def _tune(args: argparse.Namespace) -> str:
     )
     if not args.quiet:
         print(res["result"].message)
+        print(gain_report(res["result"]))
         print(res["certificate"].summary())
         print("wrote " + ", ".join(str(f) for f in res["files"]))
     return res["line"]
+
+
+def gain_report(result) -> str:
+    """One line per tuned gain: initial -> tuned value, its box, and whether it ended on a bound."""
+    import numpy as np
+
+    lines = ["gains (initial -> tuned, box [low, high]):"]
+    for k, g in result.gains.items():
+        f = result.at_bound[k]
+        lo, hi = (np.asarray(b, dtype=float) for b in result.bounds[k])
+        g, g0 = np.asarray(g, dtype=float), np.asarray(result.initial_gains[k], dtype=float)
+        if g.size == 1:
+            where = f"ON ITS {str(f).upper()} BOUND" if str(f) else "interior"
+            lines.append(f"  {k}: {float(g0):.4g} -> {float(g):.4g}  [{float(lo.min()):.4g}, {float(hi.max()):.4g}]  {where}")
+        else:
+            n_lo, n_hi = int(np.sum(f == "lower")), int(np.sum(f == "upper"))
+            lines.append(f"  {k}: {g.size} entries {g.min():.4g}..{g.max():.4g}  [{lo.min():.4g}, {hi.max():.4g}]  "
+                         f"{n_lo} on the lower bound, {n_hi} on the upper bound")
+    return "\n".join(lines)

@@ -5,8 +5,8 @@ With the horizon ``T = t_final``, saved times ``t_0 = 0 < t_1 < ... < t_m = T`` 
 
     J = mean_b [ J_obj,b ]  +  effort_weight * mean_b [ (1/T) int_0^T |tau_b(t)|^2 dt ] / tau0^2
 
-``"storage"``   ``J_obj = (1/T) int_0^T S(t) / S(0) dt``: the decay of the law's storage function
-                in its own metric (docs/THEORY.md, "What the paper leaves open", the degenerate storage cost:
+``"storage"``   ``J_obj = (1/T) int_0^T S(t) / S(0) dt``: the decay of the law's tuning storage
+                (:meth:`Controller.tuning_storage`: ``S`` itself, Cor. 1's cascade storage) in its own metric (docs/THEORY.md, "What the paper leaves open", the degenerate storage cost:
                 ``int S dt`` alone is minimised by shrinking the gains; ``S/S(0)`` is not).
 ``"tracking"``  ``J_obj = (1/T) int_0^T |q~(t)|^2 + |q~'(t)|^2 dt``, ``q~ = q - 1 (x) q_d``,
                 ``q~' = v - 1 (x) q_d'`` (sums over agents and dofs).
@@ -140,6 +140,22 @@ def trapezoid_mean(f: jax.Array, h, T) -> jax.Array:
     return h * (f.sum(-1) - 0.5 * (f[..., 0] + f[..., -1])) / T
 
 
+def tuning_storage(net: Network, traj: Trajectory) -> jax.Array:
+    """``(B, T)``: the law's :meth:`~netpbc.controllers.base.Controller.tuning_storage` along a batched
+    trajectory (the saved ``traj.storage`` when the law's tuning storage is its storage ``S``)."""
+    c = net.controller
+    if not c.has_own_tuning_storage():
+        return traj.storage
+    z = None if traj.zeta is None else jnp.moveaxis(traj.zeta, 0, -1)  # (T, E, n, B)
+
+    def at(t, q, v, zeta):
+        return c.tuning_storage(net, t, q, v, zeta)
+
+    V = jax.vmap(at, in_axes=(0, 0, 0, None if z is None else 0))(
+        traj.t, jnp.moveaxis(traj.q, 0, -1), jnp.moveaxis(traj.v, 0, -1), z)  # (T, B)
+    return V.T
+
+
 def terms_from_trajectory(net: Network, traj: Trajectory, objective: Any):
     """Per-sample ``(J_obj (B,), effort (B,))`` of a batched trajectory ``(B, T, ...)``.
 
@@ -151,7 +167,7 @@ def terms_from_trajectory(net: Network, traj: Trajectory, objective: Any):
     B = traj.status.shape[0]
     effort = trapezoid_mean((traj.tau**2).sum((-2, -1)), h, T)
     if objective == "storage":
-        S = traj.storage
+        S = tuning_storage(net, traj)
         obj = trapezoid_mean(S / S[..., :1], h, T)
     elif objective == "tracking":
         qd, dqd, _ = jax.vmap(lambda s: net.reference.derivatives(s, net.dim))(t)  # (T, n)
@@ -175,7 +191,7 @@ def rollout_terms(net: Network, q0, v0, zeta0, dt, num_steps: int, save_every: i
     """
     traj = simulate(net, q0, v0, dt=dt, zeta0=zeta0, num_steps=num_steps, save_every=save_every, check_dt="off")
     obj, effort = terms_from_trajectory(net, traj, objective)
-    return obj, effort, traj.storage[:, 0], traj.status
+    return obj, effort, tuning_storage(net, traj)[:, 0], traj.status
 
 
 def combine(obj, effort, tau0, effort_weight):
@@ -394,11 +410,11 @@ def cost(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1e-3,
 
 @jax.jit
 def _initial_storage(net: Network, q0, v0, zeta0):
-    """``S(0)`` per sample ``(B,)`` (the rollout's initial edge state included)."""
+    """The tuning storage at ``t = 0`` per sample ``(B,)`` (the rollout's initial edge state included)."""
     from netpbc.simulation import _prepare_state
 
     x0, _ = _prepare_state(net, q0, v0, zeta0)
-    return net.storage(jnp.zeros((), q0.dtype), x0)
+    return net.controller.tuning_storage(net, jnp.zeros((), q0.dtype), x0.q, x0.v, x0.zeta)
 
 
 def check_initial_storage(net: Network, objective: Any, q0, v0, zeta0) -> None:

@@ -68,7 +68,8 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
         **overrides: Any) -> dict[str, Any]:
     """Tune one law of a scenario, certify it on held-out initial conditions and write the outputs.
 
-    Writes ``<out>/tuning.png`` (cost per step; positions before and after on a held-out sample),
+    Writes ``<out>/tuning.png`` (:func:`tuning.plotting.plot_tuning`: cost per step, gains against
+    their bounds, ``S/S(0)``, positions and torques before and after on held-out samples),
     ``<out>/<stem>_tuned.toml`` (the scenario with the tuned gains) and ``<out>/tuning.npz``
     (:meth:`TuneResult.save`).
 
@@ -81,7 +82,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     from netpbc.scenario import replace_law_gains
     from .objectives import evaluate
     from .plotting import plot_tuning
-    from .tuner import tune
+    from .tuner import describe_bounds, tune
 
     opts = options(sc, **overrides)
     out = Path(out)
@@ -109,19 +110,23 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     after = evaluate(result.network, qh, vh, **sim).trajectory
     cert = certify(result.network, after)
     units = "m" if type(sc.model).__name__ == "PointMass" else "rad"
-    files = save(plot_tuning(result, before, after, units=units), out / "tuning.png", pdf=pdf)
+    torque_units = "N" if units == "m" else "N m"
+    files = save(plot_tuning(result, before, after, units=units, torque_units=torque_units, initial_network=net),
+                 out / "tuning.png", pdf=pdf)
     note = (f"tuned by `netpbc tune` ({law}, {', '.join(result.gains)}; {result.num_steps} steps): "
             f"held-out cost {result.heldout_initial_cost:.6g} -> {result.heldout_final_cost:.6g}")
     gains_out = {k: np.asarray(v) for k, v in result.gains.items()}
     files.append(replace_law_gains(sc.path, out / f"{Path(sc.path).stem}_tuned.toml", law, gains_out, note=note))
     files.append(result.save(out / "tuning.npz"))
     gains = ", ".join(f"{k}={float(np.mean(v)):.4g}" for k, v in result.gains.items())
+    on_bound = describe_bounds(result.at_bound)
     line = (
         f"tuning {law_title(net)} ({', '.join(result.gains)}; {result.num_steps} steps, {q0.shape[0]} training + "
         f"{qh.shape[0]} held-out initial conditions): held-out cost {result.heldout_initial_cost:.4g} -> "
         f"{result.heldout_final_cost:.4g} (x{result.heldout_ratio:.3f}); tuned {gains}; certificate "
         f"{'holds' if cert.all_hold else 'FAILS'} ({int(np.sum(cert.holds))}/{np.size(cert.holds)}); dt/4 check "
         f"{'passed' if result.refinement_ok else ('FAILED' if result.refinement_ok is False else 'skipped')}"
+        + (f"; on a bound: {on_bound}" if on_bound else "")
     )
     return {"result": result, "certificate": cert, "files": files, "line": line,
             "options": opts}

@@ -65,6 +65,67 @@ class IntegrationAccuracyWarning(UserWarning):
     """The cost changed by more than ``refine_rtol`` when re-simulated with ``dt/4``."""
 
 
+class BoundWarning(UserWarning):
+    """The cost has no minimiser inside the box (``effort_weight=0``): the tuned gains are the box's corner."""
+
+
+BOUND_RTOL = 1e-3  #: a gain within this relative distance of a bound counts as on it (``TuneResult.at_bound``)
+
+
+def bound_flags(gains: dict, box: dict, rtol: float = BOUND_RTOL) -> dict[str, np.ndarray]:
+    """``{gain: array of "lower" / "upper" / ""}`` (the gain's shape): which entries lie on their bound.
+
+    An entry is on a bound when ``|log g - log bound| <= rtol`` (the parametrisation of
+    :mod:`tuning.bounds` reaches a bound only asymptotically, so "on" means within ``rtol``).
+    """
+    out = {}
+    for k, g in gains.items():
+        g = np.asarray(g, dtype=float)
+        lo, hi = (np.broadcast_to(np.asarray(b, dtype=float), g.shape) for b in box[k])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            at_lo = (lo > 0) & np.isfinite(lo) & (np.abs(np.log(g) - np.log(lo)) <= rtol)
+            at_hi = np.isfinite(hi) & (np.abs(np.log(g) - np.log(hi)) <= rtol)
+        flags = np.full(g.shape, "", dtype="<U5")
+        flags[at_lo] = "lower"
+        flags[at_hi] = "upper"
+        out[k] = flags
+    return out
+
+
+def describe_bounds(flags: dict[str, np.ndarray]) -> str:
+    """``"K (upper), K_zeta (upper)"``, or ``""`` when no gain is on a bound (per-agent gains: how many entries)."""
+    parts = []
+    for k, f in flags.items():
+        for side in ("lower", "upper"):
+            m = int(np.sum(f == side))
+            if m:
+                parts.append(f"{k} ({side}{'' if f.size == 1 else f', {m} of {f.size} entries'})")
+    return ", ".join(parts)
+
+
+def check_minimiser(objective, effort_weight: float, box: dict, params) -> None:
+    """Refuse (ValueError) or warn (:class:`BoundWarning`) where the cost has no minimiser.
+
+    With ``effort_weight = 0`` a built-in objective (``"storage"``, ``"tracking"``) only rewards
+    faster decay, which larger gains give: the cost decreases towards the gains' upper bounds.
+    With an infinite upper bound there is no minimiser at all (refused); with finite ones the
+    result is the box's corner, set by the step-size rule, not by the cost (warned).
+    """
+    if effort_weight > 0 or callable(objective):
+        return
+    open_ = [k for k in params if not np.all(np.isfinite(np.asarray(box[k][1], dtype=float)))]
+    if open_:
+        raise ValueError(
+            f"effort_weight = 0 with objective = {objective!r} and no upper bound on {open_}: the cost only rewards "
+            "faster decay, which larger gains always give, so it has no minimiser (the gains would grow without "
+            "limit). Use effort_weight > 0 (e.g. 1e-3) or give every tuned gain a finite upper bound (bounds=...)."
+        )
+    warnings.warn(
+        f"effort_weight = 0 with objective = {objective!r}: the cost only rewards faster decay, so its minimum over the "
+        "box is at the gains' upper bounds (the step-size rule), not at a minimiser of the cost. Use effort_weight > 0 "
+        "(e.g. 1e-3) for an optimum that trades decay against torque.", BoundWarning, stacklevel=3)
+
+
 def trace_count() -> int:
     """How many times tuning's ``value_and_grad`` rollout has been traced (compiled) in this process."""
     return _TRACES["value_and_grad"]
@@ -230,6 +291,8 @@ class TuneResult:
         refinement_ok: every ``rel_diff < refine_rtol`` (None when skipped).
         tau0: the torque normaliser used.
         bounds: ``{name: (low, high)}`` arrays in force.
+        at_bound: ``{name: array of "lower" / "upper" / ""}`` (the gain's shape): which tuned
+            entries ended on their bound (within ``BOUND_RTOL`` relative), a property.
         stop_reason: ``"completed"``, ``"non-finite"`` (too many rejections), ``"callback"``.
         message: a one-paragraph summary (also ``str(result)``).
         options: the problem's options (horizon, dt, objective, weight, ...).
@@ -250,6 +313,14 @@ class TuneResult:
     stop_reason: str
     message: str
     options: dict = field(default_factory=dict)
+
+    @property
+    def at_bound(self) -> dict[str, np.ndarray]:
+        """``{gain: array of "lower" / "upper" / ""}``: which tuned gains (entries) ended on a bound of the box.
+
+        A gain on its upper bound sits where the step-size rule (or ``bounds=``) put the wall, not
+        at a minimum of the cost: the cost still decreases there (docs/TUNING.md, "On a bound")."""
+        return bound_flags(self.gains, self.bounds)
 
     @property
     def ratio(self) -> float:
@@ -592,6 +663,7 @@ def tune(
     if tau0 is not None and not (np.ndim(tau0) == 0 and math.isfinite(float(tau0)) and float(tau0) > 0):
         raise ValueError(f"tau0 must be a positive finite number (a torque scale), got {tau0!r}.")
     box = _bounds.resolve_bounds(net, params, bounds, dt, q0, margin)
+    check_minimiser(objective, w, box, params)
     check_initial_storage(net, objective, q0, v0, zeta0)
     dtype = q0.dtype
     npdt = np.dtype(dtype)
@@ -769,6 +841,10 @@ def tune(
     if stop_reason == "non-finite":
         parts.append(f"stopped: {max_failures} consecutive steps gave a non-finite cost or gradient (step size now "
                      f"x{st.scale:g}); the best gains so far are returned. Tighten bounds or lower the learning rate")
+    on_bound = describe_bounds(bound_flags(gains_best, box))
+    if on_bound:
+        parts.append(f"on a bound: {on_bound} (the cost still decreases there: the box, not the cost, set "
+                     "these gains; see result.at_bound)")
     if refinement is not None:
         worst = max(r["rel_diff"] for r in refinement.values())
         if refinement_ok:

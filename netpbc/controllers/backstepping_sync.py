@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import apply_node, damped_gain_min, kinetic_form, min_over_agents, node_quadratic, passive_power, register, weighted_square
+from .base import Controller, apply_node, damped_gain_min, kinetic_form, min_over_agents, node_quadratic, passive_power, register, weighted_square
 from .slotine_li_sync import SlotineLiSync
 
 
@@ -38,6 +38,9 @@ class BacksteppingSync(SlotineLiSync):
     def storage(self, net, t, q, v, zeta):
         qt, Aqt, _, s, _ = self._errors(net, t, q, v)
         return 0.5 * (qt * Aqt).reshape(-1, q.shape[-1]).sum(0) + kinetic_form(net, q, s)
+
+    # the storage (37) holds q~ and s and so every gain: tuning decays it, not Cor. 1's cascade storage
+    tuning_storage = Controller.tuning_storage
 
     def storage_rate(self, net, t, q, v, zeta):
         _, Aqt, vr, s, _ = self._errors(net, t, q, v)

@@ -15,6 +15,9 @@ What a law implements (``t`` scalar, ``q, v: (N, n, B)``, ``zeta: (E, n, B)`` or
 ``storage`` (abstract)          ``S``, ``(B,)``
 ``storage_rate``                closed form of ``dS/dt`` along the closed loop (default: the
                                 JVP of ``storage`` along the vector field, an autodiff fallback)
+``tuning_storage``              the storage tuning's ``"storage"`` objective decays, ``(B,)``
+                                (default: ``storage``; a law whose ``S`` misses a tuned gain
+                                gives one that depends on all of them)
 ``guarantee``                   :data:`EXPONENTIAL` or :data:`NON_INCREASING`
 ``block_rates``                 ``{"beta_paper", "beta_tight"}`` given per-agent ``lambda_max(M_i)``
 ``equilibrium_edge_state``      the edge state of the equilibrium the certificate is about
@@ -200,6 +203,20 @@ class Controller(eqx.Module):
         x = State(q, v, zeta)
         dx, _ = net.vector_field(t, x)
         return jax.jvp(lambda tt, xx: net.storage(tt, xx), (t, x), (jnp.ones_like(t), dx))[1]
+
+    def tuning_storage(self, net: "Network", t, q, v, zeta) -> jax.Array:
+        """The storage function tuning's ``"storage"`` objective normalises and integrates, ``(B,)``.
+
+        Zero exactly at :meth:`equilibrium` and positive elsewhere, and it must depend on every
+        gain in :attr:`tunable_gains` (else the cost cannot tune that gain: docs/TUNING.md, "Which
+        storage"). Default: :meth:`storage`. A law whose ``S`` leaves out part of the state (Cor. 1's
+        ``S_s = 1/2 s^T M s`` misses ``q~`` and with it ``Pi`` and ``Delta``) overrides it in its own file.
+        """
+        return self.storage(net, t, q, v, zeta)
+
+    def has_own_tuning_storage(self) -> bool:
+        """The law gives its own :meth:`tuning_storage` (not :meth:`storage`)."""
+        return type(self).tuning_storage is not Controller.tuning_storage
 
     def has_closed_form_rate(self) -> bool:
         """The law gives its own :meth:`storage_rate` (not the autodiff fallback)."""

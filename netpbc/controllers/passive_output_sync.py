@@ -77,6 +77,13 @@ class PassiveOutputSync(SlotineLiSync):
             return BacksteppingSync.storage(self, net, t, q, v, zeta)
         return super().storage(net, t, q, v, zeta)
 
+    def tuning_storage(self, net, t, q, v, zeta):
+        """Prop. 2's storage with ``backstepping=True``; else Cor. 1's cascade storage
+        (:meth:`SlotineLiSync.tuning_storage`), which depends on ``Pi`` and ``Delta`` too."""
+        if self.backstepping:
+            return BacksteppingSync.storage(self, net, t, q, v, zeta)
+        return super().tuning_storage(net, t, q, v, zeta)
+
     def storage_rate(self, net, t, q, v, zeta):
         _, Aqt, vr, s, _ = self._errors(net, t, q, v)
         rate = -node_quadratic(self.K, s) - (s * self.alpha(s)).reshape(-1, q.shape[-1]).sum(0)

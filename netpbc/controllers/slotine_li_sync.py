@@ -15,12 +15,21 @@ Storage (eq. 32) ``S_s = 1/2 s^T M s``, ``S_s' = -s^T K s``; the paper gives no 
 agent ``S_s(t) <= S_s(0) exp(-beta* t)`` with ``beta* = min_i 2 lmin(K_i + D_i) / lmax(M_i)``
 follows (docs/THEORY.md, "Certificates and tight rates").
 
+``S_s`` does not involve ``Pi`` or ``Delta`` (they enter only through ``s(0)``), so tuning uses
+the storage of the whole cascade (docs/THEORY.md, "Corollary 1" and "Tuning cost")::
+
+    V = 1/2 q~^T (A (x) I) q~ + c 1/2 s^T M s,      c = 1 / min_i lmin(K_i)
+
+(``c > 1/(2 min_i lmin(K_i))`` makes ``V' <= -1/2 q~^T A^2 q~ - sum_i (c lmin(K_i) - 1/2)|s_i|^2 < 0``),
+in :meth:`SlotineLiSync.tuning_storage`.
+
 With one agent and no edges this is Theorem 1 (Slotine-Li); ``Delta`` is then unused.
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -97,6 +106,17 @@ class SlotineLiSync(Controller):
     def storage_rate(self, net, t, q, v, zeta):
         _, _, vr, s, _ = self._errors(net, t, q, v)
         return -node_quadratic(self.K, s) + passive_power(net, q, v, vr, s)
+
+    def cascade_weight(self) -> jax.Array:
+        """``c = 1 / min_i lmin(K_i)`` of the cascade storage (twice the smallest valid weight)."""
+        kmin = jnp.linalg.eigvalsh(self.K)[..., 0].min() if self.K.ndim == 3 else self.K.min()
+        return 1.0 / kmin
+
+    def tuning_storage(self, net, t, q, v, zeta):
+        """The cascade storage ``V = 1/2 q~^T (A (x) I) q~ + c 1/2 s^T M s``, ``(B,)``, ``c = 1/min lmin(K)``:
+        it depends on ``Pi``, ``Delta`` (through ``q~`` and ``A``) and ``K``, where ``S_s`` misses the first two."""
+        qt, Aqt, _, s, _ = self._errors(net, t, q, v)
+        return 0.5 * (qt * Aqt).reshape(-1, q.shape[-1]).sum(0) + self.cascade_weight() * kinetic_form(net, q, s)
 
     def spectrum_A(self, net) -> tuple[float, float]:
         """``(lmin(A), lmax(A))`` over all dofs (concrete gains; sparse Lanczos for large N)."""
