@@ -1,0 +1,198 @@
+"""Issue 14: tuning that finds a real optimum.
+
+* every law's tuning cost depends on every gain it tunes (Cor. 1 through its cascade storage,
+  checked against a dense numpy evaluation), and the tuned gains track held-out initial conditions
+  at least as well as the paper's gains over 5x the training horizon, for the four paper laws and
+  ``PassiveOutputSync``;
+* ``TuneResult.at_bound`` against the bounds; ``tune`` refuses a cost without a minimiser and
+  warns where the minimum is the box;
+* the tuning figure.
+
+Small problems (the paper's ring of six point masses, 4 + 4 initial conditions, 100 RK4 steps);
+one module-scoped tuning run per law, shared by the tests.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import netpbc as npc
+import tuning
+from netpbc.controllers import LAWS
+from netpbc.models import PointMass
+from netpbc.scenario import load as load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SC = load_scenario(ROOT / "examples" / "paper_section5.toml")
+SHAPE = dict(t_final=0.5, dt=5e-3)
+Q0, V0 = SC.initial_state(num=4, seed=11)
+QH, VH = SC.initial_state(num=4, seed=1011)
+QD = 0.36
+LAW_NAMES = ["arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync", "passive_output_sync"]
+
+
+def network(law: str) -> npc.Network:
+    if law in SC.laws:
+        return SC.network(law)
+    return SC.network("slotine_li_sync").replace(controller=LAWS[law]())
+
+
+@pytest.fixture(scope="module")
+def tuned():
+    """``{law: (net, TuneResult)}``, tuned lazily (each law compiles its own rollout)."""
+    cache = {}
+
+    def get(law):
+        if law not in cache:
+            net = network(law)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", tuning.IntegrationAccuracyWarning)
+                res = tuning.tune(net, Q0, V0, **SHAPE, steps=20, progress=False, refine=False, heldout=(QH, VH))
+            cache[law] = (net, res)
+        return cache[law]
+
+    return get
+
+
+def tracking_errors(law: str, net: npc.Network, horizon: float):
+    """``(mean_b (1/T) int |e|^2 dt, max_b |(e, e')(T)|)`` on the held-out batch, ``e`` the law's goal:
+    ``q - q_d`` (tracking laws) or the disagreement ``q - mean_i q`` (Arcak's law synchronises
+    velocities and relative positions, not absolute ones)."""
+    traj = npc.simulate(net, QH, VH, dt=SHAPE["dt"], t_final=horizon, check_dt="off")
+    q, v = np.asarray(traj.q), np.asarray(traj.v)
+    if law == "arcak":
+        e, ev = q - q.mean(-2, keepdims=True), v
+    else:
+        e, ev = q - QD, v
+    sq = (e**2).sum((-2, -1))
+    t = np.asarray(traj.t)
+    integral = np.trapezoid(sq, t, axis=-1) / horizon
+    final = np.sqrt((e[:, -1] ** 2 + ev[:, -1] ** 2).sum((-2, -1)))
+    return float(integral.mean()), float(final.max())
+
+
+@pytest.mark.parametrize("law", LAW_NAMES)
+def test_cost_depends_on_every_gain_and_tuned_gains_track_heldout_over_5x_horizon(law, tuned):
+    net, res = tuned(law)
+    # the storage objective alone (no effort term) moves with every tunable gain
+    J, g = tuning.cost_and_grad(net, Q0, V0, **SHAPE, effort_weight=0.0, tau0=res.tau0)
+    for k in net.controller.tunable_gains:
+        assert abs(float(np.sum(g[k]))) > 1e-3 * J, (law, k, g[k], J)
+    assert res.heldout_final_cost < res.heldout_initial_cost
+    horizon = 5 * SHAPE["t_final"]
+    paper_int, paper_fin = tracking_errors(law, net, horizon)
+    tuned_int, tuned_fin = tracking_errors(law, res.network, horizon)
+    print(f"\n{law}: tuned {res!r}; held-out over {horizon} s: mean int|e|^2/T {paper_int:.4g} -> {tuned_int:.4g}, "
+          f"max |e(T)| {paper_fin:.3g} -> {tuned_fin:.3g}")
+    assert tuned_int <= paper_int
+    assert tuned_fin <= max(paper_fin, 1e-10)
+
+
+def test_cor1_cascade_storage_against_dense_numpy():
+    """``SlotineLiSync.tuning_storage`` = 1/2 q~^T A q~ + c 1/2 s^T M s, ``c = 1/min K``, ``A`` from the
+    dense incidence matrix, ``s = v - q_d' + A q~``; zero at the equilibrium; ``storage`` unchanged."""
+    rng = np.random.default_rng(0)
+    N, n = 6, 1
+    Pi, Delta, K = rng.uniform(1, 4, N), rng.uniform(0.5, 2, N), rng.uniform(5, 15, N)
+    masses = rng.uniform(0.5, 2.0, N)
+    graph = SC.graph
+    net = npc.Network(graph, PointMass(mass=masses, dim=n), LAWS["slotine_li_sync"](Pi=Pi, Delta=Delta, K=K), QD)
+    q, v = rng.normal(size=(3, N, n)), rng.normal(size=(3, N, n))
+    B = np.asarray(graph.incidence())
+    A = np.diag(Pi) + B @ np.diag(Delta) @ B.T
+    qt = q[..., 0] - QD
+    s = v[..., 0] + qt @ A.T
+    c = 1.0 / K.min()
+    V_ref = 0.5 * np.einsum("bi,ij,bj->b", qt, A, qt) + c * 0.5 * (masses * s**2).sum(-1)
+    S_ref = 0.5 * (masses * s**2).sum(-1)
+    x = lambda a: np.moveaxis(a, 0, -1)  # noqa: E731  (B, N, n) -> (N, n, B)
+    ctrl = net.controller
+    V = np.asarray(ctrl.tuning_storage(net, 0.0, x(q), x(v), None))
+    S = np.asarray(ctrl.storage(net, 0.0, x(q), x(v), None))
+    np.testing.assert_allclose(V, V_ref, rtol=1e-13)
+    np.testing.assert_allclose(S, S_ref, rtol=1e-13)
+    eq = ctrl.equilibrium(net, 0.0)
+    assert float(ctrl.tuning_storage(net, 0.0, eq.q, eq.v, None)[0]) == 0.0
+    # Prop. 2 keeps its own storage (37), which already holds q~; Cor. 1 with passive output feedback
+    # uses the cascade storage, Prop. 2's with backstepping=True
+    for law, kw, expect in (("backstepping_sync", {}, "storage"), ("passive_output_sync", {}, "cascade"),
+                            ("passive_output_sync", {"backstepping": True}, "storage")):
+        c2 = LAWS[law](Pi=Pi, Delta=Delta, K=K, **kw)
+        n2 = net.replace(controller=c2)
+        got = np.asarray(c2.tuning_storage(n2, 0.0, x(q), x(v), None))
+        want = V_ref if expect == "cascade" else np.asarray(c2.storage(n2, 0.0, x(q), x(v), None))
+        np.testing.assert_allclose(got, want, rtol=1e-13)
+        assert c2.has_own_tuning_storage() == (law == "passive_output_sync")
+
+
+def test_at_bound_and_message(tuned):
+    """Prop. 1's K and K_zeta end on the step-size rule's upper bound on this problem; ``at_bound``
+    says so per gain (independently: within 0.1% of the bound), and so do the message and the CLI report."""
+    from tuning.cli import gain_report
+
+    net, res = tuned("artificial_spring")
+    flags = res.at_bound
+    assert set(flags) == set(res.gains)
+    seen_upper = False
+    for k, g in res.gains.items():
+        lo, hi = res.bounds[k]
+        upper = np.isclose(g, hi, rtol=1e-3, atol=0)
+        lower = (np.asarray(lo) > 0) & np.isclose(g, lo, rtol=1e-3, atol=0)
+        np.testing.assert_array_equal(flags[k] == "upper", upper)
+        np.testing.assert_array_equal(flags[k] == "lower", lower)
+        np.testing.assert_array_equal(flags[k] == "", ~(upper | lower))
+        seen_upper |= bool(np.any(upper))
+    assert seen_upper, res.gains  # this problem's optimum is on the box: the test is about reporting it
+    names = [k for k, f in flags.items() if np.any(f == "upper")]
+    for k in names:
+        assert f"{k} (upper)" in res.message
+    report = gain_report(res)
+    assert report.count("ON ITS UPPER BOUND") == len(names)
+
+
+def test_bound_flags_lower_and_per_agent():
+    g = {"K": np.array([1.0, 2.0, 5.0]), "Pi": np.asarray(3.0)}
+    box = {"K": (np.array([1.0, 0.5, 0.0]), np.array([10.0, 10.0, 5.0])), "Pi": (np.asarray(0.0), np.asarray(np.inf))}
+    f = tuning.tuner.bound_flags(g, box)
+    assert list(f["K"]) == ["lower", "", "upper"] and str(f["Pi"]) == ""
+    assert tuning.tuner.describe_bounds(f) == "K (lower, 1 of 3 entries), K (upper, 1 of 3 entries)"
+
+
+def test_no_minimiser_refused_before_tracing_and_box_minimum_warned(tuned):
+    net, res = tuned("artificial_spring")  # compiled on this shape already
+    before = tuning.trace_count(), npc.trace_count()
+    with pytest.raises(ValueError, match=r"effort_weight = 0 .* no minimiser"):
+        tuning.tune(net, Q0, V0, **SHAPE, effort_weight=0.0, bounds={"K": (None, np.inf)}, steps=5, progress=False)
+    assert (tuning.trace_count(), npc.trace_count()) == before
+    with pytest.warns(tuning.BoundWarning, match="upper bounds"):
+        r = tuning.tune(net, Q0, V0, **SHAPE, effort_weight=0.0, steps=0, progress=False, refine=False)
+    assert r.num_steps == 0
+    with warnings.catch_warnings():  # a positive weight or a user objective: no warning
+        warnings.simplefilter("error", tuning.BoundWarning)
+        tuning.tune(net, Q0, V0, **SHAPE, steps=0, progress=False, refine=False)
+
+
+def test_tuning_figure(tuned, tmp_path):
+    """tuning.png: S/S(0) on a log axis before and after, torques with units, gains against bounds."""
+    from tuning.plotting import plot_tuning
+
+    net, res = tuned("artificial_spring")
+    kw = dict(dt=SHAPE["dt"], t_final=SHAPE["t_final"], check_dt="off")
+    before, after = npc.simulate(net, QH, VH, **kw), npc.simulate(res.network, QH, VH, **kw)
+    fig = plot_tuning(res, before, after, units="m", torque_units="N", initial_network=net)
+    titles = {ax.get_title(): ax for ax in fig.axes}
+    decay = titles["storage decay (held-out samples)"]
+    assert decay.get_yscale() == "log" and decay.get_ylabel() == "$S(t)/S(0)$"
+    lines = [ln for ln in decay.get_lines() if ln.get_label().endswith("(median, range)")]
+    assert len(lines) == 2
+    S = np.asarray(after.storage)
+    np.testing.assert_allclose(lines[1].get_ydata(), np.median(S / S[:, :1], 0), rtol=1e-12)
+    assert titles["torques (held-out samples)"].get_ylabel().endswith("[N]")
+    gains_ax = titles["gains against their bounds"]
+    assert [t.get_text() for t in gains_ax.get_xticklabels()] == list(res.gains)
+    fig.savefig(tmp_path / "tuning.png", dpi=60)
+    assert (tmp_path / "tuning.png").stat().st_size > 5_000
