@@ -196,3 +196,47 @@ def test_tuning_figure(tuned, tmp_path):
     assert [t.get_text() for t in gains_ax.get_xticklabels()] == list(res.gains)
     fig.savefig(tmp_path / "tuning.png", dpi=60)
     assert (tmp_path / "tuning.png").stat().st_size > 5_000
+
+
+# ---------------------------------------------------------------------- robust tuning (item 3)
+def test_robust_cost_gradient_risk_and_heldout_draws(tuned, tmp_path):
+    """Model draws (per-agent masses +-30% plus a payload up to 0.5 kg): the CVaR cost is the mean of
+    the worst ceil(alpha D) per-draw costs, each the nominal cost of that draw's network; its gradient
+    equals central differences; tuning on it lowers the risk on held-out draws; a checkpoint of other
+    draws is refused."""
+    net, res = tuned("artificial_spring")
+    N = net.num_agents
+    dr = tuning.sample_models(net.model, N, 4, seed=0, scale={"m": 0.3}, add={"m": (0.0, 0.5)})
+    m = np.asarray(dr.m)
+    assert m.shape == (4, N) and m.min() >= 0.7 and m.max() <= 1.3 + 0.5 and np.ptp(m) > 0.1
+    kw = dict(**SHAPE, tau0=res.tau0, draws=dr, risk="cvar", alpha=0.5)
+    J, g = tuning.cost_and_grad(net, Q0, V0, **kw)
+    per_draw = [tuning.cost_and_grad(net.replace(model=PointMass(mass=m[d])), Q0, V0, **SHAPE, tau0=res.tau0)[0]
+                for d in range(4)]
+    assert J == pytest.approx(np.mean(np.sort(per_draw)[-2:]), rel=1e-12)
+    h = 1e-5
+    for k, gk in g.items():
+        up, dn = (tuning.cost_and_grad(net.replace(**{k: net.controller.gains[k] * np.exp(s * h)}), Q0, V0, **kw)[0]
+                  for s in (1, -1))
+        fd = (up - dn) / (2 * h)
+        assert float(gk) == pytest.approx(fd, rel=1e-6, abs=1e-9 * J), (k, gk, fd)
+    drh = tuning.sample_models(net.model, N, 4, seed=1, scale={"m": 0.3}, add={"m": (0.0, 0.5)})
+    ck = tmp_path / "robust.ckpt.npz"
+    r = tuning.tune(net, Q0, V0, **SHAPE, steps=8, progress=False, refine=False, heldout=(QH, VH), draws=dr,
+                    heldout_draws=drh, risk="cvar", alpha=0.5, checkpoint=ck)
+    hd = r.robust["heldout"]
+    print("\nrobust:", r.message)
+    assert r.robust["risk"] == "cvar" and r.robust["k"] == 2 and len(r.robust["train"]["final"]) == 4
+    assert hd["final_risk"] < hd["initial_risk"] and hd["initial_conditions"] == "heldout"
+    assert hd["initial_risk"] == pytest.approx(np.mean(np.sort(hd["initial"])[-2:]), rel=1e-12)
+    assert "CVaR_0.5 over 4 model draws" in r.message and "held-out model draws" in r.message
+    assert r.final_cost == pytest.approx(np.mean(np.sort(r.robust["train"]["final"])[-2:]), rel=1e-12)
+    with pytest.raises(ValueError, match="different problem"):
+        tuning.tune(net, Q0, V0, **SHAPE, steps=8, progress=False, refine=False, draws=drh, risk="cvar", alpha=0.5,
+                    checkpoint=ck)
+    with pytest.raises(ValueError, match="risk = 'median'"):
+        tuning.cost_and_grad(net, Q0, V0, **SHAPE, draws=dr, risk="median")
+    with pytest.raises(ValueError, match="alpha"):
+        tuning.cost_and_grad(net, Q0, V0, **SHAPE, draws=dr, risk="cvar", alpha=0.0)
+    with pytest.raises(ValueError, match="no parameter 'mass'"):
+        tuning.sample_models(net.model, N, 4, scale={"mass": 0.1})

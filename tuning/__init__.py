@@ -21,6 +21,7 @@ checkpoint format. tuning never changes JAX's global configuration.
 from .bounds import default_upper, fastest_rate_estimate, resolve_bounds
 from .objectives import OBJECTIVES, Evaluation, cost, effort_scale, evaluate, reference_gains
 from .optim import irprop_minus
+from .robust import RISKS, replace_model, sample_models
 from .tuner import (
     BoundWarning,
     History,
@@ -36,6 +37,7 @@ from .tuner import (
 __all__ = [
     "BoundWarning",
     "OBJECTIVES",
+    "RISKS",
     "Evaluation",
     "History",
     "IntegrationAccuracyWarning",
@@ -50,7 +52,9 @@ __all__ = [
     "irprop_minus",
     "load",
     "reference_gains",
+    "replace_model",
     "resolve_bounds",
+    "sample_models",
     "trace_count",
     "tune",
 ]

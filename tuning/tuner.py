@@ -42,6 +42,7 @@ from netpbc._checks import float_dtype
 from netpbc.network import Network
 from . import bounds as _bounds
 from . import checkpoint as _ckpt
+from . import robust as _robust
 from .optim import irprop_minus
 from .objectives import (
     _effort_scale,
@@ -132,14 +133,27 @@ def trace_count() -> int:
 
 
 # ---------------------------------------------------------------------- compiled pieces
-@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective"))
-def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective):
-    """``(J, dJ/dgains, (effort, S0, status))`` for gains ``{name: array}``; everything but sizes traced."""
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk"))
+def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
+                    draws=None, apply_draw=None, k_risk=None):
+    """``(J, dJ/dgains, (effort, S0, status, J_d))`` for gains ``{name: array}``; everything but sizes traced.
+
+    With ``draws`` (a PyTree with a leading draw axis D) the cost is the risk measure
+    (:func:`tuning.robust.risk_measure`, the mean of the ``k_risk`` largest) of the per-draw costs
+    ``J_d``, all draws vmapped in this one program; the aux values then carry the draw axis first.
+    """
     _TRACES["value_and_grad"] += 1
 
-    def J(g):
-        obj, eff, S0, status = rollout_terms(net.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
+    def one(g, nw):
+        obj, eff, S0, status = rollout_terms(nw.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
         return combine(obj, eff, tau0, effort_weight), (eff, S0, status)
+
+    def J(g):
+        if draws is None:
+            val, (eff, S0, status) = one(g, net)
+            return val, (eff, S0, status, val[None])
+        Jd, (eff, S0, status) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
+        return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd)
 
     (val, aux), grad = jax.value_and_grad(J, has_aux=True)(gains)
     return val, grad, aux
@@ -205,15 +219,19 @@ def _check_problem(net, params, objective, effort_weight, t_final, dt, save_ever
 
 def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None = None, t_final: float = 5.0,
                   dt: float = 1e-3, objective: str | Callable = "storage", effort_weight: float = 1e-3, *,
-                  tau0: Any = None, zeta0: Any = None, save_every: int = 1) -> tuple[float, dict[str, np.ndarray]]:
+                  tau0: Any = None, zeta0: Any = None, save_every: int = 1, draws: Any = None, risk: str = "mean",
+                  alpha: float = 0.2, apply_draw: Callable | None = None) -> tuple[float, dict[str, np.ndarray]]:
     """``(J, {gain: dJ/d log gain})``: :func:`tuning.cost` and its gradient w.r.t. the log-gains.
 
     The compiled ``jax.value_and_grad`` rollout that :func:`tune` steps with (gains traced: one
     compilation per problem shape, whatever the gain values). Same arguments as :func:`tuning.cost`;
-    ``params`` (default all gains) selects the gradient's entries.
+    ``params`` (default all gains) selects the gradient's entries. With ``draws`` (model draws,
+    :func:`tuning.sample_models`): the robust cost, ``risk`` of the per-draw costs
+    (:mod:`tuning.robust`), as :func:`tune` minimises it.
     """
     params, objective, w, num_steps, save_every = _check_problem(net, params, objective, effort_weight, t_final, dt,
                                                                  save_every)
+    rob = _robust_args(draws, risk, alpha, apply_draw)
     q0, v0, zeta0 = flatten_batch(net, q0, v0, zeta0)
     dtype = q0.dtype
     gains = {k: jnp.asarray(net.controller.gains[k], dtype) for k in params}
@@ -225,8 +243,22 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
             ref_gains, ref, q0, v0, zeta0, dt_arr, jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype),
             num_steps=num_steps, save_every=save_every, objective=objective)[2][0])
     J, g, _ = _value_and_grad(gains, net, q0, v0, zeta0, dt_arr, jnp.asarray(tau0, dtype), jnp.asarray(w, dtype),
-                              num_steps=num_steps, save_every=save_every, objective=objective)
+                              num_steps=num_steps, save_every=save_every, objective=objective, **rob)
     return float(J), {k: np.asarray(g[k]) * np.asarray(gains[k]) for k in params}
+
+
+def _robust_args(draws, risk, alpha, apply_draw) -> dict:
+    """Validated ``{draws, apply_draw, k_risk}`` for :func:`_value_and_grad` (empty without draws)."""
+    if draws is None:
+        if risk != "mean":
+            raise ValueError(f"risk = {risk!r} needs draws= (model draws, e.g. tuning.sample_models(...)); "
+                             "without them the cost is the mean over the initial conditions.")
+        return {}
+    D = _robust.num_draws(draws)
+    k = _robust.check_risk(risk, alpha, D)
+    if apply_draw is not None and not callable(apply_draw):
+        raise ValueError(f"apply_draw must be a callable (net, draw) -> Network, got {apply_draw!r}.")
+    return {"draws": draws, "apply_draw": apply_draw or _robust.replace_model, "k_risk": k}
 
 
 # ---------------------------------------------------------------------- results
@@ -296,6 +328,9 @@ class TuneResult:
         stop_reason: ``"completed"``, ``"non-finite"`` (too many rejections), ``"callback"``.
         message: a one-paragraph summary (also ``str(result)``).
         options: the problem's options (horizon, dt, objective, weight, ...).
+        robust: with ``draws``: ``{"risk", "alpha", "draws", "k", "train": {"initial", "final"}
+            (per-draw costs), "heldout": {"draws", "initial", "final", "initial_risk", "final_risk",
+            "initial_conditions"} or None}``; None without draws.
     """
 
     network: Network
@@ -313,6 +348,7 @@ class TuneResult:
     stop_reason: str
     message: str
     options: dict = field(default_factory=dict)
+    robust: dict | None = None
 
     @property
     def at_bound(self) -> dict[str, np.ndarray]:
@@ -368,7 +404,8 @@ class TuneResult:
                 "final_cost": self.final_cost, "heldout_initial_cost": self.heldout_initial_cost,
                 "heldout_final_cost": self.heldout_final_cost, "refinement": self.refinement,
                 "refinement_ok": self.refinement_ok, "tau0": self.tau0, "stop_reason": self.stop_reason,
-                "message": self.message, "options": self.options, "gain_names": list(self.gains)}
+                "message": self.message, "options": self.options, "gain_names": list(self.gains),
+                "robust": self.robust}
         arrays["__meta__"] = np.array(json.dumps(meta))
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as f:
@@ -417,6 +454,7 @@ def load(path: str | Path, net: Network | None = None) -> TuneResult:
         refinement=meta["refinement"], refinement_ok=meta["refinement_ok"], tau0=meta["tau0"],
         bounds={k: (arrays[f"bounds_low/{k}"], arrays[f"bounds_high/{k}"]) for k in names},
         stop_reason=meta["stop_reason"], message=meta["message"], options=meta["options"],
+        robust=meta.get("robust"),
     )
 
 
@@ -586,6 +624,11 @@ def tune(
     refine: bool = True,
     refine_rtol: float = 0.01,
     margin: float = _bounds.RATE_MARGIN,
+    draws: Any = None,
+    risk: str = "mean",
+    alpha: float = 0.2,
+    apply_draw: Callable | None = None,
+    heldout_draws: Any = None,
 ) -> TuneResult:
     """Tune the law's gains by gradient descent on :func:`tuning.cost`, positive and bounded at every step.
 
@@ -621,6 +664,17 @@ def tune(
         refine: run the dt/4 check at the end.
         refine_rtol: tolerance of the dt/4 check (relative cost difference).
         margin: ``dt * fastest rate`` the default bounds allow.
+        draws: robust tuning: model draws with a leading axis ``D`` (:func:`tuning.sample_models`;
+            any PyTree with ``apply_draw``); the cost is ``risk`` over the per-draw costs, all draws
+            in one vmapped program (:mod:`tuning.robust`). The bounds, ``tau0`` and the dt/4 check
+            use the nominal network.
+        risk: ``"mean"``, ``"cvar"`` (the mean of the worst ``ceil(alpha D)`` draws) or ``"worst"``.
+        alpha: CVaR's level in (0, 1].
+        apply_draw: ``(net, draw) -> Network`` (default: replace the model); the hook for other
+            perturbations (effects).
+        heldout_draws: draws never trained on: the risk (and per-draw costs) before and after on them
+            (on the ``heldout`` initial conditions when given, else the training ones) is reported
+            in ``result.robust``.
 
     Returns:
         A :class:`TuneResult`.
@@ -662,6 +716,12 @@ def tune(
         hq0, hv0, _ = flatten_batch(net, heldout[0], heldout[1])
     if tau0 is not None and not (np.ndim(tau0) == 0 and math.isfinite(float(tau0)) and float(tau0) > 0):
         raise ValueError(f"tau0 must be a positive finite number (a torque scale), got {tau0!r}.")
+    rob = _robust_args(draws, risk, alpha, apply_draw)
+    rob_h = None
+    if heldout_draws is not None:
+        if draws is None:
+            raise ValueError("heldout_draws needs draws= (the training draws); pass both, e.g. from tuning.sample_models.")
+        rob_h = _robust_args(heldout_draws, risk, alpha, apply_draw)
     box = _bounds.resolve_bounds(net, params, bounds, dt, q0, margin)
     check_minimiser(objective, w, box, params)
     check_initial_storage(net, objective, q0, v0, zeta0)
@@ -678,9 +738,10 @@ def tune(
         pairs = {k: _bounds.theta_to_gain_np(np.asarray(theta[k]), *box[k], dtype=npdt) for k in params}
         return {k: p[0] for k, p in pairs.items()}, {k: p[1] for k, p in pairs.items()}
 
-    def vg(gains, qa=q0, va=v0, za=zeta0):
+    def vg(gains, qa=q0, va=v0, za=zeta0, robust=rob):
         return _value_and_grad({k: jnp.asarray(v, dtype) for k, v in gains.items()}, net, qa, va, za, dt_arr,
-                               tau0_arr, w_arr, num_steps=num_steps, save_every=save_every, objective=objective)
+                               tau0_arr, w_arr, num_steps=num_steps, save_every=save_every, objective=objective,
+                               **robust)
 
     # ------------------------------------------------------------ tau0 (fixed, gain-independent)
     if tau0 is None:
@@ -706,8 +767,11 @@ def tune(
         "optimizer": (f"default({'adam' if minibatch is not None else 'irprop-'}, learning_rate={float(learning_rate):g})"
                       if default_opt else type(optimizer).__name__),
     }
+    if draws is not None:
+        options.update(risk=risk, alpha=float(alpha) if risk == "cvar" else None, draws=int(_robust.num_draws(draws)),
+                       apply_draw=_objective_id(rob["apply_draw"]))
     problem = {
-        "network": digest(net),
+        "network": digest(net) if draws is None else digest((net, draws)),
         "initial_state": digest((q0, v0, zeta0)),
         "options": digest((json.dumps(options, sort_keys=True), {k: box[k] for k in params}, str(opt_def), opt_leaves0)),
     }
@@ -720,7 +784,7 @@ def tune(
         st = _resume(ckpt_path, problem, problem_hash, opt_def, params)
         resumed_from = st.step
     else:
-        J0, gg0, (_, _, st0) = vg(initial_gains)
+        J0, gg0, (_, _, st0, _) = vg(initial_gains)
         _, dg0 = to_gains(theta0)
         grad0 = {k: (np.asarray(gg0[k]) * dg0[k]).astype(npdt) for k in params}
         if not _finite(J0, grad0):
@@ -815,7 +879,26 @@ def tune(
                         save_every=save_every, objective=objective)
 
     h_init = h_final = None
-    if heldout is not None:
+    robust = None
+    if draws is not None:
+        def per_draw(gains_, qa, va, za, r):
+            _, _, aux = vg(gains_, qa, va, za, robust=r)
+            return np.asarray(aux[3], dtype=float)
+
+        k = rob["k_risk"]
+        robust = {"risk": risk, "alpha": float(alpha) if risk == "cvar" else None, "draws": _robust.num_draws(draws),
+                  "k": k, "train": {"initial": per_draw(initial_gains, q0, v0, zeta0, rob).tolist(),
+                                    "final": per_draw(gains_best, q0, v0, zeta0, rob).tolist()}, "heldout": None}
+        if rob_h is not None:
+            qa, va, za = (hq0, hv0, None) if heldout is not None else (q0, v0, zeta0)
+            Ji, Jf = per_draw(initial_gains, qa, va, za, rob_h), per_draw(gains_best, qa, va, za, rob_h)
+            kh = rob_h["k_risk"]
+            robust["heldout"] = {"draws": int(Ji.shape[0]), "k": kh, "initial": Ji.tolist(), "final": Jf.tolist(),
+                                 "initial_risk": _robust.risk_of(Ji, kh), "final_risk": _robust.risk_of(Jf, kh),
+                                 "initial_conditions": "heldout" if heldout is not None else "training"}
+    if heldout is not None and draws is not None:  # the held-out initial conditions, over the training draws
+        h_init, h_final = float(vg(initial_gains, hq0, hv0, None)[0]), float(vg(gains_best, hq0, hv0, None)[0])
+    elif heldout is not None:
         if hq0.shape[0] == (B if minibatch is None else minibatch) and minibatch is None:
             h_init, h_final = float(vg(initial_gains, hq0, hv0, None)[0]), float(vg(gains_best, hq0, hv0, None)[0])
         else:
@@ -836,8 +919,14 @@ def tune(
     if resumed_from is not None:
         parts[0] += f", resumed from step {resumed_from}"
     parts.append(f"training cost {initial_cost:.6g} -> {final_cost:.6g} (x{final_cost / initial_cost:.3f}, best at step {st.best_step})")
+    if robust is not None:
+        parts[-1] += f" ({_robust.describe(risk, alpha, robust['draws'], robust['k'])})"
     if h_init is not None:
         parts.append(f"held-out cost {h_init:.6g} -> {h_final:.6g} (x{h_final / h_init:.3f})")
+    if robust is not None and robust["heldout"] is not None:
+        hd = robust["heldout"]
+        parts.append(f"on {hd['draws']} held-out model draws ({hd['initial_conditions']} initial conditions): "
+                     f"{risk} {hd['initial_risk']:.6g} -> {hd['final_risk']:.6g} (x{hd['final_risk'] / hd['initial_risk']:.3f})")
     if stop_reason == "non-finite":
         parts.append(f"stopped: {max_failures} consecutive steps gave a non-finite cost or gradient (step size now "
                      f"x{st.scale:g}); the best gains so far are returned. Tighten bounds or lower the learning rate")
@@ -862,4 +951,5 @@ def tune(
         final_cost=final_cost, heldout_initial_cost=h_init, heldout_final_cost=h_final, refinement=refinement,
         refinement_ok=refinement_ok, tau0=tau0_val, bounds=box, stop_reason=stop_reason, message=message,
         options=dict(options, steps=int(steps), best_step=int(st.best_step), resumed_from=resumed_from),
+        robust=robust,
     )
