@@ -240,3 +240,30 @@ def test_robust_cost_gradient_risk_and_heldout_draws(tuned, tmp_path):
         tuning.cost_and_grad(net, Q0, V0, **SHAPE, draws=dr, risk="cvar", alpha=0.0)
     with pytest.raises(ValueError, match="no parameter 'mass'"):
         tuning.sample_models(net.model, N, 4, scale={"mass": 0.1})
+
+
+# ---------------------------------------------------------------------- nonlinear agents (item 4)
+ARM_SHAPE = dict(t_final=0.1, dt=1e-3)  # the default bounds need dt <~ 1e-3 for K = 12 on these light wrists
+
+
+@pytest.mark.parametrize("scenario, law", [("arms_ring.toml", "slotine_li_sync"), ("mjcf_ring.toml", None)])
+def test_arm_ring_gradient_against_central_differences(scenario, law):
+    """Rings of six two-link arms (Spong's closed form, Cor. 1 with its cascade storage through
+    M(q)) and of six MJCF arms (examples/two_link_arm.xml, Prop. 2): the gradient of the tuning cost
+    w.r.t. the log-gains equals central differences (h = 1e-4: truncation ~1e-8 relative), at the
+    file's gains and at gains x1.5; a few tuning steps lower the cost."""
+    sc = load_scenario(ROOT / "examples" / scenario)
+    net = sc.network(law)
+    q0, v0 = sc.initial_state(num=2, seed=5)
+    kw = dict(**ARM_SHAPE, effort_weight=0.05, tau0=10.0)
+    h = 1e-4
+    for factor in (1.0, 1.5):
+        base = net.replace(**{k: factor * v for k, v in net.controller.gains.items()})
+        J, g = tuning.cost_and_grad(base, q0, v0, **kw)
+        for k, gk in g.items():
+            up, dn = (tuning.cost_and_grad(base.replace(**{k: base.controller.gains[k] * np.exp(s * h)}), q0, v0,
+                                           **kw)[0] for s in (1, -1))
+            fd = (up - dn) / (2 * h)
+            assert float(gk) == pytest.approx(fd, rel=1e-6, abs=1e-8 * J), (scenario, factor, k, float(gk), fd)
+    r = tuning.tune(net, q0, v0, **kw, steps=4, progress=False, refine=False)
+    assert r.final_cost < r.initial_cost
