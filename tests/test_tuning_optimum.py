@@ -246,24 +246,41 @@ def test_robust_cost_gradient_risk_and_heldout_draws(tuned, tmp_path):
 ARM_SHAPE = dict(t_final=0.1, dt=1e-3)  # the default bounds need dt <~ 1e-3 for K = 12 on these light wrists
 
 
-@pytest.mark.parametrize("scenario, law", [("arms_ring.toml", "slotine_li_sync"), ("mjcf_ring.toml", None)])
-def test_arm_ring_gradient_against_central_differences(scenario, law):
-    """Rings of six two-link arms (Spong's closed form, Cor. 1 with its cascade storage through
-    M(q)) and of six MJCF arms (examples/two_link_arm.xml, Prop. 2): the gradient of the tuning cost
-    w.r.t. the log-gains equals central differences (h = 1e-4: truncation ~1e-8 relative), at the
-    file's gains and at gains x1.5; a few tuning steps lower the cost."""
-    sc = load_scenario(ROOT / "examples" / scenario)
-    net = sc.network(law)
+def _fd_log_gains(net, q0, v0, kw, h=1e-4, rtol=1e-6):
+    """The tuning cost's gradient w.r.t. the log-gains against central differences (h = 1e-4:
+    truncation ~1e-8 relative)."""
+    J, g = tuning.cost_and_grad(net, q0, v0, **kw)
+    for k, gk in g.items():
+        up, dn = (tuning.cost_and_grad(net.replace(**{k: net.controller.gains[k] * np.exp(s * h)}), q0, v0, **kw)[0]
+                  for s in (1, -1))
+        fd = (up - dn) / (2 * h)
+        assert float(gk) == pytest.approx(fd, rel=rtol, abs=1e-8 * J), (k, float(gk), fd)
+    return J, g
+
+
+def test_two_link_arm_ring_gradient_and_tuning():
+    """A ring of six unequal two-link arms (Spong's closed form, examples/arms_ring.toml) under Cor. 1,
+    whose cascade storage goes through M(q): the gradient equals central differences at the file's
+    gains and at gains x1.5, and a few tuning steps lower the cost."""
+    sc = load_scenario(ROOT / "examples" / "arms_ring.toml")
+    net = sc.network("slotine_li_sync")
     q0, v0 = sc.initial_state(num=2, seed=5)
     kw = dict(**ARM_SHAPE, effort_weight=0.05, tau0=10.0)
-    h = 1e-4
     for factor in (1.0, 1.5):
-        base = net.replace(**{k: factor * v for k, v in net.controller.gains.items()})
-        J, g = tuning.cost_and_grad(base, q0, v0, **kw)
-        for k, gk in g.items():
-            up, dn = (tuning.cost_and_grad(base.replace(**{k: base.controller.gains[k] * np.exp(s * h)}), q0, v0,
-                                           **kw)[0] for s in (1, -1))
-            fd = (up - dn) / (2 * h)
-            assert float(gk) == pytest.approx(fd, rel=1e-6, abs=1e-8 * J), (scenario, factor, k, float(gk), fd)
+        _fd_log_gains(net.replace(**{k: factor * v for k, v in net.controller.gains.items()}), q0, v0, kw)
     r = tuning.tune(net, q0, v0, **kw, steps=4, progress=False, refine=False)
     assert r.final_cost < r.initial_cost
+
+
+def test_mjcf_arm_ring_gradient():
+    """A ring of three MJCF two-link arms (examples/two_link_arm.xml, the tree backend) under Prop. 2:
+    the gradient of the tuning cost equals central differences (every gain, distinct initial
+    positions so that Delta acts). Small: the MJCF reverse-mode rollout is the slowest to compile."""
+    from netpbc.models import from_mjcf
+
+    sc = load_scenario(ROOT / "examples" / "mjcf_ring.toml")
+    net = sc.network().replace(graph=npc.Graph.ring(3), model=from_mjcf(ROOT / "examples" / "two_link_arm.xml"))
+    q0 = np.array([[[0.3, -0.2], [-0.4, 0.5], [0.1, 0.2]]])
+    v0 = np.array([[[0.2, 0.0], [-0.1, 0.3], [0.0, -0.2]]])
+    J, g = _fd_log_gains(net, q0, v0, dict(t_final=0.05, dt=1e-3, effort_weight=0.05, tau0=10.0))
+    assert all(abs(float(v)) > 1e-6 * J for v in g.values())
