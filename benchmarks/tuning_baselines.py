@@ -166,7 +166,8 @@ def run_problem(name: str, budget: int, quick: bool, seed: int = 0) -> dict:
 
     key = jax.random.PRNGKey(seed)
     state = strategy.init(key, jnp.asarray(x0), es_params)
-    state, _, _ = generation(key, state)  # compile (the state is re-initialised below)
+    for _ in range(2):  # compile for the initial state and for a told state (dtypes differ), then restart
+        state, _, _ = generation(key, state)
     state = strategy.init(key, jnp.asarray(x0), es_params)
     t0 = time.time()
     xs, fs = [], []
@@ -223,6 +224,10 @@ def _curve(xs, fs, cost_per_eval, heldout):
     return np.array(x), np.array(y)
 
 
+def _n(x) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.0f}"
+
+
 def gradient_vs_horizon(name: str, horizons) -> list[dict]:
     import tuning
 
@@ -267,7 +272,7 @@ def main(argv=None) -> int:
         for row in r["rows"]:
             frac = row["fraction"]
             lines.append(f"| {row['method']} | {row['best_heldout']:.6g} | {row['ratio_to_file_gains']:.4f} | "
-                         f"{row['rollouts_to_best']:.0f} | {'-' if not np.isfinite(row['gradient_rollouts_to_it']) else f"{row['gradient_rollouts_to_it']:.0f}"} | "
+                         f"{row['rollouts_to_best']:.0f} | {_n(row['gradient_rollouts_to_it'])} | "
                          f"{'-' if not np.isfinite(frac) else f'{frac:.2f}'} | {row['wall_s']:.1f} |")
         lines.append("")
     lines += ["### Gradient norm against the horizon", "",
