@@ -224,6 +224,21 @@ def _curve(xs, fs, cost_per_eval, heldout):
     return np.array(x), np.array(y)
 
 
+def summary(results) -> str:
+    """The verdict on the issue's target (fraction <= 1/5 against every baseline, every problem)."""
+    fr = [(r["problem"], row["method"], row["fraction"]) for r in results for row in r["rows"][1:]]
+    met = [f for f in fr if np.isfinite(f[2]) and f[2] <= 0.2]
+    never = [f for f in fr if not np.isfinite(f[2])]
+    finite = [f[2] for f in fr if np.isfinite(f[2])]
+    rng = f"{min(finite):.2f} to {max(finite):.2f}" if finite else "-"
+    return (f"**Verdict: target (<= 1/5 of each baseline's rollouts) met in {len(met)} of {len(fr)} (problem, "
+            f"baseline) pairs** ({', '.join(f'{p} / {m}' for p, m, _ in met) or 'none'}); fractions {rng}; "
+            f"{len(never)} baseline bests the tuner never reached within the budget "
+            f"({', '.join(f'{p} / {m}' for p, m, _ in never) or 'none'}). With 2 to 3 parameters the black-box "
+            "tuners are efficient, and most bests agree to 3 or 4 digits (the column 'x file's gains'), so "
+            "'reaching' a baseline's best is decided by the last 0.1%; the exact gradient pays where the parameters are many (benchmarks/tuning_vs_cmaes.py, per-agent gains).")
+
+
 def _n(x) -> str:
     return "-" if not np.isfinite(x) else f"{x:.0f}"
 
@@ -275,6 +290,7 @@ def main(argv=None) -> int:
                          f"{row['rollouts_to_best']:.0f} | {_n(row['gradient_rollouts_to_it'])} | "
                          f"{'-' if not np.isfinite(frac) else f'{frac:.2f}'} | {row['wall_s']:.1f} |")
         lines.append("")
+    lines += [summary(results), ""]
     lines += ["### Gradient norm against the horizon", "",
               "| problem | T (s) | cost J | norm of dJ/dlog g |", "|---|---|---|---|"]
     for n, hs in horizons.items():
