@@ -7,14 +7,11 @@ a jitted, vmapped network simulator with storage-function certificates.
 
 netpbc never changes JAX's global configuration; for float64 call
 ``jax.config.update("jax_enable_x64", True)`` first (the CLI does it unless ``--float32``).
+A float32 run warns once (:class:`PrecisionWarning`) that accuracy claims need float64.
 """
 
-from . import controllers, models, reference, sampling, steppers
-from .certify import Certificate, certify
-from .graph import Graph
-from .network import Network, State
-from .simulation import Status, Trajectory, simulate, trace_count
-from .sweeps import sweep
+import os as _os
+import sys as _sys
 
 __version__ = "0.1.0"
 
@@ -22,6 +19,7 @@ __all__ = [
     "Certificate",
     "Graph",
     "Network",
+    "PrecisionWarning",
     "State",
     "Status",
     "Trajectory",
@@ -34,3 +32,41 @@ __all__ = [
     "sweep",
     "trace_count",
 ]
+
+
+def _import_all() -> None:
+    """Import the public names (JAX with them). ``import netpbc`` does this at once, except while
+    the ``netpbc`` command starts (``python -m netpbc``, the ``netpbc`` script): there it waits
+    until a subcommand runs, so ``netpbc --help`` answers without importing JAX."""
+    from . import controllers, models, reference, sampling, steppers  # noqa: F401
+    from ._checks import PrecisionWarning
+    from .certify import Certificate, certify  # the function replaces the submodule's name here
+    from .graph import Graph
+    from .network import Network, State
+    from .simulation import Status, Trajectory, simulate, trace_count
+    from .sweeps import sweep
+
+    globals().update(
+        controllers=controllers, models=models, reference=reference, sampling=sampling, steppers=steppers,
+        PrecisionWarning=PrecisionWarning, Certificate=Certificate, certify=certify, Graph=Graph, Network=Network,
+        State=State, Status=Status, Trajectory=Trajectory, simulate=simulate, trace_count=trace_count, sweep=sweep,
+    )
+
+
+def __getattr__(name: str):
+    """The lazy case: the first public name used imports them all."""
+    if name in __all__ or name == "steppers":
+        _import_all()
+        return globals()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _command_starting() -> bool:
+    """True while the ``netpbc`` command imports this package: ``python -m netpbc`` (Python sets
+    ``sys.argv[0]`` to ``"-m"`` while it locates the module) or the ``netpbc`` console script."""
+    argv0 = _sys.argv[0] if _sys.argv else ""
+    return argv0 == "-m" or _os.path.splitext(_os.path.basename(argv0))[0] == "netpbc"
+
+
+if not _command_starting():
+    _import_all()

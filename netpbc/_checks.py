@@ -7,11 +7,34 @@ value checks skip tracers; shape checks never need values and always run.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+class PrecisionWarning(UserWarning):
+    """A run in float32 (``jax_enable_x64`` off): certificates and accuracy claims need float64."""
+
+
+_PRECISION_WARNED = False
+
+
+def warn_float32_once(dtype, what: str) -> None:
+    """Warn once per process when ``dtype`` is float32 (``what`` names the call, e.g. ``"simulate"``)."""
+    global _PRECISION_WARNED
+    if _PRECISION_WARNED or dtype != jnp.float32:
+        return
+    _PRECISION_WARNED = True
+    warnings.warn(
+        f"{what} runs in float32 because jax_enable_x64 is off: round-off is about 1e-7, certify's tolerances "
+        "loosen to 1e-4 and its verdicts and the paper's digits are not reliable. Accuracy claims need float64: "
+        'call jax.config.update("jax_enable_x64", True) before building the network (the netpbc command does '
+        "unless --float32). This warning is shown once per process.",
+        PrecisionWarning, stacklevel=3,
+    )
 
 
 def float_dtype():

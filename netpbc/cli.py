@@ -16,11 +16,44 @@ from pathlib import Path
 SUBCOMMAND_MODULES = ("tuning.cli", "netpbc.sweep_cli")
 
 
+def _number(kind, low: float, strict: bool, what: str):
+    """An argparse ``type``: ``kind`` (int or float) with ``> low`` (``strict``) or ``>= low``;
+    argparse names the flag in its error and exits with status 2."""
+
+    def parse(text: str):
+        try:
+            x = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not (x > low if strict else x >= low) or x != x or x in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
+        return x
+
+    parse.__name__ = kind.__name__  # argparse's "invalid <name> value" wording
+    return parse
+
+
+positive_int = _number(int, 0, True, "an integer >= 1")
+nonnegative_int = _number(int, 0, False, "an integer >= 0")
+positive_float = _number(float, 0.0, True, "a finite number > 0")
+nonnegative_float = _number(float, 0.0, False, "a finite number >= 0")
+
+
+def one_line(err: BaseException) -> str:
+    """An exception's message on one line (a multi-line message, such as MuJoCo's, joined by ' | ')."""
+    lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+    return " | ".join(lines) if lines else type(err).__name__
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    return f"netpbc: warning: {one_line(message) if isinstance(message, Warning) else message}\n"
+
+
 def add_common(p: argparse.ArgumentParser, out_default: str = ".") -> None:
     """The flags every subcommand shares."""
     g = p.add_argument_group("common options")
     g.add_argument("--out", default=out_default, metavar="DIR", help=f"output directory (default: {out_default})")
-    g.add_argument("--seed", type=int, default=None, help="seed for sampled initial conditions (default: the scenario's)")
+    g.add_argument("--seed", type=nonnegative_int, default=None, help="seed for sampled initial conditions (default: the scenario's)")
     prec = g.add_mutually_exclusive_group()
     prec.add_argument("--float64", dest="float64", action="store_true", default=True, help="double precision (default)")
     prec.add_argument("--float32", dest="float64", action="store_false", help="single precision (faster, ~1e-6 accuracy)")
@@ -104,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("paper", help="the paper's Section 5 example under all four laws (table + figures + tuning)")
     p.add_argument("--scenario", default=None, help="scenario file (default: examples/paper_section5.toml)")
     p.add_argument("--no-tune", action="store_true", help="skip the closing tuning run")
-    p.add_argument("--tune-steps", type=int, default=30, help="optimiser steps of the closing tuning run (default 30)")
+    p.add_argument("--tune-steps", type=positive_int, default=30, help="optimiser steps of the closing tuning run (default 30)")
     add_common(p)
     p.set_defaults(func=_paper)
 
@@ -115,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=text)
         p.add_argument("scenario", help="scenario TOML file")
         p.add_argument("--law", default=None, help="one law of the file (default: all)")
-        p.add_argument("--samples", type=int, default=None, help="number of sampled initial conditions")
+        p.add_argument("--samples", type=positive_int, default=None, help="number of sampled initial conditions (>= 1)")
         add_common(p)
         p.set_defaults(func=func)
 
@@ -135,20 +168,33 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    import warnings
+
     import jax
 
+    import netpbc
+
     jax.config.update("jax_enable_x64", bool(getattr(args, "float64", True)))
+    netpbc._import_all()  # the lazy start of `netpbc --help` ends here
     if getattr(args, "out", None):
         Path(args.out).mkdir(parents=True, exist_ok=True)
+    formatwarning, warnings.formatwarning = warnings.formatwarning, _format_warning  # one line per warning
     try:
         summary = args.func(args)
     except KeyboardInterrupt:
         print("netpbc: interrupted", file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, OSError) as err:
-        msg = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        print(f"netpbc {args.command}: error: {msg}", file=sys.stderr)
+        print(f"netpbc {args.command}: error: {one_line(err)}", file=sys.stderr)
         return 2
+    except Exception as err:  # XLA's out-of-memory error, a run larger than the memory estimate foresaw
+        if not isinstance(err, MemoryError) and "RESOURCE_EXHAUSTED" not in str(err):
+            raise
+        print(f"netpbc {args.command}: error: out of memory ({one_line(err)[:200]}); use fewer agents or samples, "
+              "or save fewer points (a larger [simulation].save_every)", file=sys.stderr)
+        return 2
+    finally:
+        warnings.formatwarning = formatwarning
     if summary:
         print(summary)
     return 0

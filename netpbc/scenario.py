@@ -46,14 +46,15 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .controllers import LAWS, Controller
-from .graph import Graph
-from .network import Network
-from .reference import Constant, Reference, Sinusoid
+if TYPE_CHECKING:  # JAX is imported when a file is loaded, not with this module (a fast `netpbc --help`)
+    from .controllers import Controller
+    from .graph import Graph
+    from .network import Network
+    from .reference import Reference
 
 
 class ScenarioError(ValueError):
@@ -187,6 +188,8 @@ class Scenario:
             law = next(iter(self.laws))
         if law not in self.laws:
             raise ScenarioError(f"{self.path}: no law {law!r}; the file has {list(self.laws)}")
+        from .network import Network
+
         return Network(graph=self.graph, model=self.model, controller=self.laws[law], reference=self.reference)
 
     def networks(self) -> dict[str, Network]:
@@ -305,6 +308,8 @@ def load(path: str | Path) -> Scenario:
 
 
 def _graph(ctx: _Ctx, g: dict) -> Graph:
+    from .graph import Graph
+
     ctx.check("graph", g, _GRAPH_KEYS)
     kind = g.get("kind", "edges" if "edges" in g else None)
     kinds = ("ring", "path", "star", "complete", "random_connected", "edges")
@@ -359,6 +364,8 @@ def _model(ctx: _Ctx, m: dict):
 
 
 def _reference(ctx: _Ctx, r: dict) -> Reference:
+    from .reference import Constant, Sinusoid
+
     kind = r.get("kind", "constant")
     if kind not in _REF_KEYS:
         raise ctx.fail("reference", "kind", f"expected one of {list(_REF_KEYS)}, got {kind!r}")
@@ -373,6 +380,8 @@ def _reference(ctx: _Ctx, r: dict) -> Reference:
 
 
 def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
+    from .controllers import LAWS
+
     if "law" in data:
         tables = {"law": dict(data["law"])}
     else:

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli import positive_float, positive_int
 from .scenario import NUM, register_section
 
 SWEEP_KEYS = {
@@ -65,16 +66,16 @@ def register(subparsers, add_common) -> None:
                     "cluster; writes sweep.parquet, sweep.csv, sweep.png and a resumable chunk store to --out.",
     )
     p.add_argument("scenario", help="scenario TOML file")
-    p.add_argument("--samples", type=int, default=None,
+    p.add_argument("--samples", type=positive_int, default=None,
                    help="number of sampled initial conditions per law (default: [sweep].samples or 1000)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="Dask scheduler address (e.g. tcp://host:8786); default: all cores of this machine")
     p.add_argument("--law", default=None, help="one law of the file (default: [sweep].law / laws, else all)")
-    p.add_argument("--t-final", type=float, default=None, help="horizon in s (default: [sweep] or [simulation])")
-    p.add_argument("--dt", type=float, default=None, help="RK4 step in s (default: [sweep] or [simulation])")
-    p.add_argument("--chunk-size", type=int, default=None, help="samples per jitted chunk (default 1024)")
-    p.add_argument("--workers", type=int, default=None, help="threads of a local sweep (default: all cores)")
-    p.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+    p.add_argument("--t-final", type=positive_float, default=None, help="horizon in s (default: [sweep] or [simulation])")
+    p.add_argument("--dt", type=positive_float, default=None, help="RK4 step in s (default: [sweep] or [simulation])")
+    p.add_argument("--chunk-size", type=positive_int, default=None, help="samples per jitted chunk (default 1024)")
+    p.add_argument("--workers", type=positive_int, default=None, help="threads of a local sweep (default: all cores)")
+    p.add_argument("--cpu-devices", type=positive_int, default=None, metavar="N",
                    help="give this process N CPU devices before JAX starts (netpbc.parallel.use_cpu_devices); "
                         "the local sweep's threads spread over them")
     add_common(p, out_default="sweep")

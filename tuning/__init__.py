@@ -18,19 +18,34 @@ See docs/TUNING.md for the objective formulas, the torque normaliser, the bounds
 checkpoint format. tuning never changes JAX's global configuration.
 """
 
-from .bounds import default_upper, fastest_rate_estimate, resolve_bounds
-from .objectives import OBJECTIVES, Evaluation, cost, effort_scale, evaluate, reference_gains
-from .optim import irprop_minus
-from .tuner import (
-    History,
-    IntegrationAccuracyWarning,
-    TuneResult,
-    cost_and_grad,
-    default_optimizer,
-    load,
-    trace_count,
-    tune,
-)
+import importlib
+
+# Lazy exports (PEP 562): ``import tuning`` (and ``netpbc --help``, which registers ``tune``)
+# does not import JAX; the first use of a name imports its module.
+_EXPORTS = {
+    "bounds": ("default_upper", "fastest_rate_estimate", "resolve_bounds"),
+    "objectives": ("OBJECTIVES", "Evaluation", "cost", "effort_scale", "evaluate", "reference_gains"),
+    "optim": ("irprop_minus",),
+    "tuner": ("History", "IntegrationAccuracyWarning", "TuneResult", "cost_and_grad", "default_optimizer", "load",
+              "trace_count", "tune"),
+}
+_WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
+_SUBMODULES = ("bounds", "checkpoint", "cli", "objectives", "optim", "paper", "plotting", "run", "tuner")
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE) | set(_SUBMODULES))
+
 
 __all__ = [
     "OBJECTIVES",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from netpbc.cli import nonnegative_float, positive_float, positive_int
+
 from . import run as _run  # noqa: F401  (declares the [tuning] table's keys for every subcommand)
 
 
@@ -22,15 +24,15 @@ def register(subparsers, add_common) -> None:
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--law", default=None, help="the law to tune (default: [tuning].law, else artificial_spring, else the first)")
     p.add_argument("--params", default=None, help="comma-separated gains to tune, e.g. Pi,K,K_zeta (default: all of the law's)")
-    p.add_argument("--steps", type=int, default=None, help="optimiser steps (default 100)")
+    p.add_argument("--steps", type=positive_int, default=None, help="optimiser steps (default 100)")
     p.add_argument("--checkpoint", default=None, metavar="PATH", help="checkpoint file: resumed when it exists (relative to --out)")
     p.add_argument("--objective", choices=("storage", "tracking"), default=None, help="cost (default storage)")
-    p.add_argument("--effort-weight", type=float, default=None, help="weight of the normalised torque effort (default 1e-3)")
-    p.add_argument("--t-final", type=float, default=None, help="horizon of the tuning rollouts in s (default 2.0)")
-    p.add_argument("--dt", type=float, default=None, help="RK4 step of the tuning rollouts in s (default 2e-3)")
-    p.add_argument("--batch", type=int, default=None, help="training initial conditions (default 64)")
-    p.add_argument("--heldout", type=int, default=None, help="held-out initial conditions (default 64)")
-    p.add_argument("--lr", type=float, default=None, help="initial step of the default optimiser (iRprop-), in log-gain (default 0.2)")
+    p.add_argument("--effort-weight", type=nonnegative_float, default=None, help="weight of the normalised torque effort (default 1e-3)")
+    p.add_argument("--t-final", type=positive_float, default=None, help="horizon of the tuning rollouts in s (default 2.0)")
+    p.add_argument("--dt", type=positive_float, default=None, help="RK4 step of the tuning rollouts in s (default 2e-3)")
+    p.add_argument("--batch", type=positive_int, default=None, help="training initial conditions (default 64)")
+    p.add_argument("--heldout", type=positive_int, default=None, help="held-out initial conditions (default 64)")
+    p.add_argument("--lr", type=positive_float, default=None, help="initial step of the default optimiser (iRprop-), in log-gain (default 0.2)")
     add_common(p)
     p.set_defaults(func=_tune)
 
