@@ -38,7 +38,11 @@ def _import_all() -> None:
     """Import the public names (JAX with them). ``import netpbc`` does this at once, except while
     the ``netpbc`` command starts (``python -m netpbc``, the ``netpbc`` script): there it waits
     until a subcommand runs, so ``netpbc --help`` answers without importing JAX."""
-    from . import controllers, models, reference, sampling, steppers  # noqa: F401
+    from importlib import import_module
+
+    # import_module, not `from . import x`: that would ask this module's __getattr__ for x
+    controllers, models, reference, sampling, steppers = (
+        import_module(f"{__name__}.{m}") for m in ("controllers", "models", "reference", "sampling", "steppers"))
     from ._checks import PrecisionWarning
     from .certify import Certificate, certify  # the function replaces the submodule's name here
     from .graph import Graph
