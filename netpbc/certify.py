@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import certificate_math as cm
+from ._checks import warn_float32_once
 from .controllers.base import EXPONENTIAL, agent_map, mass_bounds
 from .models.base import lambda_max_upper
 from .models.mass_bound import mass_upper_bound
@@ -51,6 +52,7 @@ from .network import Network, State
 from .simulation import Status, Trajectory
 
 
+MIN_SAVED_POINTS = 5  #: fewest saved points (t0 included) from which certify checks the bound
 MAX_HOST_MASS = 50_000_000  #: most entries of M at saved points copied to the host when a bound exists
 
 
@@ -82,7 +84,11 @@ class Certificate:
 
     def summary(self) -> str:
         """A short multi-line text summary (worst case over samples)."""
-        f = lambda x: "n/a" if np.all(np.isnan(x)) else f"{np.nanmin(x):.4g}"  # noqa: E731
+        def f(x, worst=np.nanmin, fmt=".4g"):  # "-" where there is no finite value, as in netpbc paper's table
+            x = np.asarray(x, dtype=float)
+            x = x[~np.isnan(x)]
+            return "-" if x.size == 0 else f"{worst(x):{fmt}}"
+
         what = "S <= S(0) exp(-beta* t)" if self.guarantee == EXPONENTIAL else "S non-increasing"
         lines = [
             f"certificate for {self.law} ({what}): {'holds' if self.all_hold else 'FAILS'} "
@@ -90,8 +96,8 @@ class Certificate:
             f"  beta_paper    = {f(self.beta_paper)} 1/s",
             f"  beta_tight    = {f(self.beta_tight)} 1/s",
             f"  measured rate = {f(self.measured_rate)} 1/s (slowest sample)",
-            f"  max violation = {np.nanmax(self.max_violation):.3g} (relative to S(0); <= {self.rtol:g} required)",
-            f"  dS/dt residual= {np.nanmax(self.rate_residual):.3g} (<= {self.rate_rtol:g} required)",
+            f"  max violation = {f(self.max_violation, np.max, '.3g')} (relative to S(0); <= {self.rtol:g} required)",
+            f"  dS/dt residual= {f(self.rate_residual, np.max, '.3g')} (<= {self.rate_rtol:g} required)",
         ]
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
@@ -190,9 +196,24 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
 
     Returns:
         A :class:`Certificate` with one entry per sample.
+
+    Raises:
+        ValueError: ``traj`` has fewer than :data:`MIN_SAVED_POINTS` saved points (the bound is
+            checked at the saved points only).
+
+    Warns:
+        PrecisionWarning: once per process, for a float32 trajectory.
     """
+    T = int(np.shape(traj.t)[0])
+    if T < MIN_SAVED_POINTS:
+        raise ValueError(
+            f"traj has {T} saved point(s) (t = {np.asarray(traj.t).round(6).tolist()}); certify needs at least "
+            f"{MIN_SAVED_POINTS} to check the bound S(t) <= S(0) exp(-beta t) between t0 and the end: save more "
+            "often (a smaller save_every or dt, or a longer t_final)."
+        )
     q, v, zeta, S, batch, B = _to_internal(traj)
     f64 = q.dtype == jnp.float64
+    warn_float32_once(q.dtype, "certify")
     rtol = (1e-6 if f64 else 1e-4) if rtol is None else rtol
     rate_rtol = (1e-8 if f64 else 1e-3) if rate_rtol is None else rate_rtol
     floor = (1e-20 if f64 else 1e-8) if floor is None else floor

@@ -14,7 +14,16 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._checks import as_float
+import numpy as np
+
+from ._checks import as_float, is_concrete
+
+
+def _finite(x: jax.Array, name: str) -> jax.Array:
+    """Refuse a NaN or infinite reference parameter (skipped for tracers)."""
+    if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+        raise ValueError(f"reference {name} must be finite, got {np.asarray(x)}; pass finite numbers.")
+    return x
 
 
 class Reference(eqx.Module):
@@ -51,7 +60,7 @@ class Constant(Reference):
     value: jax.Array
 
     def __init__(self, value=0.0):
-        self.value = as_float(value, "value")
+        self.value = _finite(as_float(value, "value"), "value")
 
     def __call__(self, t):
         return self.value
@@ -75,10 +84,10 @@ class Sinusoid(Reference):
     offset: jax.Array
 
     def __init__(self, amplitude=1.0, omega=1.0, phase=0.0, offset=0.0):
-        self.amplitude = as_float(amplitude, "amplitude")
-        self.omega = as_float(omega, "omega")
-        self.phase = as_float(phase, "phase")
-        self.offset = as_float(offset, "offset")
+        self.amplitude = _finite(as_float(amplitude, "amplitude"), "amplitude")
+        self.omega = _finite(as_float(omega, "omega"), "omega")
+        self.phase = _finite(as_float(phase, "phase"), "phase")
+        self.offset = _finite(as_float(offset, "offset"), "offset")
         try:
             jnp.broadcast_shapes(self.amplitude.shape, self.omega.shape, self.phase.shape, self.offset.shape)
         except ValueError as err:

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import re
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -61,6 +62,10 @@ class ScenarioError(ValueError):
     """A scenario file is malformed; the message names the file, key and line."""
 
 
+class ScenarioWarning(UserWarning):
+    """A scenario file leaves something to a default that the reader may not expect (a missing gain)."""
+
+
 NUM = (int, float)
 NUMS = "number or list of numbers"
 
@@ -75,7 +80,7 @@ _REF_KEYS = {
     "constant": {"value": NUMS},
     "sinusoid": {"amplitude": NUMS, "omega": NUMS, "phase": NUMS, "offset": NUMS},
 }
-_SIM_KEYS = {"t_final": NUM, "dt": NUM, "save_every": int, "check_dt": str, "plant": str}
+_SIM_KEYS = {"t_final": NUM, "dt": NUM, "save_every": int, "check_dt": str, "plant": str, "check_memory": str}
 _INIT_KEYS = {"seed": int, "num": int, "q_range": list, "v_range": list, "q0": list, "v0": list, "zeta0": list}
 _TOP_KEYS = {"title": str, "description": str, "graph": dict, "model": dict, "reference": dict, "law": dict,
              "laws": dict, "simulation": dict, "initial": dict, "tuning": dict, "sweep": dict}
@@ -111,11 +116,14 @@ class _Ctx:
     path: Path
     text: str
 
-    def fail(self, table: str, key: str | None, msg: str) -> ScenarioError:
+    def loc(self, table: str, key: str | None) -> str:
+        """``path:line`` of ``key`` in ``[table]`` (the path alone when the line is unknown)."""
         line = _line_of(self.text, table, key)
+        return f"{self.path}:{line}" if line else str(self.path)
+
+    def fail(self, table: str, key: str | None, msg: str) -> ScenarioError:
         where = f"{table}.{key}" if key and table else (key or table)
-        loc = f"{self.path}:{line}" if line else str(self.path)
-        return ScenarioError(f"{loc}: '{where}': {msg}")
+        return ScenarioError(f"{self.loc(table, key)}: '{where}': {msg}")
 
     def check(self, table: str, data: dict, allowed: dict, passthrough: bool = False) -> None:
         for key, value in data.items():
@@ -205,11 +213,9 @@ class Scenario:
         """
         N, n = self.graph.num_agents, self.model.dim
         init = self.initial
-        if "q0" in init:
-            q0 = np.asarray(init["q0"], dtype=float).reshape(-1, N, n)
-            v0 = np.asarray(init.get("v0", np.zeros_like(q0)), dtype=float).reshape(-1, N, n)
-            if q0.shape[0] == 1:
-                return q0[0], v0[0]
+        if "q0" in init:  # shapes checked by load(): (N, n), (B, N, n), or (N,) when n = 1
+            q0 = _states(init["q0"], N, n)
+            v0 = np.zeros_like(q0) if "v0" not in init else np.broadcast_to(_states(init["v0"], N, n), q0.shape).copy()
             return q0, v0
         batched = num is not None or "num" in init
         num = int(init.get("num", 1)) if num is None else int(num)
@@ -224,7 +230,7 @@ class Scenario:
     def zeta0(self):
         """Explicit initial edge state from ``initial.zeta0`` or None."""
         z = self.initial.get("zeta0")
-        return None if z is None else np.asarray(z, dtype=float).reshape(self.graph.num_edges, self.model.dim)
+        return None if z is None else _states(z, self.graph.num_edges, self.model.dim)
 
     def simulate(self, law: str | None = None, q0=None, v0=None, **kwargs):
         """Simulate ``law`` with the file's horizon and initial conditions (overridable)."""
@@ -235,7 +241,8 @@ class Scenario:
             q0s, v0s = self.initial_state()
             q0 = q0s if q0 is None else q0
             v0 = v0s if v0 is None else v0
-        opts = dict(t_final=self.t_final, dt=self.dt, save_every=self.save_every, check_dt=self.check_dt, plant=self.plant)
+        opts = dict(t_final=self.t_final, dt=self.dt, save_every=self.save_every, check_dt=self.check_dt, plant=self.plant,
+                    check_memory=self.raw.get("simulation", {}).get("check_memory", "raise"))
         opts.update(kwargs)
         if net.controller.has_edge_state and "zeta0" not in opts and self.zeta0() is not None:
             opts["zeta0"] = self.zeta0()
@@ -280,6 +287,11 @@ def load(path: str | Path) -> Scenario:
         raise ctx.fail("simulation", "check_dt", f"expected 'raise', 'warn' or 'off', got {sim['check_dt']!r}")
     if sim.get("plant", "model") not in ("model", "mjx"):
         raise ctx.fail("simulation", "plant", f"expected 'model' or 'mjx', got {sim['plant']!r}")
+    if sim.get("check_memory", "raise") not in ("raise", "warn", "off"):
+        raise ctx.fail("simulation", "check_memory", f"expected 'raise', 'warn' or 'off', got {sim['check_memory']!r}")
+    for key in ("t_final", "dt"):
+        if key in sim and not sim[key] > 0:
+            raise ctx.fail("simulation", key, f"must be > 0 (s), got {sim[key]!r}")
     for key in ("q_range", "v_range"):
         if key in init and not (len(init[key]) == 2 and all(isinstance(x, NUM) for x in init[key]) and init[key][0] <= init[key][1]):
             raise ctx.fail("initial", key, f"expected [low, high] with low <= high, got {init[key]!r}")
@@ -298,6 +310,7 @@ def load(path: str | Path) -> Scenario:
         raw=data,
         plant=str(sim.get("plant", "model")),
     )
+    _check_initial(ctx, init, graph.num_agents, graph.num_edges, model.dim)
     for name in sc.laws:  # validates shapes, connectivity, reference dimension
         try:
             sc.network(name)
@@ -305,6 +318,45 @@ def load(path: str | Path) -> Scenario:
             table = "law" if "law" in data else f"laws.{name}"
             raise ctx.fail(table, None, str(err)) from err
     return sc
+
+
+def _states(x: Any, rows: int, n: int) -> np.ndarray | None:
+    """``x`` as ``(rows, n)`` or ``(B, rows, n)`` floats; a list of ``rows`` numbers when ``n = 1``;
+    None for any other shape (never reshaped: 12 numbers for 6 one-dof agents is refused, not a batch of 2)."""
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):  # a ragged list
+        return None
+    if n == 1 and a.shape == (rows,):
+        return a[:, None]
+    if a.shape == (rows, n) or (a.ndim == 3 and a.shape[1:] == (rows, n) and a.shape[0] >= 1):
+        return a
+    return None
+
+
+def _check_initial(ctx: _Ctx, init: dict, N: int, E: int, n: int) -> None:
+    """Refuse explicit initial states of a shape other than ``(N, n)``, ``(B, N, n)`` (``(N,)`` for ``n = 1``)."""
+    for key, rows, sym in (("q0", N, "N"), ("v0", N, "N"), ("zeta0", E, "E")):
+        if key not in init:
+            continue
+        a = _states(init[key], rows, n)
+        if a is None:
+            try:
+                shape = f"shape {np.asarray(init[key], dtype=float).shape}"
+            except (TypeError, ValueError):
+                shape = "rows of different lengths"
+            flat = f", or for n = 1 a list of {sym} = {rows} numbers" if n == 1 else ""
+            batch = "" if key == "zeta0" else f", ({'B'}, {sym}, n) = (B, {rows}, {n}) for a batch of B"
+            raise ctx.fail("initial", key, f"has {shape}; expected ({sym}, n) = ({rows}, {n}) (one row per "
+                           f"{'agent' if sym == 'N' else 'edge'}){batch}{flat}")
+        if key == "zeta0" and a.ndim == 3:
+            raise ctx.fail("initial", key, f"has shape {a.shape}; expected (E, n) = ({E}, {n}) (one row per edge)")
+    if "v0" in init and "q0" not in init:
+        raise ctx.fail("initial", "v0", "v0 needs q0 as well (sampled initial conditions use q_range and v_range)")
+    if "q0" in init and "v0" in init:
+        q, v = _states(init["q0"], N, n), _states(init["v0"], N, n)
+        if v.shape != q.shape and v.shape != (N, n):
+            raise ctx.fail("initial", "v0", f"has shape {v.shape} but q0 has {q.shape}; give v0 the shape of q0, or (N, n)")
 
 
 def _graph(ctx: _Ctx, g: dict) -> Graph:
@@ -398,6 +450,13 @@ def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
             out[kind] = cls(**{k: (v if k in cls.options else _arr(v)) for k, v in t.items()})
         except ValueError as err:
             raise ctx.fail(table, None, str(err)) from err
+        missing = [k for k in cls.node_gains + cls.edge_gains if k not in t]
+        if missing:  # the constructor's default (the paper's Section 5 value for the built-in laws)
+            given = ", ".join(f"{k} = {_fmt(getattr(out[kind], k))}" for k in missing)
+            warnings.warn(ScenarioWarning(
+                f"{ctx.loc(table, None)}: [{table}] gives no {', '.join(missing)}; using "
+                f"the default {given}; write the value{'s' if len(missing) > 1 else ''} in [{table}] to choose "
+                f"{'them' if len(missing) > 1 else 'it'}"), stacklevel=3)
     return out
 
 

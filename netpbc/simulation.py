@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import as_float, check_finite, is_concrete
+from ._checks import as_float, check_finite, is_concrete, warn_float32_once
 from .network import Network, State
 
 class Status(enum.IntEnum):
@@ -116,8 +116,10 @@ def _batch_first(x: jax.Array, batch: tuple[int, ...]) -> jax.Array:
 
 def _prepare_state(net: Network, q0, v0, zeta0):
     N, n, E = net.num_agents, net.dim, net.num_edges
+    if q0 is None:
+        raise ValueError(f"q0 is None; pass the initial positions, an array of shape (N, n) = ({N}, {n}) or (B, N, n).")
     q0 = as_float(q0, "q0")
-    v0 = as_float(v0, "v0")
+    v0 = jnp.zeros_like(q0) if v0 is None else as_float(v0, "v0")  # None: start at rest
     for name, x in (("q0", q0), ("v0", v0)):
         if x.ndim < 2 or tuple(x.shape[-2:]) != (N, n):
             hint = " (for n = 1 add a trailing axis: q0[..., None])" if n == 1 and x.shape[-1:] == (N,) else ""
@@ -146,8 +148,22 @@ def _prepare_state(net: Network, q0, v0, zeta0):
     return State(q, v, zeta), batch
 
 
+def _check_reference(net: Network, t0) -> None:
+    """Refuse a reference that is not finite at ``t0`` (a NaN set point), before anything is traced."""
+    if not is_concrete((net.reference, t0)):
+        return
+    qd = np.asarray(net.reference(jnp.asarray(t0, dtype=jnp.result_type(float))))
+    if not np.all(np.isfinite(qd)):
+        raise ValueError(
+            f"the reference is not finite at t0 = {float(t0):g} s (q_d = {qd}); give a finite reference "
+            "(e.g. netpbc.reference.Constant(0.36))."
+        )
+
+
 def num_steps_for(t_final: float, dt: float) -> int:
     """``t_final / dt`` as an integer; refuses a horizon that is not a whole number of steps."""
+    if not float(t_final) > 0 or not math.isfinite(float(t_final)):
+        raise ValueError(f"t_final must be a finite horizon > 0 (s), got t_final = {t_final}; pass e.g. t_final = 10.0.")
     steps = int(round(float(t_final) / float(dt)))
     if steps < 1 or abs(steps * float(dt) - float(t_final)) > 1e-9 * max(1.0, abs(float(t_final))):
         raise ValueError(
@@ -177,6 +193,7 @@ def simulate(
     linear: bool | None = None,
     stepper: Stepper | None = None,
     shard: bool | None = None,
+    check_memory: str = "raise",
 ) -> Trajectory:
     """Simulate the closed loop from a batch of initial conditions in one jitted call.
 
@@ -190,7 +207,7 @@ def simulate(
     Args:
         net: the :class:`~netpbc.Network`.
         q0, v0: initial positions (rad or m) and velocities ``(..., N, n)``; leading axes are a
-            batch, simulated together. They broadcast against each other.
+            batch, simulated together. They broadcast against each other. ``v0=None``: at rest.
         t_final: horizon (s); must be a whole number of steps of ``dt``.
         dt: step (s); may be a traced scalar when ``num_steps`` is given.
         zeta0: initial edge state ``(..., E, n)`` for laws with one (default: ``zeta_d`` for
@@ -228,13 +245,16 @@ def simulate(
             numbers as unsharded), except a shared-step adaptive solve, whose step-size
             control would need the devices to agree at every step; True: that one too; False:
             never.
+        check_memory: ``"raise"`` (default), ``"warn"`` or ``"off"``: what to do when the run's
+            memory estimate (:mod:`netpbc.memory`: state, RK4 stages, edge arrays, the saved
+            trajectory, for the whole batch) exceeds the memory available now.
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
 
     Raises:
-        ValueError: bad shapes, NaN initial states, a horizon that is not a whole number of
-            steps, a ``save_every`` that does not divide the steps, a stepper that cannot
+        ValueError: bad shapes, NaN initial states or reference, a horizon that is not a whole
+            number of steps or not > 0, a run whose memory estimate exceeds the available memory, a ``save_every`` that does not divide the steps, a stepper that cannot
             integrate this network, or (``check_dt="raise"``) an unstable ``dt``.
     """
     from .rollout import trajectory, trajectory_with_fallback
@@ -258,12 +278,16 @@ def simulate(
     stepper.check(net)
     if check_dt not in ("raise", "warn", "off"):
         raise ValueError(f"check_dt must be 'raise', 'warn' or 'off', got {check_dt!r}.")
+    if check_memory not in ("raise", "warn", "off"):
+        raise ValueError(f"check_memory must be 'raise', 'warn' or 'off', got {check_memory!r}.")
     if num_steps is None:
         if not is_concrete(dt):
             raise ValueError("dt is traced: pass num_steps as well (t_final / dt must be static).")
         if not float(dt) > 0:
             raise ValueError(f"dt must be positive, got {dt}.")
         num_steps = num_steps_for(t_final, dt)
+    elif not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive integer, got {num_steps!r}.")
     if not isinstance(save_every, (int, np.integer)) or save_every < 1:
         raise ValueError(f"save_every must be a positive integer, got {save_every!r}.")
     if num_steps % save_every:
@@ -273,6 +297,12 @@ def simulate(
         )
     x0, batch = _prepare_state(net, q0, v0, zeta0)
     dtype = x0.q.dtype
+    warn_float32_once(dtype, "simulate")
+    _check_reference(net, t0)
+    from . import memory
+
+    memory.check(net.num_agents, net.dim, net.num_edges, int(x0.q.shape[-1]), num_steps // save_every + 1,
+                 jnp.dtype(dtype).itemsize, x0.zeta is not None, check_memory)
     dt_arr = jnp.asarray(dt, dtype=dtype)
     if check_dt != "off" and isinstance(stepper, (RK4, Plant, TransitionMatrix)) and is_concrete((net, dt)):
         from .stability import max_stable_dt
