@@ -103,6 +103,7 @@ import contextlib
 import functools
 import os
 import re
+import sys
 import warnings
 from pathlib import Path
 from typing import Any, ClassVar, NamedTuple
@@ -203,6 +204,7 @@ def unfused_mjx_scans():
     (another MJX version) this does nothing.
     """
     try:
+        import_mjx()
         from mujoco.mjx._src import scan
     except ImportError:  # pragma: no cover - MJX reorganised
         yield
@@ -764,7 +766,8 @@ def _load(source: Any):
     try:
         mj = mujoco.MjModel.from_xml_string(source) if is_xml else mujoco.MjModel.from_xml_path(source)
     except Exception as err:  # MuJoCo raises ValueError with its compiler's message
-        where = "the MJCF string" if is_xml else f"MJCF file {source!r} (resolved to {os.path.abspath(source)!r})"
+        resolved = "" if is_xml or os.path.abspath(source) == source else f" (resolved to {os.path.abspath(source)!r})"
+        where = "the MJCF string" if is_xml else f"MJCF file {source!r}{resolved}"
         raise load_error("from_mjcf", where, err, source if is_xml else None, None if is_xml else source) from err
     return mj, desc, []
 
@@ -808,6 +811,24 @@ def load_error(caller: str, where: str, err: Exception, text: str | None = None,
     return MJCFError(out, mujoco_message=msg)
 
 
+_MJX_IMPORT_NOISE = re.compile(r"^Failed to import (warp|mujoco_warp): No module named 'warp'\s*$")
+
+
+def import_mjx():
+    """``mujoco.mjx``, imported without the lines it prints when the optional ``warp`` package (MJX's
+    GPU backend, unused by netpbc) is absent; anything else it prints is passed on."""
+    if "mujoco.mjx" not in sys.modules:
+        import io
+
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            from mujoco import mjx  # noqa: F401
+        kept = [line for line in buf.getvalue().splitlines() if not _MJX_IMPORT_NOISE.match(line)]
+        if kept:
+            print("\n".join(kept))
+    return sys.modules["mujoco.mjx"]
+
+
 def _put(mj, desc: str) -> tuple[StaticMJX, list]:
     """``mjx.put_model`` (JAX backend), actuation disabled: ``(StaticMJX, notes for the warning)``.
 
@@ -817,8 +838,8 @@ def _put(mj, desc: str) -> tuple[StaticMJX, list]:
     MuJoCo-only options for ``backend="mjx"`` (``M``, ``C``, ``g`` do not depend on them).
     """
     import mujoco
-    from mujoco import mjx
 
+    mjx = import_mjx()
     notes = []
     mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)  # torques enter as qfrc_applied
     if int(mj.opt.integrator) == int(mujoco.mjtIntegrator.mjINT_IMPLICIT):
