@@ -72,9 +72,10 @@ class Graph(eqx.Module):
             k = int(loops[0])
             raise ValueError(f"edges[{k}] = {tuple(e[k].tolist())} is a self-loop; remove it.")
         key = np.sort(e, axis=1)
-        _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
-        if np.any(counts > 1):
-            dup = key[np.flatnonzero(counts > 1)[0]]
+        flat = np.sort(key[:, 0].astype(np.int64) * N + key[:, 1])  # one integer per unordered pair (fast at N = 1e7)
+        same = np.flatnonzero(flat[1:] == flat[:-1])
+        if same.size:
+            dup = np.array(divmod(int(flat[same[0]]), N))
             where = np.flatnonzero((key == dup).all(1)).tolist()
             raise ValueError(
                 f"edges {where} join the same agents {tuple(dup.tolist())} (orientation only fixes "
@@ -102,17 +103,20 @@ class Graph(eqx.Module):
             raise ValueError(f"Graph.ring needs n >= 2 agents, got {n}.")
         if n == 2:
             return cls(2, [(0, 1)])
-        return cls(n, [(i, (i + 1) % n) for i in range(n)])
+        i = np.arange(n)
+        return cls(n, np.stack([i, (i + 1) % n], axis=1))
 
     @classmethod
     def path(cls, n: int) -> "Graph":
         """The path ``0 - 1 - ... - n-1``."""
-        return cls(n, [(i, i + 1) for i in range(n - 1)])
+        i = np.arange(n - 1)
+        return cls(n, np.stack([i, i + 1], axis=1))
 
     @classmethod
     def star(cls, n: int) -> "Graph":
         """Agent 0 joined to every other agent."""
-        return cls(n, [(0, i) for i in range(1, n)])
+        i = np.arange(1, n)
+        return cls(n, np.stack([np.zeros_like(i), i], axis=1))
 
     @classmethod
     def complete(cls, n: int) -> "Graph":
@@ -210,7 +214,8 @@ class Graph(eqx.Module):
 
     def is_connected(self) -> bool:
         """True when every agent can reach every other, ignoring orientation."""
-        return len(self.components()) == 1
+        N, t, h = self.num_agents, np.asarray(self.tail), np.asarray(self.head)
+        return connected_components(sp.coo_matrix((np.ones(t.size), (t, h)), shape=(N, N)), directed=False)[0] == 1
 
     # ------------------------------------------------------------------ operators (jit-safe)
     def apply_BT(self, x: jax.Array) -> jax.Array:

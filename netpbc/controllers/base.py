@@ -155,7 +155,7 @@ class Controller(eqx.Module):
                 f"{type(self).__name__} needs at least one edge, but the graph's edge list is empty; "
                 "add edges (e.g. Graph.ring(N))."
             )
-        if self.needs_connected and N > 1:
+        if self.needs_connected and N > 1 and not graph.is_connected():  # (is_connected: no lists, fast at N = 1e7)
             comps = graph.components()
             if len(comps) > 1:
                 shown = "; ".join(str(c) for c in comps[:5]) + ("; ..." if len(comps) > 5 else "")
