@@ -1,5 +1,6 @@
 """The command line: `netpbc paper` writes the table and figures; errors are one line, exit 2."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -52,3 +53,83 @@ def test_python_m_netpbc_help():
     assert r.returncode == 0
     for sub in ("paper", "simulate", "certify"):
         assert sub in r.stdout
+
+
+# ---------------------------------------------------------------------- flags and messages (issue 15)
+REPO = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+@pytest.mark.parametrize("argv,flag,why", [
+    (["simulate", "S", "--samples", "0"], "--samples", "an integer >= 1, got 0"),
+    (["certify", "S", "--samples", "-3"], "--samples", "an integer >= 1, got -3"),
+    (["simulate", "S", "--seed", "-1"], "--seed", "an integer >= 0, got -1"),
+    (["tune", "S", "--steps", "0"], "--steps", "an integer >= 1, got 0"),
+    (["tune", "S", "--dt", "-0.1"], "--dt", "a finite number > 0, got -0.1"),
+    (["sweep", "S", "--t-final", "nan"], "--t-final", "a finite number > 0, got nan"),
+    (["sweep", "S", "--chunk-size", "x"], "--chunk-size", "an integer >= 1, got 'x'"),
+    (["paper", "--tune-steps", "0"], "--tune-steps", "an integer >= 1, got 0"),
+])
+def test_bad_flags_are_argparse_errors_naming_the_flag(argv, flag, why, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == f"netpbc {argv[0]}: error: argument {flag}: expected {why}"
+
+
+def test_malformed_mjcf_is_one_line_with_mujocos_message(tmp_path, capsys):
+    """MuJoCo's whole message (error, element, line) on one line, with both files named."""
+    xml = (EXAMPLES / "two_link_arm.xml").read_text()
+    k = xml.index("</worldbody>")
+    (tmp_path / "two_link_arm.xml").write_text(xml[:k] + "<bogus>" + xml[k:])
+    line = xml[:k].count("\n") + 1
+    (tmp_path / "ring.toml").write_text((EXAMPLES / "mjcf_ring.toml").read_text())
+    assert main(["certify", str(tmp_path / "ring.toml"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "ring.toml:" in err[0] and str(tmp_path / "two_link_arm.xml") in err[0]
+    assert "XML_ERROR_MISMATCHED_ELEMENT" in err[0] and f"Line number={line}" in err[0]
+    assert f"line {line}: <bogus></worldbody>" in err[0]
+
+
+def test_memory_refusal_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
+    """A run that cannot fit (here: NETPBC_MEMORY_LIMIT = 1k) exits with status 2 and one line, before it starts."""
+    sc = tmp_path / "s.toml"
+    sc.write_text((EXAMPLES / "paper_section5.toml").read_text())
+    monkeypatch.setenv("NETPBC_MEMORY_LIMIT", "1k")
+    assert main(["simulate", str(sc), "--law", "arcak", "--out", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("netpbc simulate: error: this run needs at least ")
+    assert not (tmp_path / "trajectory.npz").exists()
+
+
+def _imported(argv):
+    """Modules imported by ``python -m netpbc ARGV`` (``-X importtime``) and the exit status."""
+    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "netpbc", *argv], capture_output=True, text=True,
+                       timeout=120, env=ENV)
+    mods = {line.split("|")[-1].strip() for line in r.stderr.splitlines() if line.startswith("import time:")}
+    return mods, r
+
+
+@pytest.mark.parametrize("sub", [None, "paper", "simulate", "certify", "tune", "sweep"])
+def test_help_imports_no_jax(sub):
+    """`netpbc --help` and every subcommand's --help answer without importing JAX (benchmarks/cli_startup.py
+    times them)."""
+    mods, r = _imported(([sub] if sub else []) + ["--help"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "usage: netpbc" in r.stdout
+    assert "netpbc.cli" in mods and "numpy" in mods
+    assert not {m for m in mods if m.split(".")[0] in ("jax", "jaxlib", "mujoco", "equinox", "matplotlib")}
+
+
+def test_lazy_start_then_subcommand(tmp_path):
+    """After the lazy start a subcommand imports the library (JAX, the laws): here it loads the paper's
+    scenario and refuses, in one line with exit 2, a run over the memory limit, before compiling anything."""
+    r = subprocess.run([sys.executable, "-m", "netpbc", "simulate", str(EXAMPLES / "paper_section5.toml"), "--law",
+                        "arcak", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300,
+                       env={**ENV, "NETPBC_MEMORY_LIMIT": "1k"})
+    assert r.returncode == 2, r.stderr[-2000:]
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("netpbc simulate: error: this run needs at least ")
+    assert "(NETPBC_MEMORY_LIMIT)" in err[0]

@@ -6,8 +6,11 @@ with the numpy reference (:class:`_reference.NumpyNetwork`, DOP853) and check tr
 
 from __future__ import annotations
 
+import os
 import re
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -226,3 +229,236 @@ def test_single_agent_no_edges_tracks(law):
         assert bool(cert.holds)
         np.testing.assert_allclose(cert.beta_tight, 2 * min(3.0, 8.0 / M), rtol=1e-12)
         np.testing.assert_allclose(cert.beta_paper, min(3.0**2, 8.0) / max(3.0, M), rtol=1e-12)
+
+
+# ---------------------------------------------------------------------- no silent acceptance (issue 15)
+SCENARIO = """\
+[graph]
+kind = "ring"
+num_agents = 6
+[model]
+kind = "point_mass"
+[reference]
+kind = "constant"
+value = 0.36
+[law]
+kind = "artificial_spring"
+Pi = 3.5
+K = 12.0
+K_zeta = 5.0
+[simulation]
+t_final = 0.05
+dt = 0.01
+save_every = 1
+[initial]
+"""
+
+
+def scenario(tmp_path, text=SCENARIO, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def line_of(text, start):
+    return next(i for i, line in enumerate(text.splitlines(), 1) if line.startswith(start))
+
+
+@pytest.mark.parametrize("q0,shape", [
+    ("[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]", "(12,)"),  # not a batch of 2
+    ("[[0.1, 0.2], [0.3, 0.4], [0.5, 0.6], [0.1, 0.2], [0.3, 0.4], [0.5, 0.6]]", "(6, 2)"),
+    ("[[0.1], [0.2], [0.3]]", "(3, 1)"),
+])
+def test_scenario_refuses_ambiguous_initial_shapes(tmp_path, q0, shape):
+    """An explicit q0 is (N, n), (B, N, n) or, for n = 1, N numbers; anything else names the line
+    and the accepted shapes instead of being reshaped into a batch."""
+    from netpbc.scenario import ScenarioError, load
+
+    text = SCENARIO + f"q0 = {q0}\n"
+    with pytest.raises(ScenarioError) as err:
+        load(scenario(tmp_path, text))
+    msg = str(err.value)
+    assert f"s.toml:{line_of(text, 'q0')}: 'initial.q0': has shape {shape}" in msg
+    assert "(N, n) = (6, 1)" in msg and "(B, N, n) = (B, 6, 1)" in msg and "N = 6 numbers" in msg
+
+
+def test_scenario_accepts_the_documented_initial_shapes(tmp_path):
+    from netpbc.scenario import ScenarioError, load
+
+    q = np.arange(6.0) / 10
+    sc = load(scenario(tmp_path, SCENARIO + f"q0 = {q.tolist()}\n"))
+    q0, v0 = sc.initial_state()
+    np.testing.assert_array_equal(q0, q[:, None])
+    np.testing.assert_array_equal(v0, np.zeros((6, 1)))
+    batch = [q.tolist(), (2 * q).tolist()]
+    sc = load(scenario(tmp_path, SCENARIO + f"q0 = {[[[x] for x in r] for r in batch]}\nv0 = {q.tolist()}\n"))
+    q0, v0 = sc.initial_state()
+    np.testing.assert_array_equal(q0, np.array(batch)[:, :, None])
+    np.testing.assert_array_equal(v0, np.broadcast_to(q[:, None], (2, 6, 1)))
+    with pytest.raises(ScenarioError, match=r"'initial.v0': has shape \(3, 6, 1\) but q0 has \(2, 6, 1\)"):
+        load(scenario(tmp_path, SCENARIO + f"q0 = {[[[x] for x in r] for r in batch]}\nv0 = {[[[0.0]] * 6] * 3}\n"))
+    with pytest.raises(ScenarioError, match=r"'initial.zeta0': has shape \(5,\); expected \(E, n\) = \(6, 1\)"):
+        load(scenario(tmp_path, SCENARIO + "zeta0 = [0.0, 0.0, 0.0, 0.0, 0.0]\n"))
+
+
+def test_scenario_warns_about_a_missing_gain(tmp_path):
+    """A gain left out of a law's table takes the constructor's default, and a ScenarioWarning names
+    it, its value and the table's line."""
+    from netpbc.scenario import ScenarioWarning, load
+
+    text = SCENARIO.replace("K = 12.0\n", "")
+    with pytest.warns(ScenarioWarning) as rec:
+        sc = load(scenario(tmp_path, text))
+    assert float(sc.laws["artificial_spring"].K) == 12.0
+    (msg,) = [str(w.message) for w in rec]
+    assert f"s.toml:{line_of(text, '[law]')}: [law] gives no K; using the default K = 12.0" in msg
+
+
+@pytest.mark.parametrize("key,value", [("t_final", "-2.0"), ("dt", "0.0")])
+def test_scenario_refuses_non_positive_horizon_and_step(tmp_path, key, value):
+    from netpbc.scenario import ScenarioError, load
+
+    text = SCENARIO.replace(f"{key} = ", f"{key} = {value}\n# was ", 1)
+    with pytest.raises(ScenarioError, match=rf"s.toml:{line_of(text, key)}: 'simulation.{key}': must be > 0 \(s\)"):
+        load(scenario(tmp_path, text))
+
+
+def test_negative_t_final_names_t_final(net):
+    z = np.zeros((4, 1))
+    for t_final in (-2.0, 0.0, np.inf):
+        with pytest.raises(ValueError, match=r"^t_final must be a finite horizon > 0 \(s\), got t_final = "):
+            npc.simulate(net, z, z, t_final=t_final, dt=1e-3)
+    with pytest.raises(ValueError, match=r"num_steps must be a positive integer, got 0"):
+        npc.simulate(net, z, z, num_steps=0)
+
+
+@pytest.mark.parametrize("make,name", [
+    (lambda: npc.reference.Constant(np.nan), "value"),
+    (lambda: npc.reference.Constant([0.1, np.inf]), "value"),
+    (lambda: npc.reference.Sinusoid(omega=np.nan), "omega"),
+    (lambda: npc.reference.Sinusoid(offset=[0.0, np.nan]), "offset"),
+])
+def test_non_finite_reference_refused_at_construction(make, name):
+    with pytest.raises(ValueError, match=rf"^reference {name} must be finite"):
+        make()
+
+
+def test_non_finite_reference_refused_before_tracing(net, tmp_path):
+    """A reference function that is NaN at t0 is refused by simulate before any trace; a scenario's
+    `value = nan` names the file and the [reference] table."""
+    from netpbc.scenario import ScenarioError, load
+
+    bad = net.replace(reference=npc.reference.Function(lambda t: jnp.log(t - 1.0)))
+    count = npc.trace_count()
+    with pytest.raises(ValueError, match=r"the reference is not finite at t0 = 0 s \(q_d = nan\)"):
+        npc.simulate(bad, np.zeros((4, 1)), None, t_final=0.01)
+    assert npc.trace_count() == count
+    text = SCENARIO.replace("value = 0.36", "value = nan")
+    with pytest.raises(ScenarioError, match=rf"s.toml:{line_of(text, '[reference]')}: 'reference': reference value must be finite"):
+        load(scenario(tmp_path, text))
+
+
+def test_v0_none_starts_at_rest(net):
+    """``v0=None`` is a start at rest (the same trajectory as zeros); ``q0=None`` is refused."""
+    q0 = np.array([[0.1], [0.4], [-0.2], [0.3]])
+    a = npc.simulate(net, q0, None, t_final=0.01, dt=1e-3)
+    b = npc.simulate(net, q0, np.zeros((4, 1)), t_final=0.01, dt=1e-3)
+    np.testing.assert_array_equal(np.asarray(a.q), np.asarray(b.q))
+    np.testing.assert_array_equal(np.asarray(a.v)[0], 0.0)
+    with pytest.raises(ValueError, match=r"^q0 is None; pass the initial positions, an array of shape \(N, n\) = \(4, 1\)"):
+        npc.simulate(net, None, None, t_final=0.01)
+
+
+def test_certify_refuses_too_few_saved_points(net):
+    """Two saved points (t = 0, 0.2) cannot show the bound between them: certify says how many it needs."""
+    from netpbc.certify import MIN_SAVED_POINTS
+
+    q0 = np.array([[0.1], [0.4], [-0.2], [0.3]])
+    traj = npc.simulate(net, q0, None, t_final=0.2, dt=0.05, save_every=4, check_dt="off")
+    assert traj.t.shape == (2,)
+    with pytest.raises(ValueError, match=rf"traj has 2 saved point\(s\) \(t = \[0.0, 0.2\]\); certify needs at least "
+                                         rf"{MIN_SAVED_POINTS}.*save more often"):
+        npc.certify(net, traj)
+
+
+def test_float32_warns_once_per_process(monkeypatch):
+    """With x64 off, the first float32 simulate (or certify) warns that accuracy claims need float64,
+    saying how to enable it; later calls do not repeat it."""
+    import warnings
+
+    from netpbc import _checks
+
+    monkeypatch.setattr(_checks, "_PRECISION_WARNED", False)
+    q0 = np.array([[0.1], [0.4], [-0.2]])
+    with jax.enable_x64(False):
+        net32 = npc.Network(npc.Graph.ring(3), npc.models.PointMass(), C.ArtificialSpring())
+        with pytest.warns(npc.PrecisionWarning, match=r'float32.*jax.config.update\("jax_enable_x64", True\)'):
+            traj = npc.simulate(net32, q0, None, t_final=0.01, dt=1e-3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", npc.PrecisionWarning)
+            npc.certify(net32, traj)
+            npc.simulate(net32, q0, None, t_final=0.01, dt=1e-3)
+    assert traj.q.dtype == jnp.float32
+
+
+def test_memory_estimate_closed_form():
+    """The estimate's parts for a batch of B runs of N agents (n dofs, E edges, T saved points), in bytes."""
+    from netpbc.memory import estimate_bytes
+
+    N, n, E, B, T, w = 10_000_000, 1, 10_000_000, 1, 1001, 8
+    p = estimate_bytes(N, n, E, B, T, w, edge_state=True)
+    assert p["state"] == 3 * N * w
+    assert p["saved_trajectory"] == 2 * T * (3 * N + E + 1) * w  # q, v, tau, zeta, storage; twice
+    assert p["total"] == sum(v for k, v in p.items() if k != "total")
+    assert p["total"] > 640e9  # the issue's N = 10^7 run cannot fit a laptop
+    q = estimate_bytes(6, 2, 0, 4, 11, 4, edge_state=False)
+    assert q["state"] == 2 * 6 * 2 * 4 * 4 and q["saved_trajectory"] == 2 * 11 * (3 * 6 * 2 * 4 + 4) * 4
+
+
+def test_memory_estimate_refuses_before_tracing(net, monkeypatch):
+    """A run whose estimate exceeds the available memory (here NETPBC_MEMORY_LIMIT = 1k) is refused
+    before anything is traced, naming the estimate, the limit and the fixes; check_memory='off' runs it."""
+    from netpbc.memory import _parse_size, available_bytes
+
+    have, where = available_bytes()
+    assert have is None or have > 0
+    assert _parse_size("8G") == 8 * 1024**3 and _parse_size("512M") == 512 * 1024**2 and _parse_size("100") == 100
+    monkeypatch.setenv("NETPBC_MEMORY_LIMIT", "1k")
+    z = np.zeros((4, 1))
+    count = npc.trace_count()
+    with pytest.raises(ValueError, match=r"^this run needs at least .* but 1.02e-06 GB is available \(NETPBC_MEMORY_LIMIT\)"
+                                         r".*larger save_every.*check_memory='off'"):
+        npc.simulate(net, z, z, t_final=0.01, dt=1e-3)
+    assert npc.trace_count() == count
+    with pytest.warns(UserWarning, match="this run needs at least"):
+        npc.simulate(net, z, z, t_final=0.01, dt=1e-3, check_memory="warn")
+    assert bool(npc.simulate(net, z, z, t_final=0.01, dt=1e-3, check_memory="off").ok)
+    with pytest.raises(ValueError, match="check_memory must be"):
+        npc.simulate(net, z, z, t_final=0.01, check_memory="maybe")
+
+
+def test_certificate_summary_prints_dash_not_nan():
+    """Values without a finite number (Arcak's beta_paper, an all-NaN column) print as '-', as the
+    paper table does."""
+    nan = np.array([np.nan])
+    cert = npc.Certificate(law="ArcakDiffusive", beta_paper=nan, beta_tight=nan, measured_rate=nan, max_violation=nan,
+                           max_violation_paper=nan, rate_residual=nan, lambda_max_M=nan, holds=np.array([False]),
+                           rtol=1e-6, rate_rtol=1e-8)
+    text = cert.summary()
+    assert "nan" not in text and "n/a" not in text
+    assert "beta_paper    = - 1/s" in text and "max violation = - (relative" in text and "dS/dt residual= - (" in text
+
+
+def test_mjx_import_prints_no_warp_noise():
+    """Importing MJX through netpbc drops MuJoCo's 'Failed to import warp' lines (an optional GPU
+    backend netpbc does not use)."""
+    import subprocess
+    import sys
+
+    code = "from netpbc.models.mjcf import import_mjx; import_mjx(); print('done')"
+    from pathlib import Path
+
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "done"
