@@ -30,14 +30,18 @@ file. Example (``examples/paper_section5.toml``)::
     t_final = 10.0
     dt = 1e-3
     save_every = 10
+    check_memory = "raise"     # "warn" | "off": the memory estimate of netpbc.memory
 
     [initial]
     seed = 0
     num = 1                    # number of sampled initial conditions
-    q_range = [-1.0, 1.0]      # or explicit q0 = [[...], ...] (N rows of n numbers)
-    v_range = [-0.5, 0.5]
+    q_range = [-1.0, 1.0]      # or explicit q0: (N, n) = N rows of n numbers, (B, N, n) for
+    v_range = [-0.5, 0.5]      # a batch, or N numbers when n = 1 (v0 alike; default: at rest)
 
-Any unknown key or wrong type raises :class:`ScenarioError` naming the key and its line.
+Any unknown key or wrong type raises :class:`ScenarioError` naming the key and its line, and so
+does an explicit ``q0``/``v0``/``zeta0`` of another shape (it is never reshaped into a batch). A
+gain missing from a law's table takes the constructor's default (the paper's Section 5 value for
+the built-in laws) with a :class:`ScenarioWarning` that names it.
 """
 
 from __future__ import annotations
