@@ -296,6 +296,10 @@ def load(path: str | Path) -> Scenario:
     for key in ("t_final", "dt"):
         if key in sim and not sim[key] > 0:
             raise ctx.fail("simulation", key, f"must be > 0 (s), got {sim[key]!r}")
+    for table, key, low in (("initial", "seed", 0), ("initial", "num", 1), ("simulation", "save_every", 1)):
+        value = (init if table == "initial" else sim).get(key)
+        if value is not None and value < low:
+            raise ctx.fail(table, key, f"must be an integer >= {low}, got {value!r}")
     for key in ("q_range", "v_range"):
         if key in init and not (len(init[key]) == 2 and all(isinstance(x, NUM) for x in init[key]) and init[key][0] <= init[key][1]):
             raise ctx.fail("initial", key, f"expected [low, high] with low <= high, got {init[key]!r}")

@@ -462,3 +462,16 @@ def test_mjx_import_prints_no_warp_noise():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "done"
+
+
+@pytest.mark.parametrize("table,line,fixed", [
+    ("[initial]", "seed = -1", "'initial.seed': must be an integer >= 0, got -1"),
+    ("[initial]", "num = 0", "'initial.num': must be an integer >= 1, got 0"),
+])
+def test_scenario_refuses_negative_seed_and_empty_sample(tmp_path, table, line, fixed):
+    from netpbc.scenario import ScenarioError, load
+
+    text = SCENARIO + line + "\n"
+    where = line_of(text, line.split(" = ")[0] + " =")
+    with pytest.raises(ScenarioError, match=re.escape(f"s.toml:{where}: {fixed}")):
+        load(scenario(tmp_path, text))
