@@ -152,7 +152,11 @@ def _check_reference(net: Network, t0) -> None:
     """Refuse a reference that is not finite at ``t0`` (a NaN set point), before anything is traced."""
     if not is_concrete((net.reference, t0)):
         return
-    qd = np.asarray(net.reference(jnp.asarray(t0, dtype=jnp.result_type(float))))
+    with jax.ensure_compile_time_eval():  # under an outer jit: evaluated now, not staged out
+        qd = net.reference(jnp.asarray(t0, dtype=jnp.result_type(float)))
+    if not is_concrete(qd):  # a reference function closing over traced values
+        return
+    qd = np.asarray(qd)
     if not np.all(np.isfinite(qd)):
         raise ValueError(
             f"the reference is not finite at t0 = {float(t0):g} s (q_d = {qd}); give a finite reference "
