@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -475,3 +476,15 @@ def test_scenario_refuses_negative_seed_and_empty_sample(tmp_path, table, line, 
     where = line_of(text, line.split(" = ")[0] + " =")
     with pytest.raises(ScenarioError, match=re.escape(f"s.toml:{where}: {fixed}")):
         load(scenario(tmp_path, text))
+
+
+def test_tuning_table_refuses_zero_steps(tmp_path):
+    """``[tuning] steps = 0`` would report the file's gains as tuned: refused, naming the key."""
+    from netpbc.scenario import ScenarioError, load
+    from tuning.run import options
+
+    src = (Path(__file__).resolve().parents[1] / "examples" / "paper_section5.toml").read_text()
+    f = tmp_path / "zero.toml"
+    f.write_text(src + "\n[tuning]\nsteps = 0\n")
+    with pytest.raises(ScenarioError, match=r"\[tuning\]\.steps = 0 must be a positive integer"):
+        options(load(f))

@@ -54,8 +54,10 @@ def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
         opts["seed"] = int(sc.initial.get("seed", 0))
     opts.setdefault("heldout_seed", int(opts["seed"]) + 1000)
     for key in ("batch", "heldout", "steps"):
-        if int(opts[key]) < (0 if key == "steps" else 1):
-            raise ScenarioError(f"{sc.path}: tuning {key} = {opts[key]!r} must be a positive integer")
+        if int(opts[key]) < 1:
+            src = f"--{key}" if key in overrides else f"[tuning].{key}"
+            raise ScenarioError(f"{sc.path}: {src} = {opts[key]!r} must be a positive integer (steps = 0 would "
+                                f"report the untuned gains as tuned)")
     if "q0" in sc.initial:
         raise ScenarioError(
             f"{sc.path}: [initial] gives explicit q0; tuning samples its training and held-out batches from "
