@@ -28,11 +28,22 @@ def add_common(p: argparse.ArgumentParser, out_default: str = ".") -> None:
     g.add_argument("--pdf", action="store_true", help="write vector PDF figures beside the PNGs")
 
 
+def add_figure_options(p: argparse.ArgumentParser) -> None:
+    """``--sample K`` and ``--dofs 0,2``: which sample of a batch and which dofs the figures draw."""
+    g = p.add_argument_group("figure options")
+    g.add_argument("--sample", type=int, default=0, metavar="K",
+                   help="the sample of the batch drawn in positions.png and storage.png (default 0; titles say 'sample K of B')")
+    g.add_argument("--dofs", default=None, metavar="LIST",
+                   help="comma-separated dofs drawn in positions.png, one panel each (default: every dof)")
+
+
 def _paper(args) -> str:
     from .paper import run_paper
 
+    from .plotting import parse_dofs
+
     res = run_paper(args.scenario, out=args.out, pdf=args.pdf, tune=not args.no_tune, tune_steps=args.tune_steps,
-                    quiet=args.quiet, seed=args.seed)
+                    quiet=args.quiet, seed=args.seed, sample=args.sample, dofs=parse_dofs(args.dofs))
     ok = all(r.certificate.all_hold for r in res["results"].values())
     return f"paper: {len(res['results'])} laws simulated, certificates {'hold' if ok else 'FAIL'}; wrote {len(res['files'])} files to {args.out}"
 
@@ -51,6 +62,8 @@ def _simulate(args) -> str:
     q0, v0 = sc.initial_state(num=args.samples, seed=args.seed)
     runs, arrays = {}, {}
     samples = 1 if np.ndim(q0) == 2 else int(np.shape(q0)[0])
+    plotting.check_sample(samples, args.sample)
+    dofs = plotting.select_dofs(sc.model.dim, plotting.parse_dofs(args.dofs))
     for name in laws:
         net = sc.network(name)
         if not args.quiet:
@@ -66,9 +79,8 @@ def _simulate(args) -> str:
         if not args.quiet:
             print(f"{name}: {cert.summary()}")
     np.savez_compressed(out / "trajectory.npz", **arrays)
-    units = "m" if type(sc.model).__name__ == "PointMass" else "rad"
-    files = plotting.save(plotting.plot_positions(runs, units=units), out / "positions.png", pdf=args.pdf)
-    files += plotting.save(plotting.plot_storage(runs), out / "storage.png", pdf=args.pdf)
+    files = plotting.save(plotting.plot_positions(runs, sample=args.sample, dofs=dofs), out / "positions.png", pdf=args.pdf)
+    files += plotting.save(plotting.plot_storage(runs, sample=args.sample), out / "storage.png", pdf=args.pdf)
     holds = all(c.all_hold for *_, c in runs.values())
     return f"simulate: {len(laws)} law(s), certificates {'hold' if holds else 'FAIL'}; wrote {out / 'trajectory.npz'} and {len(files)} figures"
 
@@ -105,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None, help="scenario file (default: examples/paper_section5.toml)")
     p.add_argument("--no-tune", action="store_true", help="skip the closing tuning run")
     p.add_argument("--tune-steps", type=int, default=30, help="optimiser steps of the closing tuning run (default 30)")
-    add_common(p)
+    add_common(p, out_default="netpbc-paper")
+    add_figure_options(p)
     p.set_defaults(func=_paper)
 
     for name, func, text in (
@@ -117,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--law", default=None, help="one law of the file (default: all)")
         p.add_argument("--samples", type=int, default=None, help="number of sampled initial conditions")
         add_common(p)
+        if name == "simulate":
+            add_figure_options(p)
         p.set_defaults(func=func)
 
     for mod in SUBCOMMAND_MODULES:

@@ -2,8 +2,10 @@
 
 ``netpbc paper`` runs :func:`run_paper` on ``examples/paper_section5.toml``: prints a table
 (final tracking error, agreement, beta, beta*, measured rate, certificate), writes
-``positions.png`` and ``storage.png``, and (unless ``--no-tune``) ends with a short
-gain-tuning run and its before/after line.
+``positions.png``, ``storage.png`` and ``results.npz`` (trajectories, certificates and the
+scenario, :mod:`netpbc.io`) to ``--out`` (default ``netpbc-paper/``; nothing is written to the
+current directory), and (unless ``--no-tune``) ends with a short gain-tuning run and its
+before/after line (``tuning.png``, ``tuning.npz`` and the tuned scenario, in the same folder).
 """
 
 from __future__ import annotations
@@ -87,18 +89,25 @@ def table(results: dict[str, LawResult], t_final: float) -> str:
     return "\n".join(lines)
 
 
-def run_paper(scenario: str | Path | None = None, out: str | Path = ".", pdf: bool = False,
-              tune: bool = True, tune_steps: int = 30, quiet: bool = False, seed: int | None = None) -> dict[str, Any]:
+DEFAULT_OUT = "netpbc-paper"  #: ``netpbc paper``'s output folder (relative to the current directory)
+
+
+def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT, pdf: bool = False,
+              tune: bool = True, tune_steps: int = 30, quiet: bool = False, seed: int | None = None,
+              sample: int = 0, dofs=None) -> dict[str, Any]:
     """Run the paper's example: simulate, certify, plot, and (optionally) tune.
 
     Args:
         scenario: scenario file (default :func:`default_scenario`).
-        out: output directory for ``positions.png``, ``storage.png`` (and ``tuning.png``).
+        out: output directory for ``positions.png``, ``storage.png``, ``results.npz`` (and
+            ``tuning.png``, ``tuning.npz``, the tuned scenario); created when missing.
         pdf: also write vector PDFs.
         tune: end with a short tuning run (needs the ``tuning`` package).
         tune_steps: optimiser steps of that run.
         quiet: print nothing.
         seed: overrides the scenario's initial-condition seed.
+        sample: the sample the figures draw (when the scenario samples several).
+        dofs: the dofs ``positions.png`` draws (default: every dof).
 
     Returns:
         ``{"results": {law: LawResult}, "table": str, "files": [paths], "tuning": result or None}``.
@@ -106,11 +115,13 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = ".", pdf: bo
     sc = load(scenario or default_scenario())
     out = Path(out)
     q0, v0 = sc.initial_state(seed=seed)
+    plotting.check_sample(1 if np.ndim(q0) == 2 else int(np.shape(q0)[0]), sample)
+    dofs = plotting.select_dofs(sc.model.dim, dofs)
     results = run_laws(sc, q0, v0)
     text = table(results, sc.t_final)
     runs = {plotting.law_title(r.network): (r.network, r.trajectory, r.certificate) for r in results.values()}
-    files = plotting.save(plotting.plot_positions(runs, units=_units(sc)), out / "positions.png", pdf=pdf)
-    files += plotting.save(plotting.plot_storage(runs), out / "storage.png", pdf=pdf)
+    files = plotting.save(plotting.plot_positions(runs, sample=sample, dofs=dofs), out / "positions.png", pdf=pdf)
+    files += plotting.save(plotting.plot_storage(runs, sample=sample), out / "storage.png", pdf=pdf)
     if not quiet:
         print(sc.title)
         print(text)
@@ -121,10 +132,6 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = ".", pdf: bo
         if tuned is not None:
             files += tuned.get("files", [])
     return {"results": results, "table": text, "files": files, "tuning": tuned}
-
-
-def _units(sc: Scenario) -> str:
-    return "m" if type(sc.model).__name__ == "PointMass" else "rad"
 
 
 def _tune_line(sc: Scenario, out: Path, steps: int, quiet: bool, pdf: bool):
