@@ -10,8 +10,8 @@ Samples ``--samples`` initial conditions uniformly from the scenario's ``[initia
 :func:`netpbc.sweep` for each law of the file (or ``--law``; the same samples for every law) on
 all cores of this machine (or, with ``--scheduler``, on that Dask cluster), and writes to
 ``--out``: ``sweep.parquet`` and ``sweep.csv`` (the table, a ``law`` column first),
-``sweep.png`` (histograms of settling time and effort; the certified rate against the
-measured one, one dot per sample; a colour per law) and one resumable chunk store per law
+``sweep.png`` (a row per law: histograms of settling time and effort, one colour per gain
+set of ``[sweep.grid]``; the certified rate against the measured one, one dot per sample) and one resumable chunk store per law
 (``LAW/manifest.json``, ``LAW/chunks/``): rerunning the same command after an interruption
 computes only what is missing.
 
@@ -169,7 +169,9 @@ def run(args) -> str:
     df["law"] = pd.Categorical(df["law"], categories=st["laws"])
     df.to_parquet(out / "sweep.parquet", engine="pyarrow")
     df.to_csv(out / "sweep.csv")
-    files = plotting.save(plot_sweep(df, title=sc.title, law_titles=titles), out / "sweep.png", pdf=args.pdf)
+    fig = plot_sweep(df, title=sc.title, law_titles=titles, group_by=list(st["grid"]) or None,
+                     effort_unit=plotting.effort_unit(plotting.dof_units(sc.model)))
+    files = plotting.save(fig, out / "sweep.png", pdf=args.pdf)
     where = f"on {st['scheduler']}" if st["scheduler"] else "on this machine"
     parts = []
     for law, t in zip(st["laws"], tables):
@@ -196,99 +198,134 @@ def summary_text(df) -> str:
     return "\n".join(lines)
 
 
-def plot_sweep(df, title: str = "", law_titles: dict | None = None):
-    """Histograms of settling time and effort; the certified rate against the measured one, one dot
-    per sample; one colour per law (``df["law"]``, if present)."""
+STATE_COLUMN = ("q0[", "v0[", "zeta0[")  #: sample columns of initial states (not gain sets)
+NON_GAIN_COLUMNS = {"law", "status", "failure_time", "final_error", "settling_time", "peak_torque", "effort",
+                    "storage_ratio", "measured_rate", "beta_paper", "beta_tight", "min_decay_rate", "rate_residual",
+                    "lambda_max_M", "certificate_holds"}
+
+
+def gain_columns(df) -> list[str]:
+    """The sampled gain / model-parameter columns of a sweep table that take more than one value
+    (what :func:`plot_sweep` groups by when ``group_by`` is not given)."""
+    return [c for c in df.columns if c not in NON_GAIN_COLUMNS and not str(c).startswith(STATE_COLUMN)
+            and df[c].map(lambda x: tuple(np.ravel(x))).nunique() > 1]
+
+
+def _set_label(key, cols) -> str:
+    return ", ".join(f"{c}={float(np.mean(v)):.3g}" for c, v in zip(cols, key))
+
+
+def plot_sweep(df, title: str = "", law_titles: dict | None = None, group_by=None, effort_unit: str = "(N m)$^2$ s"):
+    """The sweep figure: one row per law (``df["law"]``, if present), one colour per gain set.
+
+    Columns: the settling-time histogram (s), the effort histogram (``int |tau|^2 dt``), and the
+    certified rate against the measured one (1/s, one dot per sample; crosses where the
+    certificate fails). Samples that diverged or turned non-finite are counted in the title,
+    not drawn.
+
+    Args:
+        df: the table of :func:`netpbc.sweep` (or ``netpbc sweep``'s ``sweep.parquet``).
+        title: figure title.
+        law_titles: ``{law: title}`` for the row labels.
+        group_by: the columns whose distinct values make a gain set, one histogram each (default
+            :func:`gain_columns`: every sampled gain or model parameter with several values).
+        effort_unit: the unit of the effort axis (``(N m)^2 s`` for rotational dofs, ``N^2 s``
+            for translational ones, :func:`netpbc.plotting.effort_unit`).
+    """
     from .plotting import _plt
 
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(14.5, 4.2), constrained_layout=True)
     laws = list(df["law"].cat.categories if hasattr(df["law"], "cat") else dict.fromkeys(df["law"])) if "law" in df else [None]
     law_titles = law_titles or {}
-    groups = [(law, df if law is None else df[df["law"] == law]) for law in laws]
-    many = len(groups) > 1
-
-    def label(law, extra=""):
-        name = law_titles.get(law, law) if law is not None else "samples"
-        return f"{name}{extra}"
+    cols = gain_columns(df) if group_by is None else [c for c in group_by if c in df.columns]
+    # one gain set per row (positional: a table of several laws repeats the sample index)
+    keys = [tuple(float(np.mean(x)) for x in row) for row in df[cols].itertuples(index=False)] if cols else [()] * len(df)
+    sets = sorted(set(keys))
+    key_of = np.empty(len(df), dtype=object)
+    key_of[:] = keys
+    cmap = plt.get_cmap("tab10" if len(sets) <= 10 else "viridis")
+    colour = {k: (cmap(i) if len(sets) <= 10 else cmap(i / max(len(sets) - 1, 1))) for i, k in enumerate(sets)}
 
     ok_all = df[df["status"] == "ok"]
     n_bad = len(df) - len(ok_all)
-
-    ax = axes[0]
     ts = ok_all["settling_time"].to_numpy(dtype=float)
     fin = ts[np.isfinite(ts)]
-    bins = np.linspace(fin.min(), fin.max(), min(60, max(10, int(np.sqrt(fin.size)))) + 1) if fin.size else None
-    unsettled = 0
-    for i, (law, g) in enumerate(groups):
-        x = g.loc[g["status"] == "ok", "settling_time"].to_numpy(dtype=float)
-        unsettled += int(np.sum(~np.isfinite(x)))
-        x = x[np.isfinite(x)]
-        if x.size and bins is not None:
-            ax.hist(x, bins=bins, histtype="step" if many else "stepfilled", lw=1.5, color=f"C{i}",
-                    alpha=1.0 if many else 0.85)
-    if fin.size == 0:
-        ax.text(0.5, 0.5, "no sample settled within the horizon", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xlabel(r"settling time to 2 % of $\max|\tilde q(0)|$ (s)")
-    ax.set_ylabel("samples")
-    ax.set_title("settling time" + (f" ({unsettled} not settled)" if unsettled else ""))
-
-    ax = axes[1]
+    t_bins = np.linspace(fin.min(), fin.max(), min(60, max(10, int(np.sqrt(fin.size)))) + 1) if fin.size else None
     eff = ok_all["effort"].to_numpy(dtype=float)
     eff = eff[np.isfinite(eff) & (eff > 0)]
+    e_log = bool(eff.size and eff.max() / eff.min() > 100)
     if eff.size:
         nb = min(60, max(10, int(np.sqrt(eff.size))))
-        if eff.max() / eff.min() > 100:
-            bins = np.geomspace(eff.min(), eff.max(), nb + 1)
-            ax.set_xscale("log")
-        else:
-            bins = np.linspace(eff.min(), eff.max(), nb + 1)
-        for i, (law, g) in enumerate(groups):
-            x = g.loc[g["status"] == "ok", "effort"].to_numpy(dtype=float)
-            x = x[np.isfinite(x) & (x > 0)]
-            if x.size:
-                ax.hist(x, bins=bins, histtype="step" if many else "stepfilled", lw=1.5, color=f"C{i}",
-                        alpha=1.0 if many else 0.85, label=label(law))
-    ax.set_xlabel(r"effort $\int_0^T |\tau|^2\,dt$")
-    ax.set_ylabel("samples")
-    ax.set_title("control effort")
-    if many and eff.size:
-        ax.legend(fontsize=7)
-
-    ax = axes[2]
-    hi, none = 0.0, []
-    for i, (law, g) in enumerate(groups):
-        g = g[g["status"] == "ok"]
-        b = g["beta_tight"].to_numpy(dtype=float)
-        m = g["measured_rate"].to_numpy(dtype=float)
-        good = np.isfinite(b) & np.isfinite(m)
-        if not good.any():
-            none.append(label(law))
-            continue
-        holds = g["certificate_holds"].to_numpy(dtype=bool)
-        ax.scatter(b[good & holds], m[good & holds], s=8, alpha=0.4, color=f"C{i}", edgecolors="none",
-                   label=label(law, f": holds {int((good & holds).sum())}"))
-        if (good & ~holds).any():
-            ax.scatter(b[good & ~holds], m[good & ~holds], s=18, marker="x", color=f"C{i}",
-                       label=label(law, f": fails {int((good & ~holds).sum())}"))
-        hi = max(hi, np.max(b[good]), np.max(m[good]))
-    if hi > 0:
-        hi *= 1.05
-        ax.plot([0, hi], [0, hi], "k--", lw=1, label=r"measured = certified $\beta^*$")
-        ax.set_xlim(0, hi)
-        ax.set_ylim(0, hi)
-        ax.legend(loc="lower right", fontsize=7)
-    if none:
-        ax.text(0.03, 0.97, "no certified rate: " + ", ".join(none), ha="left", va="top", fontsize=7,
-                transform=ax.transAxes)
-    ax.set_xlabel(r"certified rate $\beta^*$ (1/s)")
-    ax.set_ylabel(r"measured decay rate of $S$ (1/s)")
-    ax.set_title("certified vs measured rate (one dot per sample)")
-    n = len(df) // max(1, len(groups))
-    sup = (title or "sweep") + f" - {n} samples" + (f" x {len(groups)} laws" if many else "")
-    if not many and laws[0] is not None:
-        sup += f", {label(laws[0])}"
+        e_bins = np.geomspace(eff.min(), eff.max(), nb + 1) if e_log else np.linspace(eff.min(), eff.max(), nb + 1)
+    rows = len(laws)
+    fig, axes = plt.subplots(rows, 3, figsize=(14.5 + (2.2 if cols else 0), 3.6 * rows + 0.6), squeeze=False,
+                             constrained_layout=True)
+    hi = 0.0
+    for r, law in enumerate(laws):
+        in_law = np.ones(len(df), bool) if law is None else (df["law"] == law).to_numpy()
+        g = df[in_law]
+        name = law_titles.get(law, law) if law is not None else ""
+        pre = f"{name}: " if name and rows > 1 else ""
+        members = [(k, df[in_law & np.array([kk == k for kk in key_of])]) for k in sets]
+        ax_t, ax_e, ax_r = axes[r]
+        unsettled = 0
+        for k, m in members:
+            m = m[m["status"] == "ok"]
+            x = m["settling_time"].to_numpy(dtype=float)
+            unsettled += int(np.sum(~np.isfinite(x)))
+            x = x[np.isfinite(x)]
+            if x.size and t_bins is not None:
+                ax_t.hist(x, bins=t_bins, histtype="step" if cols else "stepfilled", lw=1.5, color=colour[k],
+                          alpha=1.0 if cols else 0.85, label=_set_label(k, cols) if cols else None)
+            y = m["effort"].to_numpy(dtype=float)
+            y = y[np.isfinite(y) & (y > 0)]
+            if y.size:
+                ax_e.hist(y, bins=e_bins, histtype="step" if cols else "stepfilled", lw=1.5, color=colour[k],
+                          alpha=1.0 if cols else 0.85)
+            b = m["beta_tight"].to_numpy(dtype=float)
+            mr = m["measured_rate"].to_numpy(dtype=float)
+            good = np.isfinite(b) & np.isfinite(mr)
+            holds = m["certificate_holds"].to_numpy(dtype=bool)
+            ax_r.scatter(b[good & holds], mr[good & holds], s=8, alpha=0.4, color=colour[k], edgecolors="none")
+            if (good & ~holds).any():
+                ax_r.scatter(b[good & ~holds], mr[good & ~holds], s=18, marker="x", color=colour[k])
+            if good.any():
+                hi = max(hi, np.max(b[good]), np.max(mr[good]))
+        if fin.size == 0:
+            ax_t.text(0.5, 0.5, "no sample settled within the horizon", ha="center", va="center", transform=ax_t.transAxes)
+        ax_t.set_xlabel(r"settling time to 2 % of $\max|\tilde q(0)|$ [s]")
+        ax_t.set_ylabel("samples")
+        ax_t.set_title(pre + "settling time" + (f" ({unsettled} not settled)" if unsettled else ""), fontsize=10)
+        if e_log:
+            ax_e.set_xscale("log")
+        ax_e.set_xlabel(rf"effort $\int_0^T |\tau|^2\,dt$ [{effort_unit}]")
+        ax_e.set_ylabel("samples")
+        ax_e.set_title("control effort", fontsize=10)
+        gok = g[g["status"] == "ok"]
+        bt = gok["beta_tight"].to_numpy(dtype=float)
+        nh, nf = int(gok["certificate_holds"].sum()), int((~gok["certificate_holds"].astype(bool)).sum())
+        ax_r.set_title(f"certified vs measured rate (holds {nh}, fails {nf})", fontsize=10)
+        if not np.isfinite(bt).any():
+            ax_r.text(0.03, 0.97, "no certified rate for this law", ha="left", va="top", fontsize=8, transform=ax_r.transAxes)
+        ax_r.set_xlabel(r"certified rate $\beta^*$ [1/s]")
+        ax_r.set_ylabel(r"measured decay rate of $S$ [1/s]")
+    for ax_r in axes[:, 2]:
+        if hi > 0:
+            ax_r.plot([0, hi * 1.05], [0, hi * 1.05], "k--", lw=1, label=r"measured = certified $\beta^*$")
+            ax_r.set_xlim(0, hi * 1.05)
+            ax_r.set_ylim(0, hi * 1.05)
+            ax_r.legend(loc="lower right", fontsize=7)
+    if cols:
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside right center", fontsize=8, title="gain set", title_fontsize=8)
+    n_sets = len(sets) if cols else 1
+    per = len(df) // max(1, len(laws) * n_sets)
+    sup = (title or "sweep") + f": {per} samples" + (f" x {n_sets} gain sets" if cols else "") + \
+        (f" x {len(laws)} laws" if len(laws) > 1 else "")
+    if len(laws) == 1 and laws[0] is not None:
+        sup += f", {law_titles.get(laws[0], laws[0])}"
     if n_bad:
         sup += f"; {n_bad} diverged/non-finite (not shown)"
     fig.suptitle(sup)
     return fig
+
