@@ -60,7 +60,7 @@ def _simulate(args) -> str:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     q0, v0 = sc.initial_state(num=args.samples, seed=args.seed)
-    runs, arrays = {}, {}
+    runs, trajs, certs = {}, {}, {}
     samples = 1 if np.ndim(q0) == 2 else int(np.shape(q0)[0])
     plotting.check_sample(samples, args.sample)
     dofs = plotting.select_dofs(sc.model.dim, plotting.parse_dofs(args.dofs))
@@ -71,14 +71,12 @@ def _simulate(args) -> str:
         traj = sc.simulate(name, q0=q0, v0=v0)
         cert = certify(net, traj)
         runs[plotting.law_title(net)] = (net, traj, cert)
-        for field in ("q", "v", "tau", "storage", "status"):
-            arrays[f"{name}/{field}"] = np.asarray(getattr(traj, field))
-        if traj.zeta is not None:
-            arrays[f"{name}/zeta"] = np.asarray(traj.zeta)
-        arrays["t"] = np.asarray(traj.t)
+        trajs[name], certs[name] = traj, cert
         if not args.quiet:
             print(f"{name}: {cert.summary()}")
-    np.savez_compressed(out / "trajectory.npz", **arrays)
+    from . import io
+
+    io.save(out / "trajectory.npz", trajs, certs, scenario=sc)  # plain arrays + JSON header with the scenario
     files = plotting.save(plotting.plot_positions(runs, sample=args.sample, dofs=dofs), out / "positions.png", pdf=args.pdf)
     files += plotting.save(plotting.plot_storage(runs, sample=args.sample), out / "storage.png", pdf=args.pdf)
     holds = all(c.all_hold for *_, c in runs.values())
@@ -122,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_paper)
 
     for name, func, text in (
-        ("simulate", _simulate, "simulate a scenario; writes trajectory.npz and the standard figures"),
+        ("simulate", _simulate, "simulate a scenario; writes trajectory.npz (netpbc.io) and the standard figures"),
         ("certify", _certify, "simulate a scenario and print each law's certificate"),
     ):
         p = sub.add_parser(name, help=text)

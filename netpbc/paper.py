@@ -122,6 +122,10 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT,
     runs = {plotting.law_title(r.network): (r.network, r.trajectory, r.certificate) for r in results.values()}
     files = plotting.save(plotting.plot_positions(runs, sample=sample, dofs=dofs), out / "positions.png", pdf=pdf)
     files += plotting.save(plotting.plot_storage(runs, sample=sample), out / "storage.png", pdf=pdf)
+    from . import io
+
+    files.append(io.save(out / "results.npz", {k: r.trajectory for k, r in results.items()},
+                         {k: r.certificate for k, r in results.items()}, scenario=sc))
     if not quiet:
         print(sc.title)
         print(text)

@@ -165,6 +165,7 @@ class Scenario:
             MuJoCo MJX step the physics of an MJCF model).
         initial: the ``[initial]`` table.
         raw: the parsed TOML (for subcommands' own sections such as ``[tuning]``).
+        source: the TOML text it was parsed from (what :mod:`netpbc.io` embeds in a result).
     """
 
     path: Path
@@ -180,6 +181,7 @@ class Scenario:
     initial: dict
     raw: dict = field(repr=False, default_factory=dict)
     plant: str = "model"
+    source: str = field(repr=False, default="")
 
     def network(self, law: str | None = None) -> Network:
         """The :class:`~netpbc.Network` for ``law`` (default: the first law of the file)."""
@@ -249,7 +251,18 @@ def load(path: str | Path) -> Scenario:
     path = Path(path)
     if not path.is_file():
         raise ScenarioError(f"{path}: scenario file not found")
-    text = path.read_text()
+    return loads(path.read_text(), path)
+
+
+def loads(text: str, path: str | Path = "<scenario>") -> Scenario:
+    """Load and validate a scenario from its TOML ``text``, as if read from ``path`` (files it
+    names, such as an MJCF model, are relative to ``path``'s folder; error messages name it).
+    :mod:`netpbc.io` rebuilds the scenario embedded in a saved result with it.
+
+    Raises:
+        ScenarioError: as :func:`load`.
+    """
+    path = Path(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -294,6 +307,7 @@ def load(path: str | Path) -> Scenario:
         initial=init,
         raw=data,
         plant=str(sim.get("plant", "model")),
+        source=text,
     )
     for name in sc.laws:  # validates shapes, connectivity, reference dimension
         try:

@@ -167,7 +167,9 @@ def run(args) -> str:
             client.close()
     df = pd.concat(tables, axis=0) if len(tables) > 1 else tables[0]
     df["law"] = pd.Categorical(df["law"], categories=st["laws"])
-    df.to_parquet(out / "sweep.parquet", engine="pyarrow")
+    from .io import save_sweep
+
+    save_sweep(out / "sweep.parquet", df, scenario=sc, laws={law: sc.network(law) for law in st["laws"]})
     df.to_csv(out / "sweep.csv")
     fig = plot_sweep(df, title=sc.title, law_titles=titles, group_by=list(st["grid"]) or None,
                      effort_unit=plotting.effort_unit(plotting.dof_units(sc.model)))

@@ -162,7 +162,7 @@ def test_tune_result_api_no_recompile_save_load_and_dt4_check(tmp_path):
     assert tuning.trace_count() == traces and npc.trace_count() == core
     assert res2.initial_gains["Pi"] == 2.0
     # save / load
-    back = load(res.save(tmp_path / "res.npz"))
+    back = load(res.save(tmp_path / "res.npz", scenario=SC, law="artificial_spring"))  # the scenario rebuilds the network
     for k in res.gains:
         assert np.array_equal(back.gains[k], res.gains[k])
         assert np.array_equal(np.asarray(back.network.controller.gains[k]), np.asarray(res.network.controller.gains[k]))

@@ -70,7 +70,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
 
     Writes ``<out>/tuning.png`` (cost per step; positions before and after on a held-out sample),
     ``<out>/<stem>_tuned.toml`` (the scenario with the tuned gains) and ``<out>/tuning.npz``
-    (:meth:`TuneResult.save`).
+    (:meth:`TuneResult.save`: plain arrays and a JSON header with the scenario, :mod:`netpbc.io`).
 
     Returns:
         ``{"result", "certificate", "files", "line", "options"}`` (the certificate of the tuned
@@ -114,7 +114,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
             f"held-out cost {result.heldout_initial_cost:.6g} -> {result.heldout_final_cost:.6g}")
     gains_out = {k: np.asarray(v) for k, v in result.gains.items()}
     files.append(replace_law_gains(sc.path, out / f"{Path(sc.path).stem}_tuned.toml", law, gains_out, note=note))
-    files.append(result.save(out / "tuning.npz"))
+    files.append(result.save(out / "tuning.npz", scenario=sc, law=law))
     gains = ", ".join(f"{k}={float(np.mean(v)):.4g}" for k, v in result.gains.items())
     line = (
         f"tuning {law_title(net)} ({', '.join(result.gains)}; {result.num_steps} steps, {q0.shape[0]} training + "

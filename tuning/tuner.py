@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import pickle
 import sys
 import warnings
 from dataclasses import dataclass, field
@@ -275,78 +273,39 @@ class TuneResult:
         g = ", ".join(f"{k}={_fmt_gain(v)}" for k, v in self.gains.items())
         return f"TuneResult({g}; cost {self.initial_cost:.6g} -> {self.final_cost:.6g}, {self.stop_reason})"
 
-    def save(self, path: str | Path) -> Path:
-        """Write the result to ``path`` (``.npz``): gains, history, costs, options, and the network
-        (pickled; if it cannot be pickled, e.g. a lambda potential, :func:`load` needs ``net=``)."""
-        path = Path(path)
-        arrays = {"history/step": self.history.step, "history/cost": self.history.cost,
-                  "history/grad_norm": self.history.grad_norm, "history/accepted": self.history.accepted,
-                  "history/scale": self.history.scale}
-        for k, v in self.history.gains.items():
-            arrays[f"history/gains/{k}"] = v
-        for k in self.gains:
-            arrays[f"gains/{k}"] = np.asarray(self.gains[k])
-            arrays[f"initial_gains/{k}"] = np.asarray(self.initial_gains[k])
-            arrays[f"bounds_low/{k}"] = np.asarray(self.bounds[k][0])
-            arrays[f"bounds_high/{k}"] = np.asarray(self.bounds[k][1])
-        try:
-            arrays["network_pickle"] = np.frombuffer(pickle.dumps(self.network), dtype=np.uint8)
-        except Exception:  # noqa: BLE001  (a lambda potential or reference function)
-            pass
-        meta = {"format": "netpbc-tuning-result", "version": 1, "initial_cost": self.initial_cost,
-                "final_cost": self.final_cost, "heldout_initial_cost": self.heldout_initial_cost,
-                "heldout_final_cost": self.heldout_final_cost, "refinement": self.refinement,
-                "refinement_ok": self.refinement_ok, "tau0": self.tau0, "stop_reason": self.stop_reason,
-                "message": self.message, "options": self.options, "gain_names": list(self.gains)}
-        arrays["__meta__"] = np.array(json.dumps(meta))
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-        return path
+    def save(self, path: str | Path, scenario=None, law: str | None = None) -> Path:
+        """Write the result to ``path`` (``.npz`` of plain arrays with a JSON header,
+        :func:`netpbc.io.save_tuning`; never a pickle): gains, history, costs, options, and, with
+        ``scenario`` (a :class:`~netpbc.scenario.Scenario` or its file), the scenario text, so that
+        :func:`load` rebuilds the tuned network from it (``law``: its name in the file)."""
+        from netpbc.io import save_tuning
+
+        return save_tuning(path, self, scenario=scenario, law=law)
 
 
 def load(path: str | Path, net: Network | None = None) -> TuneResult:
-    """Read a :class:`TuneResult` written by :meth:`TuneResult.save`.
+    """Read a :class:`TuneResult` written by :meth:`TuneResult.save` (never unpickles).
 
     Args:
         path: the file.
-        net: a network of the same structure, used (with the saved gains) when the file holds no
-            pickled network, or to avoid unpickling.
+        net: a network of the same structure; the tuned gains are put into it. Needed when the
+            file embeds no scenario (a result saved without ``scenario=``).
 
     Raises:
-        ValueError: the file is not a tuning result, or it has no network and ``net`` is missing.
+        ValueError: the file is not a tuning result (:class:`netpbc.io.ResultFormatError`; an
+            older file with a pickled network is refused, with the fix), or it embeds no
+            scenario and ``net`` is missing.
     """
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as err:  # noqa: BLE001
-        raise ValueError(f"{path} could not be read as a tuning result ({type(err).__name__}: {err}).") from err
-    if "__meta__" not in arrays:
-        raise ValueError(f"{path} is not a tuning result (written by TuneResult.save).")
-    meta = json.loads(str(arrays["__meta__"]))
-    if meta.get("format") != "netpbc-tuning-result":
-        raise ValueError(f"{path} is not a tuning result (format {meta.get('format')!r}); checkpoints are resumed by tune(checkpoint=...).")
-    names = meta["gain_names"]
-    gains = {k: arrays[f"gains/{k}"] for k in names}
-    if net is None:
-        if "network_pickle" not in arrays:
-            raise ValueError(f"{path} holds no pickled network (it could not be pickled); pass load(path, net=<network>).")
-        net = pickle.loads(arrays["network_pickle"].tobytes())
-    else:
-        net = net.replace(**gains)
-    hist = History(arrays["history/step"], arrays["history/cost"], arrays["history/grad_norm"],
-                   arrays["history/accepted"], arrays["history/scale"],
-                   {k: arrays[f"history/gains/{k}"] for k in names})
-    return TuneResult(
-        network=net, gains=gains, initial_gains={k: arrays[f"initial_gains/{k}"] for k in names}, history=hist,
-        initial_cost=meta["initial_cost"], final_cost=meta["final_cost"],
-        heldout_initial_cost=meta["heldout_initial_cost"], heldout_final_cost=meta["heldout_final_cost"],
-        refinement=meta["refinement"], refinement_ok=meta["refinement_ok"], tau0=meta["tau0"],
-        bounds={k: (arrays[f"bounds_low/{k}"], arrays[f"bounds_high/{k}"]) for k in names},
-        stop_reason=meta["stop_reason"], message=meta["message"], options=meta["options"],
-    )
+    from netpbc import io
+
+    saved = io.load(path)
+    if saved.kind != "tuning":
+        raise io.ResultFormatError(f"{path} is a {saved.kind} result, not a tuning result; checkpoints are resumed by "
+                                   "tune(checkpoint=...).")
+    if net is None and not saved.header.get("scenario"):
+        raise ValueError(f"{path} embeds no scenario to rebuild the network from; pass load(path, net=<network>) "
+                         "(or save with TuneResult.save(path, scenario=...)).")
+    return saved.tuning(net)
 
 
 def _fmt_gain(v) -> str:
