@@ -1,0 +1,84 @@
+"""mkdocs hooks of the documentation site (mkdocs.yml): the README as the home page, the
+notebooks from ``notebooks/``, and links between repository files made links of the site.
+
+* ``index.md`` is generated from ``README.md``.
+* ``notebooks/*.ipynb`` are added to the site's files before mkdocs-jupyter renders them.
+* A relative link of a page (README, ``docs/*.md``) to a page of ``docs/`` or a notebook becomes a link
+  to that page of the site. A link to any other file of the repository (source, examples,
+  benchmarks) becomes a link to the file on the repository host when ``repo_url`` is set, else
+  plain text naming the path.
+"""
+
+from __future__ import annotations
+
+import posixpath
+import re
+from pathlib import Path
+
+from mkdocs.plugins import event_priority
+from mkdocs.structure.files import File
+
+ROOT = Path(__file__).resolve().parent.parent
+_LINK = re.compile(r"(?<!!)\[([^\]]*)\]\(\s*<?([^)\s>]+)>?\s*\)")
+_FENCE = re.compile(r"^ {0,3}(`{3,}|~{3,})")
+
+
+@event_priority(100)  # before mkdocs-jupyter wraps the notebooks
+def on_files(files, config):
+    files.append(File.generated(config, "index.md", abs_src_path=str(ROOT / "README.md")))
+    for nb in sorted((ROOT / "notebooks").glob("*.ipynb")):
+        files.append(File(f"notebooks/{nb.name}", str(ROOT), config["site_dir"], config["use_directory_urls"]))
+    return files
+
+
+def _rewrite(target: str, here: str, repo_url: str | None):
+    """``(new target or None)`` for a link ``target`` in repository file ``here``."""
+    if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*:|^#|^/", target):
+        return target
+    path, _, anchor = target.partition("#")
+    rel = posixpath.normpath(posixpath.join(posixpath.dirname(here), path))
+    site = rel[len("docs/"):] if rel.startswith("docs/") else rel if rel.startswith("notebooks/") else None
+    if site is not None and (site.endswith((".md", ".ipynb"))):
+        page_dir = posixpath.dirname(here[len("docs/"):] if here.startswith("docs/") else "")
+        out = posixpath.relpath(site, page_dir or ".")
+        return out + (f"#{anchor}" if anchor else "")
+    if repo_url:
+        return f"{repo_url.rstrip('/')}/blob/main/{rel}" + (f"#{anchor}" if anchor else "")
+    return None
+
+
+def on_page_markdown(markdown, page, config, files):
+    here = "README.md" if page.file.src_uri == "index.md" else f"docs/{page.file.src_uri}"
+    repo_url = config.get("repo_url")
+    out, fence = [], None
+    for line in markdown.splitlines():
+        m = _FENCE.match(line)
+        if m:
+            fence = None if fence and m.group(1)[0] == fence[0] else (fence or m.group(1))
+        if fence is None:
+            def sub(mt):
+                new = _rewrite(mt.group(2), here, repo_url)
+                return f"[{mt.group(1)}]({new})" if new else f"{mt.group(1)} (`{mt.group(2)}` in the repository)" \
+                    if not mt.group(1).startswith("`") else mt.group(1)
+            line = _LINK.sub(sub, line)
+        out.append(line)
+    return "\n".join(out)
+
+
+_HREF = re.compile(r'href="([^"#:]+\.(?:md|ipynb))(#[^"]*)?"')
+
+
+def on_page_content(html, page, config, files):
+    """Notebook pages (HTML from nbconvert, no markdown pass): their links to pages of ``docs/`` and to
+    other notebooks become links to those pages of the site."""
+    if not page.file.src_uri.startswith("notebooks/"):
+        return html
+
+    def sub(m):
+        rel = posixpath.normpath(posixpath.join("notebooks", m.group(1)))
+        target = files.get_file_from_path(rel[len("docs/"):] if rel.startswith("docs/") else rel)
+        if target is None:
+            return m.group(0)
+        return f'href="{target.url_relative_to(page.file)}{m.group(2) or ""}"'
+
+    return _HREF.sub(sub, html)
