@@ -9,7 +9,7 @@ netpbc never changes JAX's global configuration; for float64 call
 ``jax.config.update("jax_enable_x64", True)`` first (the CLI does it unless ``--float32``).
 """
 
-from . import controllers, models, reference, sampling, steppers
+from . import controllers, io, models, reference, sampling, steppers
 from .certify import Certificate, certify
 from .graph import Graph
 from .network import Network, State
@@ -27,6 +27,7 @@ __all__ = [
     "Trajectory",
     "certify",
     "controllers",
+    "io",
     "models",
     "reference",
     "sampling",

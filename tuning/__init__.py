@@ -12,7 +12,7 @@ checks it on trajectories).
     >>> J = cost(net, q0, v0, t_final=5.0, dt=1e-3, objective="storage", effort_weight=1e-3)
     >>> result = tune(net, q0, v0, params=("Pi", "K"), t_final=5.0, dt=1e-3, steps=200)
     >>> result.network, result.gains, result.history, result.initial_cost, result.final_cost
-    >>> result.save("tuned.npz"); load("tuned.npz")
+    >>> result.save("tuned.npz", scenario=sc); load("tuned.npz")   # or load(path, net=net)
 
 See docs/TUNING.md for the objective formulas, the torque normaliser, the bounds rule and the
 checkpoint format. tuning never changes JAX's global configuration.
