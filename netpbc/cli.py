@@ -13,7 +13,7 @@ import importlib
 import sys
 from pathlib import Path
 
-SUBCOMMAND_MODULES = ("tuning.cli", "netpbc.sweep_cli")
+SUBCOMMAND_MODULES = ("tuning.cli", "netpbc.sweep_cli", "netpbc.io_cli")
 
 
 def add_common(p: argparse.ArgumentParser, out_default: str = ".") -> None:

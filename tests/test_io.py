@@ -160,3 +160,23 @@ def test_sweep_parquet_round_trip_with_header(tmp_path):
     assert res.header["units"]["settling_time"] == "s"
     with pytest.raises(ValueError, match="no trajectory to rerun"):
         res.rerun()
+
+
+def test_netpbc_rerun_command(simulated, tmp_path, capsys):
+    import equinox as eqx
+
+    d, sc = simulated
+    path = d / "artificial_spring" / "trajectory.npz"
+    assert main(["rerun", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "artificial_spring/q: max |rerun - saved| / max |saved| = 0" in out and "reproduced to rtol 1e-12" in out
+    # an edited result is not reproduced by its scenario: exit status 1
+    res = io.load(path)
+    tr = res.trajectory
+    edited = eqx.tree_at(lambda t: t.q, tr, np.asarray(tr.q) + np.where(np.arange(tr.q.shape[1]) == 20, 1e-6, 0)[:, None, None])
+    bad = io.save(tmp_path / "edited.npz", {"artificial_spring": edited}, scenario=res.scenario)
+    with pytest.raises(SystemExit) as exc:
+        main(["rerun", str(bad), "--quiet"])
+    assert exc.value.code == 1 and "NOT reproduced" in capsys.readouterr().out
+    assert main(["rerun", str(path), "--law", "nope"]) == 2
+    assert "--law 'nope'" in capsys.readouterr().err

@@ -35,7 +35,7 @@ def plot_tuning(result, before=None, after=None, dof: int = 0, units: str = "rad
         ax.axhline(result.heldout_initial_cost, color="C1", ls=":", lw=1, label="held-out, initial")
         ax.axhline(result.heldout_final_cost, color="C1", ls="--", lw=1, label="held-out, tuned")
     ax.set_xlabel("optimiser step")
-    ax.set_ylabel(f"cost J ({result.options.get('objective', '')})")
+    ax.set_ylabel(f"cost $J$ ({result.options.get('objective', '')}) [dimensionless]")
     ax.set_title("training cost per step")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)

@@ -77,7 +77,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
         network on the held-out batch, simulated with dt/4).
     """
     from netpbc.certify import certify
-    from netpbc.plotting import law_title, save
+    from netpbc.plotting import dof_units, law_title, save
     from netpbc.scenario import replace_law_gains
     from .objectives import evaluate
     from .plotting import plot_tuning
@@ -108,7 +108,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     before = evaluate(net, qh, vh, **sim).trajectory
     after = evaluate(result.network, qh, vh, **sim).trajectory
     cert = certify(result.network, after)
-    units = "m" if type(sc.model).__name__ == "PointMass" else "rad"
+    units = dof_units(sc.model)[0]  # plot_tuning draws dof 0
     files = save(plot_tuning(result, before, after, units=units), out / "tuning.png", pdf=pdf)
     note = (f"tuned by `netpbc tune` ({law}, {', '.join(result.gains)}; {result.num_steps} steps): "
             f"held-out cost {result.heldout_initial_cost:.6g} -> {result.heldout_final_cost:.6g}")
