@@ -47,6 +47,15 @@ def _rewrite(target: str, here: str, repo_url: str | None):
     return None
 
 
+def _replace(text: str, target: str, here: str, repo_url: str | None) -> str:
+    new = _rewrite(target, here, repo_url)
+    if new:
+        return f"[{text}]({new})"
+    if text.startswith("`"):  # the text names the file already
+        return text
+    return f"`{target}`" if text == target else f"{text} (`{target}` in the repository)"
+
+
 def on_page_markdown(markdown, page, config, files):
     here = "README.md" if page.file.src_uri == "index.md" else f"docs/{page.file.src_uri}"
     repo_url = config.get("repo_url")
@@ -56,11 +65,7 @@ def on_page_markdown(markdown, page, config, files):
         if m:
             fence = None if fence and m.group(1)[0] == fence[0] else (fence or m.group(1))
         if fence is None:
-            def sub(mt):
-                new = _rewrite(mt.group(2), here, repo_url)
-                return f"[{mt.group(1)}]({new})" if new else f"{mt.group(1)} (`{mt.group(2)}` in the repository)" \
-                    if not mt.group(1).startswith("`") else mt.group(1)
-            line = _LINK.sub(sub, line)
+            line = _LINK.sub(lambda mt: _replace(mt.group(1), mt.group(2), here, repo_url), line)
         out.append(line)
     return "\n".join(out)
 

@@ -360,7 +360,8 @@ class Saved:
 
     def rerun(self, law: str | None = None, **overrides: Any):
         """Simulate ``law`` again from the saved initial state (``q``, ``v``, ``zeta`` at the first
-        saved time) with the saved settings (``overrides`` win): the embedded scenario
+        saved time), on the saved time grid (``t0``, ``dt``, steps, ``save_every`` from the arrays),
+        with the saved settings (method, plant, ...; ``overrides`` win): the embedded scenario
         reproduces the saved arrays."""
         from .simulation import simulate
 
@@ -371,9 +372,11 @@ class Saved:
             raise ValueError(f"law = {law!r}: {self.path} holds {list(self.trajectories)}.")
         tr = self.trajectories[law]
         opts = dict(self.header.get("simulation", {}))
-        t = np.asarray(tr.t)
-        opts.setdefault("t_final", float(t[-1] - t[0]))
-        opts.setdefault("t0", float(t[0]))
+        # the grid comes from the saved arrays themselves: t0, dt, the steps and save_every
+        t, dt = np.asarray(tr.t), float(np.asarray(tr.dt))
+        every = max(1, int(round(float(t[1] - t[0]) / dt))) if t.size > 1 else 1
+        opts.pop("t_final", None)
+        opts.update(t0=float(t[0]), dt=dt, save_every=every, num_steps=every * (t.size - 1))
         if tr.zeta is not None:
             opts["zeta0"] = np.asarray(tr.zeta)[..., 0, :, :]
         opts.update(overrides)
