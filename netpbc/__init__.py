@@ -25,6 +25,7 @@ __all__ = [
     "Trajectory",
     "certify",
     "controllers",
+    "io",
     "models",
     "reference",
     "sampling",
@@ -41,8 +42,8 @@ def _import_all() -> None:
     from importlib import import_module
 
     # import_module, not `from . import x`: that would ask this module's __getattr__ for x
-    controllers, models, reference, sampling, steppers = (
-        import_module(f"{__name__}.{m}") for m in ("controllers", "models", "reference", "sampling", "steppers"))
+    controllers, io, models, reference, sampling, steppers = (
+        import_module(f"{__name__}.{m}") for m in ("controllers", "io", "models", "reference", "sampling", "steppers"))
     from ._checks import PrecisionWarning
     from .certify import Certificate, certify  # the function replaces the submodule's name here
     from .graph import Graph
@@ -51,7 +52,7 @@ def _import_all() -> None:
     from .sweeps import sweep
 
     globals().update(
-        controllers=controllers, models=models, reference=reference, sampling=sampling, steppers=steppers,
+        controllers=controllers, io=io, models=models, reference=reference, sampling=sampling, steppers=steppers,
         PrecisionWarning=PrecisionWarning, Certificate=Certificate, certify=certify, Graph=Graph, Network=Network,
         State=State, Status=Status, Trajectory=Trajectory, simulate=simulate, trace_count=trace_count, sweep=sweep,
     )

@@ -73,14 +73,14 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     Writes ``<out>/tuning.png`` (:func:`tuning.plotting.plot_tuning`: cost per step, gains against
     their bounds, ``S/S(0)``, positions and torques before and after on held-out samples),
     ``<out>/<stem>_tuned.toml`` (the scenario with the tuned gains) and ``<out>/tuning.npz``
-    (:meth:`TuneResult.save`).
+    (:meth:`TuneResult.save`: plain arrays and a JSON header with the scenario, :mod:`netpbc.io`).
 
     Returns:
         ``{"result", "certificate", "files", "line", "options"}`` (the certificate of the tuned
         network on the held-out batch, simulated with dt/4).
     """
     from netpbc.certify import certify
-    from netpbc.plotting import law_title, save
+    from netpbc.plotting import dof_units, law_title, save, torque_unit
     from netpbc.scenario import replace_law_gains
     from .objectives import evaluate
     from .plotting import plot_tuning
@@ -111,15 +111,14 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     before = evaluate(net, qh, vh, **sim).trajectory
     after = evaluate(result.network, qh, vh, **sim).trajectory
     cert = certify(result.network, after)
-    units = "m" if type(sc.model).__name__ == "PointMass" else "rad"
-    torque_units = "N" if units == "m" else "N m"
-    files = save(plot_tuning(result, before, after, units=units, torque_units=torque_units, initial_network=net),
+    units = dof_units(sc.model)[0]  # plot_tuning draws dof 0
+    files = save(plot_tuning(result, before, after, units=units, torque_units=torque_unit(units), initial_network=net),
                  out / "tuning.png", pdf=pdf)
     note = (f"tuned by `netpbc tune` ({law}, {', '.join(result.gains)}; {result.num_steps} steps): "
             f"held-out cost {result.heldout_initial_cost:.6g} -> {result.heldout_final_cost:.6g}")
     gains_out = {k: np.asarray(v) for k, v in result.gains.items()}
     files.append(replace_law_gains(sc.path, out / f"{Path(sc.path).stem}_tuned.toml", law, gains_out, note=note))
-    files.append(result.save(out / "tuning.npz"))
+    files.append(result.save(out / "tuning.npz", scenario=sc, law=law))
     gains = ", ".join(f"{k}={float(np.mean(v)):.4g}" for k, v in result.gains.items())
     on_bound = describe_bounds(result.at_bound)
     line = (
