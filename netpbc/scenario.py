@@ -468,14 +468,14 @@ def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
         cls = LAWS[kind]
         allowed = {k: NUMS for k in cls.node_gains + cls.edge_gains + cls.setpoints} | dict(cls.options)
         ctx.check(table, t, allowed)
+        name = kind if table == "law" else table[len("laws."):]
         try:
-            out[kind if table == "law" else table[len("laws."):]] = cls(
-                **{k: (v if k in cls.options else _arr(v)) for k, v in t.items()})
+            out[name] = cls(**{k: (v if k in cls.options else _arr(v)) for k, v in t.items()})
         except ValueError as err:
             raise ctx.fail(table, None, str(err)) from err
         missing = [k for k in cls.node_gains + cls.edge_gains if k not in t]
         if missing:  # the constructor's default (the paper's Section 5 value for the built-in laws)
-            given = ", ".join(f"{k} = {_fmt(getattr(out[kind], k))}" for k in missing)
+            given = ", ".join(f"{k} = {_fmt(getattr(out[name], k))}" for k in missing)
             warnings.warn(ScenarioWarning(
                 f"{ctx.loc(table, None)}: [{table}] gives no {', '.join(missing)}; using "
                 f"the default {given}; write the value{'s' if len(missing) > 1 else ''} in [{table}] to choose "

@@ -117,9 +117,15 @@ def test_scenario_keeps_two_tables_of_one_kind_with_their_options(tmp_path):
         value = 0.3
         [laws.cor1_tanh]
         kind = "passive_output_sync"
+        Pi = 3.5
+        Delta = 1.0
+        K = 12.0
         Gamma = 2.0
         [laws.prop2_tanh]
         kind = "passive_output_sync"
+        Pi = 3.5
+        Delta = 1.0
+        K = 12.0
         Gamma = 2.0
         backstepping = true
     """))
