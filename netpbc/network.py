@@ -45,6 +45,9 @@ class Network(eqx.Module):
         controller: one of :mod:`netpbc.controllers`.
         reference: the common reference ``q_d(t)``: a :mod:`netpbc.reference` object, a number
             or array (constant), or a callable ``t -> q_d(t)``. Default 0.
+        effects: robustness effects (:mod:`netpbc.effects`: ``Saturation``, ``MeasurementNoise``,
+            ``SampledData``, ``Delay``, ``PacketLoss``, ``Switching``), at most one of each; their
+            numbers are traced. Default none (the paper's closed loop).
 
     Raises:
         ValueError: when gains or parameters do not fit the graph (shape, sign), or the law
@@ -55,8 +58,10 @@ class Network(eqx.Module):
     model: Model
     controller: Controller
     reference: Reference
+    effects: tuple = ()
 
-    def __init__(self, graph: Graph, model: Model, controller: Controller, reference: Any = 0.0):
+    def __init__(self, graph: Graph, model: Model, controller: Controller, reference: Any = 0.0,
+                 effects: Any = ()):
         if not isinstance(graph, Graph):
             raise ValueError(f"graph must be a netpbc.Graph, got {type(graph).__name__}.")
         if not isinstance(model, Model):
@@ -74,6 +79,9 @@ class Network(eqx.Module):
         self.model = model
         self.controller = controller
         self.reference = reference
+        from .effects.base import resolve_effects
+
+        self.effects = resolve_effects(effects, graph, model)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -97,9 +105,9 @@ class Network(eqx.Module):
         return 2 * self.num_agents * self.dim + (self.num_edges * self.dim if self.controller.has_edge_state else 0)
 
     def replace(self, **kwargs: Any) -> "Network":
-        """A copy with components (``graph=``, ``model=``, ``controller=``, ``reference=``) or
-        gains of the law (``Pi=``, ``K=``, ...) replaced; validated like a new network."""
-        parts = {k: kwargs.pop(k) for k in ("graph", "model", "controller", "reference") if k in kwargs}
+        """A copy with components (``graph=``, ``model=``, ``controller=``, ``reference=``,
+        ``effects=``) or gains of the law (``Pi=``, ``K=``, ...) replaced; validated like a new network."""
+        parts = {k: kwargs.pop(k) for k in ("graph", "model", "controller", "reference", "effects") if k in kwargs}
         controller = parts.get("controller", self.controller)
         if kwargs:
             controller = controller.replace(**kwargs)
@@ -108,6 +116,7 @@ class Network(eqx.Module):
             model=parts.get("model", self.model),
             controller=controller,
             reference=parts.get("reference", self.reference),
+            effects=parts.get("effects", self.effects),
         )
 
     # ------------------------------------------------------------------ dynamics
@@ -117,8 +126,13 @@ class Network(eqx.Module):
         Computed-torque laws (:meth:`Controller.computed_torque`) evaluate law and plant in one
         pass over each agent's model, the other laws the torque and then the model's forward
         dynamics. The model's passive force is compensated at the law's reference velocity
-        ``w`` (``tau`` holds ``-f_p(q, w)``).
+        ``w`` (``tau`` holds ``-f_p(q, w)``). With effects (:mod:`netpbc.effects`), the closed loop
+        with saturation and switching, and undelayed, lossless neighbour values.
         """
+        if self.effects:
+            from .effects.field import vector_field
+
+            return vector_field(self, t, x)
         ct = self.controller.computed_torque(self, t, x.q, x.v, x.zeta)
         if ct is not None:
             a_r, w, f, zeta_dot = ct
@@ -131,17 +145,34 @@ class Network(eqx.Module):
         return State(x.v, a, zeta_dot), tau
 
     def storage(self, t, x: State) -> jax.Array:
-        """The law's storage function ``S`` at ``t``, ``(B,)``."""
+        """The law's storage function ``S`` at ``t``, ``(B,)`` (with two copies of each edge state
+        under Delay/PacketLoss, at their mean)."""
+        if self.effects:
+            from .effects.field import nominal_state
+
+            x = nominal_state(self, x)
         return self.controller.storage(self, t, x.q, x.v, x.zeta)
+
+    def applied_torque(self, t, x: State) -> jax.Array:
+        """The torque the plant receives at ``(t, x)``, ``(N, n, B)``: the law's, saturated with
+        :class:`~netpbc.effects.Saturation` (undelayed neighbour values, no hold)."""
+        if self.effects:
+            return self.vector_field(t, x)[1]
+        return self.controller.closed_loop(self, t, x.q, x.v, x.zeta)[0]
 
     def storage_rate(self, t, x: State) -> jax.Array:
         """The law's closed form of ``dS/dt`` (docs/THEORY.md), ``(B,)``."""
+        if self.effects:
+            from .effects.field import nominal_state
+
+            x = nominal_state(self, x)
         return self.controller.storage_rate(self, t, x.q, x.v, x.zeta)
 
     def __repr__(self) -> str:
         return (
             f"Network({self.graph!r}, {self.model!r}, {self.controller!r}, "
-            f"reference={type(self.reference).__name__})"
+            f"reference={type(self.reference).__name__}"
+            + (f", effects=({', '.join(e.name for e in self.effects)})" if self.effects else "") + ")"
         )
 
 

@@ -38,7 +38,7 @@ def trace_count() -> int:
 
 
 def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, block: int, observe, acc0=None,
-          need_tau: bool = True):
+          need_tau: bool = True, with_aux: bool = False):
     """Run ``num_blocks`` blocks of ``block`` steps; returns ``(xT, tT, status, tfail, acc, outs)``.
 
     Args:
@@ -50,6 +50,7 @@ def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, bl
         observe: the observer (module docstring).
         acc0: its initial accumulator.
         need_tau: evaluate ``tau`` at block starts when the stepper does not return it.
+        with_aux: also return the stepper's final ``aux`` (last element).
 
     ``status (B,)`` int32 (0 ok, 1 diverged, 2 non-finite), ``tfail (B,)`` the failure time
     (``inf`` when ok), ``outs`` the stacked observer outputs ``(num_blocks, ...)``.
@@ -62,7 +63,7 @@ def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, bl
         t = t0 + k.astype(dt.dtype) * dt
         x_new, tau, aux, status_new, tfail = stepper.advance(net, aux, t, x, dt, block, status, tfail)
         if tau is None and need_tau:
-            tau, _ = net.controller.closed_loop(net, t, x.q, x.v, x.zeta)
+            tau = net.applied_torque(t, x)
         acc, out = observe(acc, k, t, x, tau, status)
         return (x_new, aux, status_new, tfail, k + block, acc), out
 
@@ -73,8 +74,9 @@ def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, bl
     status0 = jnp.zeros((B,), jnp.int32)
     tfail0 = jnp.full((B,), jnp.inf, x0.q.dtype)
     carry = (x0, aux, status0, tfail0, jnp.zeros((), jnp.int32), acc0)
-    (xT, _, status, tfail, k, acc), outs = jax.lax.scan(one_block, carry, None, length=num_blocks)
-    return xT, t0 + k.astype(dt.dtype) * dt, status, tfail, acc, outs
+    (xT, auxT, status, tfail, k, acc), outs = jax.lax.scan(one_block, carry, None, length=num_blocks)
+    out = (xT, t0 + k.astype(dt.dtype) * dt, status, tfail, acc, outs)
+    return out + (auxT,) if with_aux else out
 
 
 def _save(net: Network, acc, k, t, x, tau, status):
@@ -86,9 +88,9 @@ def trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int
     """``simulate``'s rollout: ``(xs, taus (T, N, n, B), S (T, B), status (B,), tfail (B,))``
     at the ``T = num_steps / save_every + 1`` saved points, NaN after a sample's failure."""
     _TRACES["rollout"] += 1
-    xT, tT, status, tfail, _, (xs, taus, Ss, sts) = drive(
-        stepper, net, x0, t0, dt, num_steps // save_every, save_every, partial(_save, net))
-    tauT, _ = net.controller.closed_loop(net, tT, xT.q, xT.v, xT.zeta)
+    xT, tT, status, tfail, _, (xs, taus, Ss, sts), auxT = drive(
+        stepper, net, x0, t0, dt, num_steps // save_every, save_every, partial(_save, net), with_aux=True)
+    tauT = stepper.final_torque(net, auxT, tT, xT, dt)
     ST = net.storage(tT, xT)
     cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
     xs = jax.tree_util.tree_map(cat, xs, xT)

@@ -143,6 +143,10 @@ def _prepare_state(net: Network, q0, v0, zeta0):
         zeta0 = jnp.broadcast_to(zeta0, batch + (E, n))
         zeta0, _ = _batch_last(zeta0, (E, n))
     zeta = net.controller.init_edge_state(net, q, zeta0)
+    if net.effects:  # Delay / PacketLoss: each endpoint keeps its own copy (netpbc.effects)
+        from .effects.field import edge_state_copies
+
+        zeta = edge_state_copies(net, zeta)
     return State(q, v, zeta), batch
 
 
@@ -177,6 +181,7 @@ def simulate(
     linear: bool | None = None,
     stepper: Stepper | None = None,
     shard: bool | None = None,
+    key: Any = None,
 ) -> Trajectory:
     """Simulate the closed loop from a batch of initial conditions in one jitted call.
 
@@ -228,6 +233,10 @@ def simulate(
             numbers as unsharded), except a shared-step adaptive solve, whose step-size
             control would need the devices to agree at every step; True: that one too; False:
             never.
+        key: a PRNG key (``jax.random.key(0)``) for the network's random effects
+            (:class:`~netpbc.effects.MeasurementNoise`, :class:`~netpbc.effects.PacketLoss`):
+            split into one stream per sample, so the same key gives the same rollout and samples
+            are independent. Required when the network has one; traced.
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
@@ -272,6 +281,12 @@ def simulate(
             f"(e.g. {math.gcd(num_steps, save_every) or 1})."
         )
     x0, batch = _prepare_state(net, q0, v0, zeta0)
+    if net.effects:
+        from .effects import EffectRK4, configure
+
+        stepper = configure(net, stepper, dt, key, int(x0.q.shape[-1]))
+        if isinstance(stepper, EffectRK4):
+            shard = False  # the per-sample keys and buffers follow the batch on one device
     dtype = x0.q.dtype
     dt_arr = jnp.asarray(dt, dtype=dtype)
     if check_dt != "off" and isinstance(stepper, (RK4, Plant, TransitionMatrix)) and is_concrete((net, dt)):

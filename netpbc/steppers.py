@@ -113,6 +113,10 @@ class Stepper(eqx.Module):
     def check(self, net: Network) -> None:
         """Refuse a network this stepper cannot integrate (a ValueError naming the fix)."""
 
+    def final_torque(self, net: Network, aux, t, x: State, dt) -> jax.Array:
+        """The torque applied at the last saved point ``(t, x)`` (default: the law's, saturated)."""
+        return net.applied_torque(t, x)
+
     @property
     def name(self) -> str:
         return type(self).__name__
@@ -365,12 +369,16 @@ def from_method(net: Network, method: str = "rk4", plant: str = "model", linear:
         if method != "rk4":
             raise ValueError(f"plant = {plant!r} steps the physics itself: use method='rk4' (got {method!r}).")
         return Plant(plant)
+    if method == "rk4" and any(e.stepper_level for e in net.effects):
+        from .effects import EffectRK4
+
+        return EffectRK4()
     if method == "exact":
         return Exact()
     if method in ADAPTIVE:
         return Diffrax(diffrax_solver(method), rtol, atol, int(max_steps), per_sample=method == "kvaerno5")
     if linear is None:
-        linear = lin.is_affine(net) and net.state_size <= lin.LINEAR_MAX_STATE
+        linear = not net.effects and lin.is_affine(net) and net.state_size <= lin.LINEAR_MAX_STATE
     if linear:
         return TransitionMatrix(time_varying=not isinstance(net.reference, Constant))
     return RK4()

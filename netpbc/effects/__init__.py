@@ -1,0 +1,105 @@
+"""Robustness: what happens off the theorems' assumptions (docs/THEORY.md#effects).
+
+Compose effects on a network, ``Network(graph, model, law, effects=(Saturation(5.0), Delay(0.05)))``,
+and simulate as usual (``simulate(net, q0, v0, key=jax.random.key(0))`` for the random ones).
+Effects are PyTrees whose numbers are traced: new limits, delays, probabilities or noise
+levels reuse the compiled rollout.
+
+============================  ==============================================================
+:class:`Saturation`           torque limits per agent and dof (MJCF actuator ranges by default)
+:class:`MeasurementNoise`     white noise on the measured ``q, v``, held over a sample period
+:class:`SampledData`          the law every ``period`` s, zero-order hold in between
+:class:`Delay`                per-edge communication delay (constant or bounded time-varying)
+:class:`PacketLoss`           lost messages (independent or Gilbert-Elliott bursts), last value held
+:class:`Switching`            edges on and off over time
+============================  ==============================================================
+
+Saturation and Switching act in :meth:`netpbc.Network.vector_field` (every stepper that
+evaluates it: RK4, the adaptive diffrax solvers); the others need a state between steps and run
+in :class:`~netpbc.effects.stepper.EffectRK4`, which ``simulate`` picks for ``method="rk4"``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .._checks import is_concrete
+from .base import (
+    EFFECTS, Delay, Effect, MeasurementNoise, PacketLoss, SampledData, Saturation, Switching, actuator_limits, find,
+    resolve_effects,
+)
+from .stepper import EffectRK4
+
+__all__ = [
+    "Delay", "Effect", "EffectRK4", "MeasurementNoise", "PacketLoss", "SampledData", "Saturation", "Switching",
+    "actuator_limits", "configure", "stepper_level", "is_random",
+]
+
+
+def stepper_level(net) -> list:
+    """The network's effects that need :class:`EffectRK4`."""
+    return [e for e in net.effects if e.stepper_level]
+
+
+def is_random(net) -> bool:
+    """The network has a random effect (needs a PRNG key)."""
+    return any(e.random for e in net.effects)
+
+
+def _check_period(value, dt, what: str) -> None:
+    if not is_concrete((value, dt)):
+        return
+    p, h = float(value), float(dt)
+    m = round(p / h)
+    if m < 1 or abs(m * h - p) > 1e-9 * max(p, h):
+        raise ValueError(f"{what} = {p:g} s is not a whole number of steps of dt = {h:g} s; pick a multiple of dt "
+                         f"(e.g. {max(m, 1) * h:g} s) or a dt that divides it.")
+
+
+def configure(net, stepper, dt, key, batch_size: int):
+    """The stepper a network with effects runs on, checked (a ValueError naming the effect and
+    the fix for an unsupported combination), with one PRNG key per sample for the random ones."""
+    import jax
+
+    from ..steppers import RK4, Diffrax, Exact, Plant, TransitionMatrix
+
+    if not net.effects:
+        return stepper
+    names = ", ".join(e.name for e in net.effects)
+    if isinstance(stepper, (TransitionMatrix, Exact)):
+        raise ValueError(f"effects ({names}) make the closed loop non-affine or time-varying, so {stepper.name} "
+                         "(transition matrix / expm) does not apply; use method='rk4' (linear=False).")
+    if isinstance(stepper, Plant):
+        raise ValueError(f"effects ({names}) are not applied by plant={stepper.plant!r}; use plant='model'.")
+    level = stepper_level(net)
+    if not level:
+        return stepper
+    which = ", ".join(e.name for e in level)
+    if isinstance(stepper, Diffrax):
+        raise ValueError(f"{which} keep a state between fixed steps (sample-and-hold, delay buffer, held "
+                         f"messages) and need method='rk4'; {stepper.name} is adaptive. Use method='rk4'.")
+    if not isinstance(stepper, (RK4, EffectRK4)):
+        raise ValueError(f"{which} need method='rk4' (netpbc.effects.EffectRK4); got stepper {stepper.name}.")
+    for e in level:
+        for attr in ("period",):
+            val = getattr(e, attr, None)
+            if val is not None:
+                _check_period(val, dt, f"{e.name}.{attr}")
+    keys = None
+    if is_random(net):
+        rnd = ", ".join(e.name for e in net.effects if e.random)
+        if key is None:
+            raise ValueError(f"{rnd} draw random numbers: pass simulate(..., key=jax.random.key(0)) (same key, same "
+                             "rollout; every sample gets its own stream).")
+        if not (hasattr(key, "dtype") and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)):
+            key = jax.random.wrap_key_data(key) if getattr(key, "shape", ()) == (2,) else key
+        keys = jax.random.split(key, batch_size)
+    L = 0
+    delay = find(net.effects, Delay)
+    if delay is not None:
+        if not is_concrete(dt):
+            raise ValueError("Delay sizes its history buffer from dt: pass a concrete dt (not traced).")
+        L = int(math.ceil(delay.max_seconds / float(dt) - 1e-9)) + 2
+    return EffectRK4(keys=keys, buffer_len=L)

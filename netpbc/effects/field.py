@@ -1,0 +1,181 @@
+"""The closed loop with effects: :func:`vector_field` is :meth:`netpbc.Network.vector_field` of a
+network with effects; the laws are unchanged.
+
+* Switching: the graph is replaced by a :class:`GatedGraph` whose ``apply_BT`` and ``apply_B``
+  multiply every edge's terms by its weight at ``t``.
+* Delay, PacketLoss (communication): every edge ``k = (a, b)`` is split into two half-edges,
+  one per endpoint. The law runs on an augmented network of ``N + 2E`` agents: the ``N`` agents,
+  then one *view* agent per half-edge holding the neighbour's state as received
+  (``views = (q, v)``, ``(2E, n, B)`` each). Half-edge ``k`` (tail's) joins ``a -> N + k``,
+  half-edge ``E + k`` (head's) joins ``N + E + k -> b``: ``B^T x`` on it is the received
+  neighbour value minus the endpoint's own (orientation kept), and ``B y``'s share for the view
+  agent is dropped with the view agents' rows. The edge state has one copy per half-edge
+  ``(2E, n, B)``. Node gains of a view agent are the neighbour's, edge gains are repeated.
+* Saturation: ``tau`` is clipped; a computed-torque law's fused acceleration gets
+  ``M^{-1} (tau_sat - tau)``.
+* Sampled data / noise: the torque and the edge-state rate are ``held`` (given by the stepper).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..controllers.base import agent_map, compensated_feedback, reference_torque
+from ..graph import Graph
+from ..models.base import solve_spd
+from .base import Delay, PacketLoss, Saturation, Switching, find
+
+
+class GatedGraph(Graph):
+    """A :class:`~netpbc.Graph` whose edge terms are scaled by ``gate (E,)`` (:class:`Switching`)."""
+
+    gate: jax.Array
+
+    def apply_BT(self, x):
+        return _per_edge(self.gate, x) * (x[self.head] - x[self.tail])
+
+    def apply_B(self, y):
+        return super().apply_B(_per_edge(self.gate, y) * y)
+
+
+def _per_edge(g, x):
+    return g.reshape(g.shape + (1,) * (x.ndim - 1))
+
+
+def _raw(cls, **fields):
+    """An instance of an equinox Module built from its fields, without ``__init__``'s checks (traced
+    endpoints inside a rollout)."""
+    obj = object.__new__(cls)
+    for k, v in fields.items():
+        object.__setattr__(obj, k, v)
+    return obj
+
+
+def communicates(net) -> bool:
+    """The network has Delay or PacketLoss: the law sees received neighbour values."""
+    return find(net.effects, Delay) is not None or find(net.effects, PacketLoss) is not None
+
+
+def half_edges(graph) -> tuple[jax.Array, jax.Array]:
+    """``(me, nb)``: the endpoint and the neighbour of each half-edge, ``(2E,)`` each."""
+    return (jnp.concatenate([graph.tail, graph.head]), jnp.concatenate([graph.head, graph.tail]))
+
+
+def current_views(net, q, v):
+    """The undelayed, lossless neighbour values ``(q[nb], v[nb])``, ``(2E, n, B)`` each."""
+    _, nb = half_edges(net.graph)
+    return q[nb], v[nb]
+
+
+def _tile_controller(c, nb):
+    def node(g):
+        return g if g.ndim == 0 else jnp.concatenate([g, g[nb]], axis=0)
+
+    def edge(g, setpoint=False):
+        if g.ndim == 0 or (setpoint and g.ndim == 1):
+            return g
+        return jnp.concatenate([g, g], axis=0)
+
+    names = c.node_gains + c.edge_gains + c.setpoints
+    vals = ([node(getattr(c, k)) for k in c.node_gains] + [edge(getattr(c, k)) for k in c.edge_gains]
+            + [edge(getattr(c, k), True) for k in c.setpoints])
+    return eqx.tree_at(lambda cc: tuple(getattr(cc, k) for k in names), c, tuple(vals)) if names else c
+
+
+def law_network(net, t):
+    """The network the law runs on at ``t``: gated (Switching) and augmented (communication)."""
+    g = net.graph
+    sw = find(net.effects, Switching)
+    gate = None if sw is None else sw.gate(t)
+    if not communicates(net):
+        if gate is None:
+            return net
+        graph = _raw(GatedGraph, num_agents=g.num_agents, tail=g.tail, head=g.head, weights=g.weights, gate=gate)
+        return eqx.tree_at(lambda m: m.graph, net, graph)
+    N, E = g.num_agents, g.num_edges
+    _, nb = half_edges(g)
+    views = N + jnp.arange(2 * E, dtype=g.tail.dtype)
+    fields = dict(num_agents=N + 2 * E, tail=jnp.concatenate([g.tail, views[E:]]),
+                  head=jnp.concatenate([views[:E], g.head]), weights=jnp.concatenate([g.weights, g.weights]))
+    graph = _raw(Graph, **fields) if gate is None else _raw(GatedGraph, gate=jnp.concatenate([gate, gate]), **fields)
+    return eqx.tree_at(lambda m: (m.graph, m.controller), net, (graph, _tile_controller(net.controller, nb)))
+
+
+def law_terms(net, t, q, v, zeta, views=None):
+    """The law's ``computed_torque`` terms ``(a_r, w, f, dzeta/dt)`` for the ``N`` agents (None for
+    a law without them), with switching and the received neighbour values ``views``."""
+    lnet = law_network(net, t)
+    if not communicates(net):
+        return lnet.controller.computed_torque(lnet, t, q, v, zeta)
+    if views is None:
+        views = current_views(net, q, v)
+    N = net.num_agents
+    ct = lnet.controller.computed_torque(lnet, t, jnp.concatenate([q, views[0]]), jnp.concatenate([v, views[1]]), zeta)
+    if ct is None:
+        raise ValueError(f"Delay and PacketLoss need a law with computed_torque; {type(net.controller).__name__} "
+                         "implements closed_loop only. Drop the effect or give the law a computed_torque.")
+    a_r, w, f, zeta_dot = ct
+    return a_r[:N], w[:N], f[:N], zeta_dot
+
+
+def _saturate(net, q, tau, a=None):
+    sat = find(net.effects, Saturation)
+    if sat is None:
+        return tau, a
+    tau_s = sat.apply(tau)
+    if a is not None:
+        a = a + agent_map(net, lambda m, qi, d: solve_spd(m.mass(qi), d), q, tau_s - tau)
+    return tau_s, a
+
+
+def law_output(net, t, x, views=None):
+    """The applied torque ``(N, n, B)`` (saturated) and ``dzeta/dt`` of the law at ``(t, x)``."""
+    ct = law_terms(net, t, x.q, x.v, x.zeta, views)
+    if ct is None:
+        lnet = law_network(net, t)
+        tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
+    else:
+        a_r, w, f, zeta_dot = ct
+        tau = reference_torque(net, x.q, x.v, a_r, w) + f
+    return _saturate(net, x.q, tau)[0], zeta_dot
+
+
+def vector_field(net, t, x, views=None, held=None):
+    """``(dx/dt, tau)`` of a network with effects; ``held = (tau, dzeta/dt)`` under sampled data."""
+    from ..network import State
+
+    if held is not None:
+        tau, zeta_dot = held
+        a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
+        return State(x.v, a, zeta_dot), tau
+    ct = law_terms(net, t, x.q, x.v, x.zeta, views)
+    if ct is None:
+        lnet = law_network(net, t)
+        tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
+        tau, _ = _saturate(net, x.q, tau)
+        a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
+        return State(x.v, a, zeta_dot), tau
+    a_r, w, f, zeta_dot = ct
+    f = compensated_feedback(net, x.q, w, f)
+    tau, a = agent_map(net, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
+                       x.q, x.v, a_r, w, f)
+    tau, a = _saturate(net, x.q, tau, a)
+    return State(x.v, a, zeta_dot), tau
+
+
+def nominal_state(net, x):
+    """``x`` with one edge state per edge (the mean of the endpoints' copies under communication
+    effects), for the law's storage."""
+    if x.zeta is None or not communicates(net) or x.zeta.shape[0] != 2 * net.num_edges:
+        return x
+    E = net.num_edges
+    return x._replace(zeta=0.5 * (x.zeta[:E] + x.zeta[E:]))
+
+
+def edge_state_copies(net, zeta):
+    """An ``(E, n, B)`` edge state as the endpoints' copies ``(2E, n, B)`` under communication effects."""
+    if zeta is None or not communicates(net) or zeta.shape[0] == 2 * net.num_edges:
+        return zeta
+    return jnp.concatenate([zeta, zeta], axis=0)
