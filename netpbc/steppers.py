@@ -369,7 +369,7 @@ def from_method(net: Network, method: str = "rk4", plant: str = "model", linear:
         if method != "rk4":
             raise ValueError(f"plant = {plant!r} steps the physics itself: use method='rk4' (got {method!r}).")
         return Plant(plant)
-    if method == "rk4" and any(e.stepper_level for e in net.effects):
+    if method == "rk4" and linear is not True and any(e.stepper_level for e in net.effects):
         from .effects import EffectRK4
 
         return EffectRK4()

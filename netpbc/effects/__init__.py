@@ -16,7 +16,8 @@ levels reuse the compiled rollout.
 
 Saturation and Switching act in :meth:`netpbc.Network.vector_field` (every stepper that
 evaluates it: RK4, the adaptive diffrax solvers); the others need a state between steps and run
-in :class:`~netpbc.effects.stepper.EffectRK4`, which ``simulate`` picks for ``method="rk4"``.
+in :class:`~netpbc.effects.stepper.EffectRK4`, which ``simulate`` picks for ``method="rk4"``
+(with Switching too: it holds the schedule over each step).
 """
 
 from __future__ import annotations
@@ -77,7 +78,11 @@ def configure(net, stepper, dt, key, batch_size: int):
     if not level:
         return stepper
     which = ", ".join(e.name for e in level)
+    carried = [e for e in level if not isinstance(e, Switching)]
+    if isinstance(stepper, Diffrax) and not carried:
+        return stepper  # the adaptive solver reads the schedule at every evaluation
     if isinstance(stepper, Diffrax):
+        which = ", ".join(e.name for e in carried)
         raise ValueError(f"{which} keep a state between fixed steps (sample-and-hold, delay buffer, held "
                          f"messages) and need method='rk4'; {stepper.name} is adaptive. Use method='rk4'.")
     if not isinstance(stepper, (RK4, EffectRK4)):
@@ -95,7 +100,10 @@ def configure(net, stepper, dt, key, batch_size: int):
                              "rollout; every sample gets its own stream).")
         if not (hasattr(key, "dtype") and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)):
             key = jax.random.wrap_key_data(key) if getattr(key, "shape", ()) == (2,) else key
-        keys = jax.random.split(key, batch_size)
+        import jax.numpy as jnp
+
+        # sample b's stream is fold_in(key, b): independent of the other samples and of the batch size
+        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(batch_size))
     L = 0
     delay = find(net.effects, Delay)
     if delay is not None:

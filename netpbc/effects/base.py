@@ -57,20 +57,19 @@ def _nonneg(x, name: str, allow_inf: bool = False) -> jax.Array:
 
 
 def node_array(x: jax.Array, name: str, N: int, n: int, what: str) -> jax.Array:
-    """A per agent / dof value (scalar, ``(n,)`` per dof, ``(N,)`` per agent, ``(N, n)``) as a
-    scalar or ``(N, n)``."""
+    """A per agent / dof value (scalar, ``(n,)`` per dof, ``(N,)`` or ``(N, 1)`` per agent,
+    ``(N, n)``) as a scalar or ``(N, n)``; a length ``n`` vector is per dof when ``N = n``."""
     shape = tuple(x.shape)
     if shape in ((), (N, n)):
         return x
-    if len(shape) == 1 and N == n and N > 1 and shape == (N,):
-        raise ValueError(f"{what}: {name} of shape {shape} is ambiguous when N = n = {N} (per agent or per dof?); "
-                         f"pass ({N}, {n}).")
+    if shape == (N, 1):
+        return jnp.broadcast_to(x, (N, n))
     if shape == (n,):
         return jnp.broadcast_to(x[None, :], (N, n))
     if shape == (N,):
         return jnp.broadcast_to(x[:, None], (N, n))
     raise ValueError(f"{what}: {name} has shape {shape}; expected a scalar, (n,) = ({n},) per dof, "
-                     f"(N,) = ({N},) per agent or (N, n) = ({N}, {n}).")
+                     f"(N,) or (N, 1) = ({N}, 1) per agent, or (N, n) = ({N}, {n}).")
 
 
 def node_value(x: jax.Array) -> jax.Array:
@@ -89,7 +88,8 @@ class Saturation(Effect):
     torque, and ``Trajectory.tau`` is that applied torque.
 
     Args:
-        limit: symmetric limit ``|tau| <= limit`` (N m or N): scalar, ``(n,)``, ``(N,)`` or ``(N, n)``.
+        limit: symmetric limit ``|tau| <= limit`` (N m or N): scalar, ``(n,)`` per dof, ``(N,)`` or
+            ``(N, 1)`` per agent (``(n,)`` wins when ``N = n``), or ``(N, n)``.
         low, high: asymmetric limits instead (same shapes; ``low < high``).
         With none given, an MJCF agent's actuator ranges are used (``forcerange``, else
         ``gear * gain * ctrlrange``, per joint; unlimited dofs get ``inf``).
@@ -297,8 +297,9 @@ class Switching(Effect):
     """Edges on and off over time: edge ``k`` has weight ``on[j, k]`` from ``times[j]`` until the
     next switch (``on[0]`` before ``times[0]``); the weight multiplies the edge's terms in both
     directions (``B^T x`` and ``B y``), so an edge that is off carries nothing and its edge
-    state stays frozen. Put switch times on the step grid (a switch inside a step is seen from
-    the next RK4 stage on).
+    state stays frozen. With ``method="rk4"`` the weights are read at each step's start and held
+    over the step (exact for switch times on the step grid; others act from the next step); an
+    adaptive solver reads them at every evaluation.
 
     Args:
         times: ``(S,)`` increasing switch times (s).
@@ -309,6 +310,7 @@ class Switching(Effect):
 
     times: jax.Array
     on: jax.Array
+    stepper_level: ClassVar[bool] = True  # under RK4 the schedule is held over each step
 
     def __init__(self, times, on):
         self.times = as_float(times, "times")

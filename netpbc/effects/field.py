@@ -84,11 +84,13 @@ def _tile_controller(c, nb):
     return eqx.tree_at(lambda cc: tuple(getattr(cc, k) for k in names), c, tuple(vals)) if names else c
 
 
-def law_network(net, t):
-    """The network the law runs on at ``t``: gated (Switching) and augmented (communication)."""
+def law_network(net, t, gate=None):
+    """The network the law runs on at ``t``: gated (Switching; ``gate (E,)`` given by the stepper,
+    else the schedule at ``t``) and augmented (communication)."""
     g = net.graph
     sw = find(net.effects, Switching)
-    gate = None if sw is None else sw.gate(t)
+    if gate is None and sw is not None:
+        gate = sw.gate(t)
     if not communicates(net):
         if gate is None:
             return net
@@ -103,10 +105,10 @@ def law_network(net, t):
     return eqx.tree_at(lambda m: (m.graph, m.controller), net, (graph, _tile_controller(net.controller, nb)))
 
 
-def law_terms(net, t, q, v, zeta, views=None):
+def law_terms(net, t, q, v, zeta, views=None, gate=None):
     """The law's ``computed_torque`` terms ``(a_r, w, f, dzeta/dt)`` for the ``N`` agents (None for
     a law without them), with switching and the received neighbour values ``views``."""
-    lnet = law_network(net, t)
+    lnet = law_network(net, t, gate)
     if not communicates(net):
         return lnet.controller.computed_torque(lnet, t, q, v, zeta)
     if views is None:
@@ -130,11 +132,11 @@ def _saturate(net, q, tau, a=None):
     return tau_s, a
 
 
-def law_output(net, t, x, views=None):
+def law_output(net, t, x, views=None, gate=None):
     """The applied torque ``(N, n, B)`` (saturated) and ``dzeta/dt`` of the law at ``(t, x)``."""
-    ct = law_terms(net, t, x.q, x.v, x.zeta, views)
+    ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
-        lnet = law_network(net, t)
+        lnet = law_network(net, t, gate)
         tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
     else:
         a_r, w, f, zeta_dot = ct
@@ -142,17 +144,18 @@ def law_output(net, t, x, views=None):
     return _saturate(net, x.q, tau)[0], zeta_dot
 
 
-def vector_field(net, t, x, views=None, held=None):
-    """``(dx/dt, tau)`` of a network with effects; ``held = (tau, dzeta/dt)`` under sampled data."""
+def vector_field(net, t, x, views=None, held=None, gate=None):
+    """``(dx/dt, tau)`` of a network with effects; ``held = (tau, dzeta/dt)`` under sampled data,
+    ``gate (E,)`` the edge weights held over the step (Switching)."""
     from ..network import State
 
     if held is not None:
         tau, zeta_dot = held
         a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
         return State(x.v, a, zeta_dot), tau
-    ct = law_terms(net, t, x.q, x.v, x.zeta, views)
+    ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
-        lnet = law_network(net, t)
+        lnet = law_network(net, t, gate)
         tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
         tau, _ = _saturate(net, x.q, tau)
         a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from ..steppers import Stepper, guard
 from . import field
-from .base import Delay, MeasurementNoise, PacketLoss, SampledData, find
+from .base import Delay, MeasurementNoise, PacketLoss, SampledData, Switching, find
 
 _NOISE_Q, _NOISE_V, _LOSS, _RECOVER = 0, 1, 2, 3
 
@@ -45,7 +45,8 @@ def _steps(period, dt):
 
 
 class EffectRK4(Stepper):
-    """Classical RK4 with the stepper-level effects of the network (module docstring).
+    """Classical RK4 with the stepper-level effects of the network (module docstring); a
+    :class:`Switching` schedule is read at each step's start and held over the step.
 
     Attributes:
         keys: ``(B,)`` PRNG keys, one per sample (None without random effects); traced.
@@ -155,7 +156,7 @@ class EffectRK4(Stepper):
                     shape = x.q.shape[:-1]
                     xm = x._replace(q=x.q + node_value(noise.q_std) * _draw(self.keys, _NOISE_Q, k, shape),
                                     v=x.v + node_value(noise.v_std) * _draw(self.keys, _NOISE_V, k, shape))
-                return field.law_output(net, t, xm, self._views(net, aux, t, x, dt, 0.0))
+                return field.law_output(net, t, xm, self._views(net, aux, t, x, dt, 0.0), self._gate(net, t))
 
             held = (aux["tau"], aux["zdot"])
             aux["tau"], aux["zdot"] = jax.lax.cond((k % m) == 0, sample, lambda _: held, None)
@@ -164,11 +165,16 @@ class EffectRK4(Stepper):
     def _held(self, aux):
         return (aux["tau"], aux["zdot"]) if "tau" in aux else None
 
+    def _gate(self, net, t):
+        sw = find(net.effects, Switching)
+        return None if sw is None else sw.gate(t)  # held over the step: exact for switch times on the grid
+
     def _rk4(self, net, aux, t, x, dt):
         held = self._held(aux)
+        gate = self._gate(net, t)
 
         def f(c, xx):
-            return field.vector_field(net, t + c * dt, xx, self._views(net, aux, t, xx, dt, c), held)
+            return field.vector_field(net, t + c * dt, xx, self._views(net, aux, t, xx, dt, c), held, gate)
 
         ax = lambda a, dx, y: jax.tree_util.tree_map(lambda yi, di: yi + a * di, y, dx)  # noqa: E731
         k1, tau = f(0.0, x)
@@ -181,7 +187,9 @@ class EffectRK4(Stepper):
     def final_torque(self, net, aux, t, x, dt):
         aux = self._prepare(net, aux, t, x, dt)
         held = self._held(aux)
-        return held[0] if held is not None else field.vector_field(net, t, x, self._views(net, aux, t, x, dt, 0.0))[1]
+        if held is not None:
+            return held[0]
+        return field.vector_field(net, t, x, self._views(net, aux, t, x, dt, 0.0), None, self._gate(net, t))[1]
 
     def advance(self, net, aux, t, x, dt, block, status, tfail):
         @jax.checkpoint
