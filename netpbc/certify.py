@@ -27,6 +27,10 @@ For each sample of a :class:`~netpbc.Trajectory` (docs/THEORY.md, "Certificates 
   of *this* network at the saved states (a trajectory of another network is caught).
 * ``holds``: :func:`netpbc.certificate_math.verdict` (the same test as the sweep's
   ``certificate_holds``) and ``storage_mismatch <= rtol``.
+* With effects (:mod:`netpbc.effects`): ``covered`` says per sample whether the theorem still
+  applies (:mod:`netpbc.effects.certificate`); where it does not, ``beta_*`` are NaN,
+  ``max_violation`` and ``holds`` are those of "S non-increasing", ``ultimate_storage`` is
+  ``max S / S(0)`` over the last quarter of the run, and the notes say which effect voids what.
 
 Cost: one jitted pass over the saved points (``lax.map``, no batched LAPACK: ``M`` solves are
 unrolled Cholesky factorisations, and eigenvalues of ``M`` at saved points, needed only without a
@@ -74,6 +78,8 @@ class Certificate:
     guarantee: str = EXPONENTIAL
     min_decay_rate: np.ndarray | None = None
     lambda_bound_M: np.ndarray | None = None
+    covered: np.ndarray | None = None
+    ultimate_storage: np.ndarray | None = None
 
     @property
     def all_hold(self) -> bool:
@@ -233,6 +239,14 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
     mismatch = np.where(np.isfinite(mismatch), mismatch, np.inf)
     holds = cm.verdict(guarantee, ok, beta_tight, acc["min_decay_rate"], acc["max_increase"], acc["rate_residual"],
                        rtol, rate_rtol) & (mismatch <= rtol)
+    covered = ultimate = None
+    if net.effects:  # where an effect voids the theorem: no rate, and what still applies (netpbc.effects)
+        from .effects.certificate import review
+
+        covered, beta_paper, beta_tight, viol, viol_p, holds, ultimate, fx_notes = review(
+            net, traj, S, tt, ok, mismatch, acc["rate_residual"], rate_rtol, rtol, beta_paper, beta_tight, viol,
+            viol_p, holds)
+        notes += fx_notes
     if guarantee != EXPONENTIAL:
         notes.append(f"{type(law).__name__} certifies no exponential rate: the certificate is that S never increases.")
     elif not has_bound:
@@ -245,7 +259,7 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
                      "trajectory, or an edited one): not certified.")
     if np.any(S0 <= 0):
         notes.append("some samples start at the equilibrium (S(0) = 0): they hold when S stays below rtol (absolute).")
-    bad = ok & ~holds & (mismatch <= rtol)
+    bad = ok & ~holds & (mismatch <= rtol) & (True if covered is None else covered)
     if np.any(bad & (acc["rate_residual"] > rate_rtol)):
         notes.append("dS/dt differs from the law's closed form: the closed loop is not the theorem's (a passive or "
                      "unmodelled force, or a law whose storage_rate is wrong).")
@@ -271,5 +285,7 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
         guarantee=guarantee,
         min_decay_rate=shape(acc["min_decay_rate"]),
         lambda_bound_M=shape(lam_used),
+        covered=None if covered is None else shape(covered),
+        ultimate_storage=None if ultimate is None else shape(ultimate),
     )
 

@@ -145,12 +145,13 @@ class Network(eqx.Module):
         return State(x.v, a, zeta_dot), tau
 
     def storage(self, t, x: State) -> jax.Array:
-        """The law's storage function ``S`` at ``t``, ``(B,)`` (with two copies of each edge state
-        under Delay/PacketLoss, at their mean)."""
+        """The law's storage function ``S`` at ``t``, ``(B,)`` (with effects: on the graph switched
+        on at ``t``, and with two copies of each edge state under Delay/PacketLoss, at their mean)."""
         if self.effects:
-            from .effects.field import nominal_state
+            from .effects.field import storage_parts
 
-            x = nominal_state(self, x)
+            net, x = storage_parts(self, t, x)
+            return net.controller.storage(net, t, x.q, x.v, x.zeta)
         return self.controller.storage(self, t, x.q, x.v, x.zeta)
 
     def applied_torque(self, t, x: State) -> jax.Array:
@@ -163,9 +164,10 @@ class Network(eqx.Module):
     def storage_rate(self, t, x: State) -> jax.Array:
         """The law's closed form of ``dS/dt`` (docs/THEORY.md), ``(B,)``."""
         if self.effects:
-            from .effects.field import nominal_state
+            from .effects.field import storage_parts
 
-            x = nominal_state(self, x)
+            net, x = storage_parts(self, t, x)
+            return net.controller.storage_rate(net, t, x.q, x.v, x.zeta)
         return self.controller.storage_rate(self, t, x.q, x.v, x.zeta)
 
     def __repr__(self) -> str:

@@ -269,3 +269,33 @@ def test_saturation_defaults_to_mjcf_actuator_ranges():
     sat = net.effects[0]
     np.testing.assert_array_equal(np.asarray(sat.low)[0], [-3.0, -0.5])
     np.testing.assert_array_equal(np.asarray(sat.high)[1], [3.0, 0.7])
+
+
+# ---------------------------------------------------------------------- certificates
+def test_certificate_claims_no_rate_where_an_effect_voids_the_theorem():
+    spring = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.ArtificialSpring())
+    q0 = np.array([[[1.0], [0.0], [-0.5]], [[0.01], [0.0], [-0.005]]])  # the second stays inside the limits
+    v0 = np.zeros((2, 3, 1))
+    sat = spring.replace(effects=(fx.Saturation(1.0),))
+    c = npc.certify(sat, npc.simulate(sat, q0, v0, t_final=2.0, dt=1e-2))
+    nominal = npc.certify(spring, npc.simulate(spring, q0, v0, t_final=2.0, dt=1e-2))
+    np.testing.assert_array_equal(c.covered, [False, True])
+    assert np.isnan(c.beta_tight[0]) and c.beta_tight[1] == nominal.beta_tight[1]
+    assert c.holds[1] and c.max_violation[1] == pytest.approx(nominal.max_violation[1], abs=1e-12)
+    assert any("Saturation was active on 1 of 2 samples" in note for note in c.notes)
+    # Prop. 1's edge terms cancel in dS/dt for any weight: switching keeps the theorem; Cor. 1's storage jumps
+    sw = fx.Switching([0.0, 1.0], [[1.0, 1.0, 1.0], [1.0, 0.0, 1.0]])
+    c = npc.certify(spring.replace(effects=(sw,)), npc.simulate(spring.replace(effects=(sw,)), q0, v0, t_final=2.0, dt=1e-2))
+    assert c.covered.all() and c.holds.all() and np.all(c.beta_tight == nominal.beta_tight)
+    sync = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.SlotineLiSync(K=4.0), effects=(sw,))
+    c = npc.certify(sync, npc.simulate(sync, q0, v0, t_final=2.0, dt=1e-2))
+    assert not c.covered.any() and np.isnan(c.beta_tight).all()
+    # a delay voids every rate; S non-increasing is what is checked
+    de = spring.replace(effects=(fx.Delay(0.05),))
+    tr = npc.simulate(de, q0, v0, t_final=2.0, dt=1e-2)
+    c = npc.certify(de, tr)
+    assert not c.covered.any() and np.isnan(c.beta_tight).all()
+    S = np.asarray(tr.storage)
+    np.testing.assert_allclose(c.max_violation, np.max(np.diff(S, axis=1), axis=1) / S[:, 0])
+    np.testing.assert_array_equal(c.holds, c.max_violation <= c.rtol)
+    assert any(note.startswith("Delay: ") for note in c.notes)

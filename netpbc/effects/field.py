@@ -84,14 +84,14 @@ def _tile_controller(c, nb):
     return eqx.tree_at(lambda cc: tuple(getattr(cc, k) for k in names), c, tuple(vals)) if names else c
 
 
-def law_network(net, t, gate=None):
+def law_network(net, t, gate=None, augment=True):
     """The network the law runs on at ``t``: gated (Switching; ``gate (E,)`` given by the stepper,
-    else the schedule at ``t``) and augmented (communication)."""
+    else the schedule at ``t``) and augmented (communication, unless ``augment=False``)."""
     g = net.graph
     sw = find(net.effects, Switching)
     if gate is None and sw is not None:
         gate = sw.gate(t)
-    if not communicates(net):
+    if not (augment and communicates(net)):
         if gate is None:
             return net
         graph = _raw(GatedGraph, num_agents=g.num_agents, tail=g.tail, head=g.head, weights=g.weights, gate=gate)
@@ -166,6 +166,12 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
                        x.q, x.v, a_r, w, f)
     tau, a = _saturate(net, x.q, tau, a)
     return State(x.v, a, zeta_dot), tau
+
+
+def storage_parts(net, t, x, gate=None):
+    """``(network, state)`` the law's storage is evaluated on: the graph gated at ``t`` and one edge
+    state per edge."""
+    return law_network(net, t, gate, augment=False), nominal_state(net, x)
 
 
 def nominal_state(net, x):
