@@ -299,3 +299,25 @@ def test_certificate_claims_no_rate_where_an_effect_voids_the_theorem():
     np.testing.assert_allclose(c.max_violation, np.max(np.diff(S, axis=1), axis=1) / S[:, 0])
     np.testing.assert_array_equal(c.holds, c.max_violation <= c.rtol)
     assert any(note.startswith("Delay: ") for note in c.notes)
+
+
+# ---------------------------------------------------------------------- sweeps sample effect parameters
+def test_sweep_samples_effect_parameters_like_gains():
+    from netpbc import sampling
+
+    net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.ArcakDiffusive(K=2.0, K_z=1.0),
+                      effects=(fx.Delay(0.05, max_seconds=0.2), fx.PacketLoss(0.2, 0.02), fx.Saturation(2.0)))
+    ics = sampling.initial_conditions(net, num=3, seed=0)
+    samples = sampling.product(sampling.grid(delay=[0.0, 0.1], loss=[0.0, 0.5]), ics)
+    df = npc.sweep(net, samples, t_final=1.0, dt=1e-2, key=jax.random.key(4), progress=False, metrics=["peak_torque"])
+    assert df["stream"].tolist() == list(range(12))
+    q0, v0 = np.asarray(ics.values["q0"]), np.asarray(ics.values["v0"])
+    for lo in (3, 9):  # rows lo..lo+2: one (delay, loss); sample i draws from fold_in(key, i)
+        d, p = float(df["delay"][lo]), float(df["loss"][lo])
+        one = net.replace(effects=(fx.Delay(d, max_seconds=0.2), fx.PacketLoss(p, 0.02), fx.Saturation(2.0)))
+        tr = npc.simulate(one, np.concatenate([q0, q0, q0, q0])[: lo + 3], np.concatenate([v0, v0, v0, v0])[: lo + 3],
+                          t_final=1.0, dt=1e-2, key=jax.random.key(4))
+        peak = np.abs(np.asarray(tr.tau[lo:])).max(axis=(1, 2, 3))
+        np.testing.assert_allclose(df["peak_torque"].to_numpy()[lo:lo + 3], peak, rtol=1e-12)
+    with pytest.raises(ValueError, match="PacketLoss draw random numbers"):
+        npc.sweep(net, samples, t_final=1.0, dt=1e-2, progress=False)

@@ -8,6 +8,7 @@ import math
 import os
 from typing import Any, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -56,6 +57,7 @@ def sweep(
     rtol: float | None = None,
     rate_rtol: float | None = None,
     floor: float | None = None,
+    key: Any = None,
 ):
     """Simulate every sample and return one row of metrics per sample (see the module docstring).
 
@@ -79,6 +81,11 @@ def sweep(
             rescheduled by the scheduler in any case).
         rtol, rate_rtol, floor: the certificate's tolerances, defaults as
             :func:`~netpbc.certify` (1e-6, 1e-8, 1e-20 in float64; 1e-4, 1e-3, 1e-8 in float32).
+        key: PRNG key (``jax.random.key(0)``) or integer seed for the network's random effects
+            (:mod:`netpbc.effects`); sample ``i`` draws from ``fold_in(key, i)`` (a ``stream``
+            column records ``i``), so a resumed or re-chunked sweep gives the same rows. Effect
+            parameters are sampled like gains: ``Delay_seconds`` (alias ``delay``), ``PacketLoss_p``
+            (``loss``), ``MeasurementNoise_q_std`` (``q_std``), ``SampledData_period``, ...
 
     Returns:
         A :class:`pandas.DataFrame` indexed by ``sample`` (0..S-1) with the sample columns,
@@ -113,6 +120,21 @@ def sweep(
             f"executor must be None, a dask.distributed.Client or a concurrent.futures.Executor, got {type(executor).__name__}{hint}."
         )
     columns, custom = _resolve_metrics(metrics)
+    key_data = None
+    if net.effects:
+        from ..effects import configure, is_random
+        from ..sampling import from_arrays, join
+        from ..steppers import RK4
+
+        if is_random(net):
+            if key is None:
+                configure(net, RK4(), dt, None, 1)  # the error naming the random effects and the fix
+            if isinstance(key, (int, np.integer)):
+                key = jax.random.key(int(key))
+            key_data = tuple(int(w) for w in np.asarray(jax.random.key_data(key)).ravel())
+            if "stream" not in samples.names:
+                samples = join(samples, from_arrays(stream=np.arange(len(samples), dtype=float)))
+        configure(net, RK4(), dt, key, 1)
     kinds = _resolve(net, samples)
     x64 = float_dtype() == jnp.float64
     problem = _Problem(
@@ -127,6 +149,7 @@ def sweep(
         rtol=float((1e-6 if x64 else 1e-4) if rtol is None else rtol),
         rate_rtol=float((1e-8 if x64 else 1e-3) if rate_rtol is None else rate_rtol),
         floor=float((1e-20 if x64 else 1e-8) if floor is None else floor),
+        key_data=key_data,
     )
     S = len(samples)
     C = int(min(chunk_size, S))

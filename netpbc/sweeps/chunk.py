@@ -31,24 +31,41 @@ def _observe(net: Network, t0, dt, metrics: tuple[Metric, ...], cs, k, t, x, tau
     return tuple(m.update(c, obs) for m, c in zip(metrics, cs)), None
 
 
+def _effect_stepper(net: Network, fx: tuple, ids):
+    """The :class:`~netpbc.effects.EffectRK4` of a network with stepper-level effects: ``fx =
+    (buffer_len, key_data)``, sample ``b`` drawing from ``fold_in(key, ids[b])``."""
+    from ..effects import EffectRK4
+
+    buffer_len, key_data = fx
+    keys = None
+    if key_data is not None:
+        key = jax.random.wrap_key_data(jnp.asarray(np.asarray(key_data, np.uint32)))
+        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, ids)
+    return EffectRK4(keys=keys, buffer_len=buffer_len)
+
+
 def _rollout_core(net: Network, x0: State, t0, dt, num_steps: int, metrics: tuple[Metric, ...],
-                  stepper: Stepper | None = None):
+                  stepper: Stepper | None = None, fx=None, ids=None):
     """The metrics of one batch-last chunk: ``(status (B,), failure_time (B,), {name: (B,)})``.
 
     The one driver (:func:`netpbc.rollout.drive`) with blocks of one step, so the metrics see
-    every time point ``t_k = t0 + k dt``; ``stepper`` defaults to :class:`~netpbc.steppers.RK4`.
+    every time point ``t_k = t0 + k dt``; ``stepper`` defaults to :class:`~netpbc.steppers.RK4`
+    (:class:`~netpbc.effects.EffectRK4` for a network with stepper-level effects, ``fx``).
     """
-    stepper = RK4() if stepper is None else stepper
+    if stepper is None:
+        stepper = RK4() if fx is None else _effect_stepper(net, fx, ids)
     B = x0.q.shape[-1]
     if x0.zeta is None and net.controller.has_edge_state:
-        x0 = State(x0.q, x0.v, net.controller.init_edge_state(net, x0.q, None))
-    tau0, _ = net.controller.closed_loop(net, t0, x0.q, x0.v, x0.zeta)
+        from ..effects.field import edge_state_copies
+
+        x0 = State(x0.q, x0.v, edge_state_copies(net, net.controller.init_edge_state(net, x0.q, None)))
+    tau0 = net.applied_torque(t0, x0)
     k0 = jnp.zeros((), jnp.int32)
     carries = tuple(m.init(Observation(net, k0, t0, t0, dt, x0, tau0)) for m in metrics)
     xT, tT, status, tfail, cs, _ = drive(stepper, net, x0, t0, dt, num_steps, 1,
                                          partial(_observe, net, t0, dt, metrics), carries)
     kT = jnp.asarray(num_steps, jnp.int32)
-    tauT, _ = net.controller.closed_loop(net, tT, xT.q, xT.v, xT.zeta)
+    tauT = net.applied_torque(tT, xT)
     obs = Observation(net, kT, tT, t0, dt, xT, tauT)
     outs = {}
     for m, c in zip(metrics, cs):
@@ -62,26 +79,32 @@ def _rollout_core(net: Network, x0: State, t0, dt, num_steps: int, metrics: tupl
     return status, tfail, outs
 
 
-@partial(jax.jit, static_argnames=("num_steps", "metrics", "batched", "group"))
-def _metrics_rollout(net: Network, x0: State, t0, dt, num_steps: int, metrics: tuple[Metric, ...], batched, group: int):
+@partial(jax.jit, static_argnames=("num_steps", "metrics", "batched", "group", "fx"))
+def _metrics_rollout(net: Network, x0: State, t0, dt, num_steps: int, metrics: tuple[Metric, ...], batched, group: int,
+                     fx=None, ids=None):
     """One chunk: ``(status (B,), failure_time (B,), {metric: (B,)})``; no trajectory is kept.
 
     ``batched`` is None (every sample shares ``net``; state ``(N, n, B)``) or a tuple of bools,
     one per leaf of ``net``, marking the leaves with a leading axis of ``G = B / group`` network
     values; then the rollout is vmapped over those leaves and over groups of ``group``
     consecutive samples, each group a batch-last ``(N, n, group)`` state that shares one network.
+    ``fx``: ``(buffer_len, key_data)`` of stepper-level effects (static), ``ids (B,)`` the samples'
+    random-stream indices.
     """
     _TRACES["rollout"] += 1
+    if ids is None:
+        ids = jnp.zeros(x0.q.shape[-1], jnp.int32)
     if batched is None:
-        return _rollout_core(net, x0, t0, dt, num_steps, metrics)
+        return _rollout_core(net, x0, t0, dt, num_steps, metrics, fx=fx, ids=ids)
     B = x0.q.shape[-1]
     G = B // group
     treedef = jax.tree_util.tree_structure(net)
     axes = jax.tree_util.tree_unflatten(treedef, [0 if b else None for b in batched])
     # (..., B) -> (..., group, G): sample G_idx * group + j sits at [..., j, G_idx]
     split = lambda a: jnp.swapaxes(a.reshape(a.shape[:-1] + (G, group)), -1, -2)  # noqa: E731
-    run = jax.vmap(lambda nn, xx: _rollout_core(nn, xx, t0, dt, num_steps, metrics), in_axes=(axes, -1), out_axes=-1)
-    out = run(net, jax.tree_util.tree_map(split, x0))
+    run = jax.vmap(lambda nn, xx, ii: _rollout_core(nn, xx, t0, dt, num_steps, metrics, fx=fx, ids=ii),
+                   in_axes=(axes, -1, -1), out_axes=-1)
+    out = run(net, jax.tree_util.tree_map(split, x0), split(ids))
     return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, -1, -2).reshape(a.shape[:-2] + (B,)), out)
 
 def _group_size(rows: np.ndarray) -> int:
@@ -127,7 +150,7 @@ def _run_piece(problem: _Problem, values: dict[str, np.ndarray], width: int) -> 
     x0, _ = _prepare_state(net, q0, v0, padded.get("zeta0"))
     if "zeta0" not in padded:
         x0 = State(x0.q, x0.v, None)  # the law's own start, computed per sample in the rollout
-    net_keys = {k: kv for k, kv in problem.kinds.items() if kv[0] != "initial"}
+    net_keys = {k: kv for k, kv in problem.kinds.items() if kv[0] not in ("initial", "stream")}
     batched, group = None, width
     if net_keys:
         rows = np.concatenate([padded[k].reshape(width, -1) for k in net_keys], axis=1)
@@ -139,9 +162,11 @@ def _run_piece(problem: _Problem, values: dict[str, np.ndarray], width: int) -> 
             batched = tuple(bool(m) for m in jax.tree_util.tree_leaves(mask))
     dtype = float_dtype()
     metrics = _metric_objects(problem)
+    fx = _effect_plan(problem, net)
+    ids = jnp.asarray(padded["stream"], jnp.int32) if "stream" in padded else None
     status, tfail, outs = _metrics_rollout(
         net, x0, jnp.asarray(problem.t0, dtype), jnp.asarray(problem.dt, dtype), problem.num_steps, metrics, batched,
-        group,
+        group, fx, ids,
     )
     status = np.asarray(status)[:b]
     res = {"status": status, "failure_time": np.asarray(tfail, dtype=float)[:b]}
@@ -154,6 +179,17 @@ def _run_piece(problem: _Problem, values: dict[str, np.ndarray], width: int) -> 
             raise ValueError(f"custom metric {m.name!r}: finalize must return one (B,) array, not a dict.")
         res[m.name] = outs[m.name]
     return res
+
+def _effect_plan(problem: _Problem, net: Network):
+    """``(buffer_len, key_data)`` (static) for a network with stepper-level effects, else None."""
+    from ..effects import configure, stepper_level
+
+    if not stepper_level(net):
+        return None
+    key = None if problem.key_data is None else jax.random.wrap_key_data(jnp.asarray(np.asarray(problem.key_data, np.uint32)))
+    st = configure(net, RK4(), problem.dt, key, 1)
+    return (int(st.buffer_len), problem.key_data)
+
 
 def _metric_objects(problem: _Problem) -> tuple[Metric, ...]:
     builtin = _builtin_metrics(problem.rtol, problem.floor)

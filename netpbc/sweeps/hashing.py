@@ -81,7 +81,7 @@ def _problem_hash(problem: _Problem, samples: SampleSet, chunk_size: int) -> str
     _canon(problem.kinds, h)
     _canon(samples, h)
     _canon((problem.t0, problem.dt, problem.num_steps, int(chunk_size)), h)
-    _canon((problem.columns, problem.x64, problem.rtol, problem.rate_rtol, problem.floor), h)
+    _canon((problem.columns, problem.x64, problem.rtol, problem.rate_rtol, problem.floor, problem.key_data), h)
     for m in problem.custom:
         _canon((m.name, m.init, m.update, m.finalize), h)
     return h.hexdigest()

@@ -39,6 +39,7 @@ class _Problem:
     rtol: float
     rate_rtol: float
     floor: float
+    key_data: tuple | None = None  # the PRNG key of random effects (netpbc.effects), as uint32 words
 
 def _to_numpy(tree):
     return jax.tree_util.tree_map(lambda a: np.asarray(a) if isinstance(a, (jax.Array, np.ndarray)) else a, tree)
@@ -57,7 +58,25 @@ def _replace_fields(net: Network, kinds: dict, values: dict) -> Network:
             net = eqx.tree_at(lambda n, f=field: getattr(n.controller, f), net, values[name])
         elif kind == "model":
             net = eqx.tree_at(lambda n, f=field: getattr(n.model, f), net, values[name])
+        elif kind == "effect":
+            i, f = field
+            net = eqx.tree_at(lambda n, i=i, f=f: getattr(n.effects[i], f), net, values[name])
     return net
+
+
+EFFECT_ALIASES = {"delay": ("Delay", "seconds"), "loss": ("PacketLoss", "p"), "q_std": ("MeasurementNoise", "q_std"),
+                  "v_std": ("MeasurementNoise", "v_std"), "sample_period": ("SampledData", "period")}
+
+
+def _effect_field(net: Network, name: str):
+    """``(index, field)`` of a sample name ``<Effect>_<field>`` (or an alias: ``delay``, ``loss``,
+    ``q_std``, ``v_std``, ``sample_period``) among the network's effects; None when it names none."""
+    cls, _, field = name.partition("_")
+    cls, field = EFFECT_ALIASES.get(name, (cls, field))
+    for i, e in enumerate(net.effects):
+        if type(e).__name__ == cls and field and isinstance(getattr(e, field, None), jax.Array):
+            return i, field
+    return None
 
 def _pad(a: np.ndarray, width: int) -> np.ndarray:
     if a.shape[0] == width:
@@ -77,6 +96,20 @@ def _resolve(net: Network, samples: SampleSet) -> dict:
         arr = samples.values[name]
         if name in _RESERVED or name in DEFAULT_METRICS:
             raise ValueError(f"sample name {name!r} clashes with a column of the sweep table; rename it.")
+        if name == "stream":  # the random effects' stream index of each sample (added by sweep)
+            kinds[name] = ("stream", name)
+            continue
+        fx = _effect_field(net, name)
+        if fx is not None:
+            i, field = fx
+            old = getattr(net.effects[i], field)
+            if shape != tuple(old.shape):
+                raise ValueError(f"samples[{name!r}] has per-sample shape {shape}; {type(net.effects[i]).__name__}.{field} "
+                                 f"has shape {tuple(old.shape)} in this network (set its shape there, e.g. per edge).")
+            if np.any(arr < 0):
+                raise ValueError(f"samples[{name!r}] must be >= 0 ({type(net.effects[i]).__name__}.{field}).")
+            kinds[name] = ("effect", fx)
+            continue
         if name in INITIAL_KEYS:
             want = (E, n) if name == "zeta0" else (N, n)
             if name == "zeta0" and not ctrl.has_edge_state:
@@ -100,7 +133,8 @@ def _resolve(net: Network, samples: SampleSet) -> dict:
             if field not in fields:
                 raise ValueError(
                     f"sample name {name!r} is neither an initial condition {INITIAL_KEYS}, a gain of "
-                    f"{type(ctrl).__name__} {gains}, nor a parameter of {type(model).__name__} {tuple(fields)}."
+                    f"{type(ctrl).__name__} {gains}, a parameter of {type(model).__name__} {tuple(fields)}, nor an "
+                    "effect parameter <Effect>_<field> of the network's effects (e.g. Delay_seconds, PacketLoss_p)."
                 )
             probe = eqx.tree_at(lambda m, f=field: getattr(m, f), model, jnp.asarray(arr[0]))
             try:
