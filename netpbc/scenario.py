@@ -77,7 +77,7 @@ _REF_KEYS = {
 _SIM_KEYS = {"t_final": NUM, "dt": NUM, "save_every": int, "check_dt": str, "plant": str}
 _INIT_KEYS = {"seed": int, "num": int, "q_range": list, "v_range": list, "q0": list, "v0": list, "zeta0": list}
 _TOP_KEYS = {"title": str, "description": str, "graph": dict, "model": dict, "reference": dict, "law": dict,
-             "laws": dict, "simulation": dict, "initial": dict, "tuning": dict, "sweep": dict}
+             "laws": dict, "simulation": dict, "initial": dict, "tuning": dict, "sweep": dict, "effects": dict}
 # Sections owned by other subcommands: their keys are validated there (extend with register_section).
 EXTRA_SECTIONS: dict[str, dict[str, Any]] = {"tuning": {}, "sweep": {}}
 
@@ -180,6 +180,8 @@ class Scenario:
     initial: dict
     raw: dict = field(repr=False, default_factory=dict)
     plant: str = "model"
+    effects: tuple = ()  #: from ``[effects]`` (:mod:`netpbc.effects.scenario`)
+    effects_seed: int = 0
 
     def network(self, law: str | None = None) -> Network:
         """The :class:`~netpbc.Network` for ``law`` (default: the first law of the file)."""
@@ -187,7 +189,8 @@ class Scenario:
             law = next(iter(self.laws))
         if law not in self.laws:
             raise ScenarioError(f"{self.path}: no law {law!r}; the file has {list(self.laws)}")
-        return Network(graph=self.graph, model=self.model, controller=self.laws[law], reference=self.reference)
+        return Network(graph=self.graph, model=self.model, controller=self.laws[law], reference=self.reference,
+                       effects=self.effects)
 
     def networks(self) -> dict[str, Network]:
         """One network per law of the file."""
@@ -236,6 +239,10 @@ class Scenario:
         opts.update(kwargs)
         if net.controller.has_edge_state and "zeta0" not in opts and self.zeta0() is not None:
             opts["zeta0"] = self.zeta0()
+        if any(e.random for e in net.effects) and "key" not in opts:
+            import jax
+
+            opts["key"] = jax.random.key(self.effects_seed)
         return simulate(net, q0, v0, **opts)
 
 
@@ -280,6 +287,9 @@ def load(path: str | Path) -> Scenario:
     for key in ("q_range", "v_range"):
         if key in init and not (len(init[key]) == 2 and all(isinstance(x, NUM) for x in init[key]) and init[key][0] <= init[key][1]):
             raise ctx.fail("initial", key, f"expected [low, high] with low <= high, got {init[key]!r}")
+    from .effects.scenario import from_table
+
+    effects, seed = from_table(data.get("effects", {}), ctx.fail)
     sc = Scenario(
         path=path,
         title=str(data.get("title", path.stem)),
@@ -294,12 +304,16 @@ def load(path: str | Path) -> Scenario:
         initial=init,
         raw=data,
         plant=str(sim.get("plant", "model")),
+        effects=effects,
+        effects_seed=seed,
     )
     for name in sc.laws:  # validates shapes, connectivity, reference dimension
         try:
             sc.network(name)
         except ValueError as err:
             table = "law" if "law" in data else f"laws.{name}"
+            if sc.effects and any(e.name in str(err) for e in sc.effects):
+                table = "effects"
             raise ctx.fail(table, None, str(err)) from err
     return sc
 

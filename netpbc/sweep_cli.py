@@ -157,7 +157,8 @@ def run(args) -> str:
             if not args.quiet and len(st["laws"]) > 1:
                 print(f"{law}:")
             df = sweep(net, samples, t_final=st["t_final"], dt=st["dt"], chunk_size=st["chunk_size"], executor=client,
-                       out=out / law, progress=not args.quiet, num_workers=args.workers)
+                       out=out / law, progress=not args.quiet, num_workers=args.workers,
+                       key=sc.effects_seed if net.effects else None)
             if not args.quiet:
                 print(summary_text(df))
             df.insert(0, "law", law)

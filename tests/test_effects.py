@@ -321,3 +321,45 @@ def test_sweep_samples_effect_parameters_like_gains():
         np.testing.assert_allclose(df["peak_torque"].to_numpy()[lo:lo + 3], peak, rtol=1e-12)
     with pytest.raises(ValueError, match="PacketLoss draw random numbers"):
         npc.sweep(net, samples, t_final=1.0, dt=1e-2, progress=False)
+
+
+# ---------------------------------------------------------------------- scenario files and the CLI
+EFFECTS_TOML = """
+[effects]
+seed = 3
+[effects.saturation]
+limit = 2.0
+[effects.delay]
+seconds = 0.04
+[effects.packet_loss]
+p = 0.2
+period = 0.02
+"""
+
+
+def test_scenario_effects_table_and_cli(tmp_path, capsys):
+    from pathlib import Path
+
+    from netpbc.cli import main
+    from netpbc.scenario import ScenarioError, load
+
+    text = (Path(__file__).resolve().parent.parent / "examples" / "paper_section5.toml").read_text()
+    text = text.replace("t_final = 10.0", "t_final = 0.5")
+    path = tmp_path / "fx.toml"
+    path.write_text(text + EFFECTS_TOML)
+    sc = load(path)
+    net = sc.network("arcak")
+    assert [e.name for e in net.effects] == ["Saturation", "Delay", "PacketLoss"]
+    assert float(net.effects[1].seconds) == 0.04 and float(net.effects[2].p) == 0.2
+    a, b = sc.simulate("arcak"), sc.simulate("arcak", key=jax.random.key(3))  # the file's seed
+    np.testing.assert_array_equal(a.q, b.q)
+    assert np.abs(np.asarray(a.tau)).max() <= 2.0
+    assert main(["certify", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "Delay, PacketLoss: the law acts on held, noisy, old or missing values" in out
+    path.write_text(text + EFFECTS_TOML.replace("p = 0.2", "p = 1.5"))
+    with pytest.raises(ScenarioError, match=r"fx.toml.*effects.packet_loss.*p must be < 1"):
+        load(path)
+    path.write_text(text + "[effects.lag]\nseconds = 1\n")
+    with pytest.raises(ScenarioError, match="unknown effect 'lag'"):
+        load(path)
