@@ -363,3 +363,19 @@ def test_scenario_effects_table_and_cli(tmp_path, capsys):
     path.write_text(text + "[effects.lag]\nseconds = 1\n")
     with pytest.raises(ScenarioError, match="unknown effect 'lag'"):
         load(path)
+
+
+# ---------------------------------------------------------------------- the tuning cost
+def test_tuning_cost_with_effects_has_the_finite_difference_gradient():
+    import tuning
+
+    net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.SlotineLiSync(),
+                      effects=(fx.Saturation(3.0), fx.Delay(0.02, max_seconds=0.05, buffer_steps=12),
+                               fx.MeasurementNoise(0.01, 0.01, seed=1)))
+    rng = np.random.default_rng(0)
+    q0, v0 = rng.uniform(-1, 1, (4, 3, 1)), np.zeros((4, 3, 1))
+    J = lambda K: tuning.cost(net.replace(K=K), q0, v0, t_final=1.0, dt=1e-2)  # noqa: E731
+    g = jax.grad(J)(jnp.asarray(12.0))
+    h = 1e-4
+    assert float(g) == pytest.approx((float(J(12.0 + h)) - float(J(12.0 - h))) / (2 * h), rel=1e-6)
+    assert float(J(12.0)) == float(J(12.0))  # the effect's seed: common random numbers

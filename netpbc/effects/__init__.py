@@ -95,9 +95,12 @@ def configure(net, stepper, dt, key, batch_size: int):
     keys = None
     if is_random(net):
         rnd = ", ".join(e.name for e in net.effects if e.random)
+        seeds = [e.seed for e in net.effects if e.random and e.seed is not None]
+        if key is None and seeds:
+            key = jax.random.key(seeds[0])
         if key is None:
             raise ValueError(f"{rnd} draw random numbers: pass simulate(..., key=jax.random.key(0)) (same key, same "
-                             "rollout; every sample gets its own stream).")
+                             "rollout; every sample gets its own stream), or give the effect a seed=.")
         if not (hasattr(key, "dtype") and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)):
             key = jax.random.wrap_key_data(key) if getattr(key, "shape", ()) == (2,) else key
         import jax.numpy as jnp
@@ -107,7 +110,14 @@ def configure(net, stepper, dt, key, batch_size: int):
     L = 0
     delay = find(net.effects, Delay)
     if delay is not None:
-        if not is_concrete(dt):
-            raise ValueError("Delay sizes its history buffer from dt: pass a concrete dt (not traced).")
-        L = int(math.ceil(delay.max_seconds / float(dt) - 1e-9)) + 2
+        if delay.buffer_steps is not None:
+            L = delay.buffer_steps
+            if is_concrete(dt) and L < math.ceil(delay.max_seconds / float(dt) - 1e-9) + 2:
+                raise ValueError(f"Delay.buffer_steps = {L} is too short for max_seconds = {delay.max_seconds:g} s at "
+                                 f"dt = {float(dt):g} s; it needs {math.ceil(delay.max_seconds / float(dt) - 1e-9) + 2}.")
+        elif not is_concrete(dt):
+            raise ValueError("Delay sizes its history buffer from dt, which is traced here: pass "
+                             "Delay(..., buffer_steps=ceil(max_seconds / dt) + 2) or a concrete dt.")
+        else:
+            L = int(math.ceil(delay.max_seconds / float(dt) - 1e-9)) + 2
     return EffectRK4(keys=keys, buffer_len=L)

@@ -77,6 +77,14 @@ def node_value(x: jax.Array) -> jax.Array:
     return x if x.ndim == 0 else x[:, :, None]
 
 
+def _seed(seed):
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise ValueError(f"seed must be an integer or None, got {seed!r}.")
+    return int(seed)
+
+
 def _edge_shape(x: jax.Array, name: str, E: int, what: str) -> None:
     if tuple(x.shape) not in ((), (E,)):
         raise ValueError(f"{what}: {name} has shape {tuple(x.shape)}; expected a scalar or (E,) = ({E},), one per edge.")
@@ -182,6 +190,8 @@ class MeasurementNoise(Effect):
     Args:
         q_std, v_std: standard deviations (rad or m, rad/s or m/s): scalar, ``(n,)``, ``(N,)``, ``(N, n)``.
         period: sample period (s) when the network has no :class:`SampledData`; default ``dt``.
+        seed: the stream used when ``simulate`` gets no ``key`` (static: a new seed recompiles;
+            lets rollouts without a key argument, such as tuning's cost, draw common random numbers).
 
     Neighbour values received through :class:`Delay` or :class:`PacketLoss` are the sent
     (noise-free) states. Random: ``simulate(..., key=...)``.
@@ -190,13 +200,15 @@ class MeasurementNoise(Effect):
     q_std: jax.Array
     v_std: jax.Array
     period: Any = None
+    seed: int | None = eqx.field(static=True, default=None)
     stepper_level: ClassVar[bool] = True
     random: ClassVar[bool] = True
 
-    def __init__(self, q_std=0.0, v_std=0.0, period=None):
+    def __init__(self, q_std=0.0, v_std=0.0, period=None, seed=None):
         self.q_std = _nonneg(q_std, "q_std")
         self.v_std = _nonneg(v_std, "v_std")
         self.period = None if period is None else SampledData(period).period
+        self.seed = _seed(seed)
 
     def resolve(self, graph, model):
         N, n = graph.num_agents, model.dim
@@ -222,15 +234,22 @@ class Delay(Effect):
         amplitude, frequency: the time-varying part (s, Hz), scalar or ``(E,)``; ``amplitude <= seconds``.
         max_seconds: the bound of ``T_k(t)`` that sizes the buffer (static: a larger one
             recompiles); default ``max(seconds + amplitude)`` at construction.
+        buffer_steps: the buffer's length in steps (static); default
+            ``ceil(max_seconds / dt) + 2`` from a concrete ``dt``. Give it when ``dt`` is traced.
     """
 
     seconds: jax.Array
     amplitude: jax.Array
     frequency: jax.Array
     max_seconds: float = eqx.field(static=True)
+    buffer_steps: int | None = eqx.field(static=True, default=None)
     stepper_level: ClassVar[bool] = True
 
-    def __init__(self, seconds, amplitude=0.0, frequency=0.0, max_seconds=None):
+    def __init__(self, seconds, amplitude=0.0, frequency=0.0, max_seconds=None, buffer_steps=None):
+        if buffer_steps is not None and (isinstance(buffer_steps, bool) or not isinstance(buffer_steps, (int, np.integer))
+                                         or buffer_steps < 2):
+            raise ValueError(f"Delay: buffer_steps must be an integer >= 2, got {buffer_steps!r}.")
+        self.buffer_steps = None if buffer_steps is None else int(buffer_steps)
         self.seconds = _nonneg(seconds, "seconds")
         self.amplitude = _nonneg(amplitude, "amplitude")
         self.frequency = _nonneg(frequency, "frequency")
@@ -267,6 +286,7 @@ class PacketLoss(Effect):
         recover: None (independent losses), or Gilbert-Elliott bursts: a link in the good state
             goes bad with probability ``p`` per period and back to good with probability
             ``recover``; messages are lost while it is bad (mean burst ``1 / recover`` periods).
+        seed: the stream used when ``simulate`` gets no ``key`` (static), as for :class:`MeasurementNoise`.
 
     Random: ``simulate(..., key=...)``. Combined with :class:`Delay`, the message that arrives
     is the delayed one.
@@ -275,10 +295,12 @@ class PacketLoss(Effect):
     p: jax.Array
     period: jax.Array
     recover: Any = None
+    seed: int | None = eqx.field(static=True, default=None)
     stepper_level: ClassVar[bool] = True
     random: ClassVar[bool] = True
 
-    def __init__(self, p, period, recover=None):
+    def __init__(self, p, period, recover=None, seed=None):
+        self.seed = _seed(seed)
         self.p = _nonneg(p, "p")
         if is_concrete(self.p) and np.any(np.asarray(self.p) >= 1):
             raise ValueError(f"PacketLoss: p must be < 1 (1 loses every message), got {np.asarray(self.p)}.")
