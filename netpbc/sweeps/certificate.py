@@ -49,7 +49,7 @@ def _host_metrics(problem: _Problem, values: dict, status: np.ndarray, outs: dic
     lam = np.asarray(outs["lambda_max_M"], dtype=float)
     b = lam.shape[0]
     beta_p, beta_t = np.full(b, np.nan), np.full(b, np.nan)
-    net_keys = {k: kv for k, kv in problem.kinds.items() if kv[0] != "initial"}
+    net_keys = {k: kv for k, kv in problem.kinds.items() if kv[0] not in ("initial", "stream")}
     if net_keys:
         rows = np.concatenate([np.asarray(values[k], dtype=float).reshape(b, -1) for k in net_keys], axis=1)
         _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
@@ -66,6 +66,17 @@ def _host_metrics(problem: _Problem, values: dict, status: np.ndarray, outs: dic
         ok = status == Status.OK
         beta_p = np.where(ok, beta_p, np.nan)
         beta_t = np.where(ok, beta_t, np.nan)
+        if net.effects:  # conservative: no rate is claimed under any effect; S non-increasing is the check
+            # (netpbc.certify decides per sample which effect voids the theorem: docs/THEORY.md#effects)
+            beta_p, beta_t = np.full(b, np.nan), np.full(b, np.nan)
+            outs["beta_paper"], outs["beta_tight"] = beta_p, beta_t
+            if "certificate_holds" in cols:
+                from ..controllers.base import NON_INCREASING
+
+                outs["certificate_holds"] = cm.verdict(NON_INCREASING, ok, beta_t, outs["min_decay_rate"],
+                                                       outs["_max_increase"], np.zeros(b), problem.rtol,
+                                                       problem.rate_rtol)
+            return
         outs["beta_paper"], outs["beta_tight"] = beta_p, beta_t
         if "certificate_holds" in cols:
             outs["certificate_holds"] = cm.verdict(net.controller.guarantee(), ok, beta_t, outs["min_decay_rate"],
