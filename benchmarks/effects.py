@@ -4,7 +4,8 @@ For a ring of six point masses under Arcak's law (RK4, ``linear=False``, batch 2
 six two-link arms under Prop. 2 (batch 64), ``simulate`` for ``--t-final`` seconds at
 ``dt = 1e-3`` (save every 100 steps): the nominal closed loop, then each effect of
 :mod:`netpbc.effects` alone and all of them together. Times are the best of 3 runs after a
-compiling call; the ratio is over the nominal run of the same network in the same process.
+compiling call (best of 5); the ratio is over the nominal run of the same network in the same process
+(timed first and again last; the smaller counts).
 Target: a delay buffer does not double the nominal cost.
 
     python benchmarks/effects.py            # 2 s horizon
@@ -59,17 +60,22 @@ def main(argv=None) -> dict:
     for title, net, n, B in nets:
         rng = np.random.default_rng(0)
         q0, v0 = rng.uniform(-0.5, 0.5, (B, 6, n)), rng.uniform(-0.3, 0.3, (B, 6, n))
-        base = None
-        for name, effs in cases(fx, net.num_edges):
+        walls, firsts = {}, {}
+        order = cases(fx, net.num_edges)
+        for name, effs in order + order[:1]:  # the nominal run again at the end: the smaller time counts
             this = net.replace(effects=effs)
             run = lambda: npc.simulate(this, q0, v0, t_final=t_final, dt=1e-3, save_every=100, check_dt="off",  # noqa: E731
                                        linear=False, key=jax.random.key(0))
             _, first, _ = bench.timed(run)
-            _, wall, _, reps = bench.best_of(run, k=3, budget_s=30.0)
-            base = wall if base is None else base
-            rows.append([title, name, B, bench.fmt(first), bench.fmt(1e3 * wall), f"{wall / base:.2f}x"])
-            out[f"{title}: {name}"] = {"wall_s": wall, "ratio": wall / base, "first_s": first}
-            print(rows[-1], flush=True)
+            _, wall, _, reps = bench.best_of(run, k=5, budget_s=30.0)
+            walls[name] = min(wall, walls.get(name, float("inf")))
+            firsts.setdefault(name, first)
+            print(title, name, f"{wall:.4f}", flush=True)
+        base = walls["nominal"]
+        for name, _ in order:
+            wall = walls[name]
+            rows.append([title, name, B, bench.fmt(firsts[name]), bench.fmt(1e3 * wall), f"{wall / base:.2f}x"])
+            out[f"{title}: {name}"] = {"wall_s": wall, "ratio": wall / base, "first_s": firsts[name]}
     md = (f"### cost of each effect over the nominal rollout ({bench.machine()})\n\n"
           f"{t_final:g} s at dt = 1e-3 (RK4, save every 100 steps); best of 3 after a compiling call; ratio over the "
           "nominal run of the same network in this run.\n\n"

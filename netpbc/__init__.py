@@ -15,6 +15,7 @@ from .graph import Graph
 from .network import Network, State
 from .simulation import Status, Trajectory, simulate, trace_count
 from .sweeps import sweep
+from . import effects  # noqa: E402  (after Network: effects build on it)
 
 __version__ = "0.1.0"
 
@@ -27,6 +28,7 @@ __all__ = [
     "Trajectory",
     "certify",
     "controllers",
+    "effects",
     "models",
     "reference",
     "sampling",

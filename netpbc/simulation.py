@@ -49,8 +49,11 @@ class Trajectory(eqx.Module):
         t: ``(T,)`` saved times (s).
         q: ``(..., T, N, n)`` positions.
         v: ``(..., T, N, n)`` velocities.
-        zeta: ``(..., T, E, n)`` edge state, or None for laws without one.
-        tau: ``(..., T, N, n)`` applied torques (law output at the saved state).
+        zeta: ``(..., T, E, n)`` edge state, or None for laws without one; ``(..., T, 2E, n)``
+            under :class:`~netpbc.effects.Delay` or :class:`~netpbc.effects.PacketLoss` (each
+            endpoint's copy: rows ``0..E-1`` the tails', ``E..2E-1`` the heads').
+        tau: ``(..., T, N, n)`` applied torques (law output at the saved state; with effects, what
+            the plant receives: saturated, held).
         storage: ``(..., T)`` the law's storage function ``S``.
         status: ``(...,)`` int :class:`Status` codes (0 ok, 1 diverged, 2 non-finite).
         failure_time: ``(...,)`` time of the step that failed (s), ``inf`` when ok.
