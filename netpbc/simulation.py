@@ -292,7 +292,10 @@ def simulate(
             shard = False  # the per-sample keys and buffers follow the batch on one device
     dtype = x0.q.dtype
     dt_arr = jnp.asarray(dt, dtype=dtype)
-    if check_dt != "off" and isinstance(stepper, (RK4, Plant, TransitionMatrix)) and is_concrete((net, dt)):
+    from .effects.stepper import EffectRK4
+
+    fixed = (RK4, Plant, TransitionMatrix, EffectRK4)  # EffectRK4: RK4's region of the undelayed, unheld loop
+    if check_dt != "off" and isinstance(stepper, fixed) and is_concrete((net, dt)):
         from .stability import max_stable_dt
 
         limit, rate = max_stable_dt(net, x0)

@@ -85,6 +85,29 @@ def test_zero_delay_all_on_and_loose_limits_are_the_nominal_loop(delayed_pair):
         np.testing.assert_allclose(tr.tau, nom.tau, rtol=0, atol=1e-12)
 
 
+def test_lossless_messages_every_period_against_solve_ivp_per_period(delayed_pair):
+    """PacketLoss(p=0, P): each endpoint holds the neighbour's state received at t_j = j P and keeps
+    its own copy of Arcak's z (tail: z_t' = v_b(t_j) - v_a, head: z_h' = v_b - v_a(t_j))."""
+    P, dt, periods = 0.05, 5e-3, 20
+    q0, v0 = np.array([[0.5], [-0.5]]), np.array([[0.3], [0.0]])
+    x = np.array([q0[0, 0], q0[1, 0], v0[0, 0], v0[1, 0], q0[1, 0] - q0[0, 0], q0[1, 0] - q0[0, 0]])
+    out = [x]
+    for _ in range(periods):
+        va_held, vb_held = x[2], x[3]
+
+        def rhs(t, y, va_held=va_held, vb_held=vb_held):
+            qa, qb, va, vb, zt, zh = y
+            return [va, vb, -K1 * va + KZ1 * zt, -K1 * vb - KZ1 * zh, vb_held - va, vb - va_held]
+
+        x = solve_ivp(rhs, (0, P), x, rtol=1e-12, atol=1e-13, method="DOP853").y[:, -1]
+        out.append(x)
+    ref = np.array(out)
+    net = delayed_pair.replace(effects=(fx.PacketLoss(0.0, P),))
+    tr = npc.simulate(net, q0, v0, t_final=periods * P, dt=dt, save_every=round(P / dt), key=jax.random.key(0))
+    np.testing.assert_allclose(np.asarray(tr.q)[:, :, 0], ref[:, :2], atol=1e-10)
+    np.testing.assert_allclose(np.asarray(tr.zeta)[:, :, 0], ref[:, 4:], atol=1e-10)
+
+
 # ---------------------------------------------------------------------- saturation and sampled data vs scipy
 ARM = dict(m1=1.2, m2=0.8)
 GAINS = dict(Pi=2.0, Delta=1.0, K=6.0)
