@@ -3,8 +3,8 @@
 For a ring of six point masses under Arcak's law (RK4, ``linear=False``, batch 256) and a ring of
 six two-link arms under Prop. 2 (batch 64), ``simulate`` for ``--t-final`` seconds at
 ``dt = 1e-3`` (save every 100 steps): the nominal closed loop, then each effect of
-:mod:`netpbc.effects` alone and all of them together. Times are the best of 3 runs after a
-compiling call (best of 5); the ratio is over the nominal run of the same network in the same process
+:mod:`netpbc.effects` alone and all of them together. Times are the best of 5 runs after a
+compiling call; the ratio is over the nominal run of the same network in the same process
 (timed first and again last; the smaller counts).
 Target: a delay buffer does not double the nominal cost.
 
@@ -77,7 +77,7 @@ def main(argv=None) -> dict:
             rows.append([title, name, B, bench.fmt(firsts[name]), bench.fmt(1e3 * wall), f"{wall / base:.2f}x"])
             out[f"{title}: {name}"] = {"wall_s": wall, "ratio": wall / base, "first_s": firsts[name]}
     md = (f"### cost of each effect over the nominal rollout ({bench.machine()})\n\n"
-          f"{t_final:g} s at dt = 1e-3 (RK4, save every 100 steps); best of 3 after a compiling call; ratio over the "
+          f"{t_final:g} s at dt = 1e-3 (RK4, save every 100 steps); best of 5 after a compiling call; ratio over the "
           "nominal run of the same network in this run.\n\n"
           + bench.table(["network", "effect", "batch", "first call s (compile)", "run ms", "vs nominal"], rows))
     print(md)

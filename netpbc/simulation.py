@@ -294,11 +294,16 @@ def simulate(
     dt_arr = jnp.asarray(dt, dtype=dtype)
     from .effects.stepper import EffectRK4
 
-    fixed = (RK4, Plant, TransitionMatrix, EffectRK4)  # EffectRK4: RK4's region of the undelayed, unheld loop
+    fixed = (RK4, Plant, TransitionMatrix, EffectRK4)
     if check_dt != "off" and isinstance(stepper, fixed) and is_concrete((net, dt)):
         from .stability import max_stable_dt
 
-        limit, rate = max_stable_dt(net, x0)
+        if net.effects:  # RK4's region of the nominal closed loop (effects off, one edge state per edge)
+            from .effects.field import nominal_state
+
+            limit, rate = max_stable_dt(net.replace(effects=()), nominal_state(net, x0))
+        else:
+            limit, rate = max_stable_dt(net, x0)
         if float(dt) > limit:
             msg = (
                 f"dt = {float(dt):g} s is outside RK4's stability region for this closed loop (fastest "

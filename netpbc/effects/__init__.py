@@ -31,7 +31,7 @@ from .base import (
     EFFECTS, Delay, Effect, MeasurementNoise, PacketLoss, SampledData, Saturation, Switching, actuator_limits, find,
     resolve_effects,
 )
-from .stepper import EffectRK4
+from .stepper import EffectRK4, sample_keys
 
 __all__ = [
     "Delay", "Effect", "EffectRK4", "MeasurementNoise", "PacketLoss", "SampledData", "Saturation", "Switching",
@@ -106,7 +106,7 @@ def configure(net, stepper, dt, key, batch_size: int):
         import jax.numpy as jnp
 
         # sample b's stream is fold_in(key, b): independent of the other samples and of the batch size
-        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, jnp.arange(batch_size))
+        keys = sample_keys(key, jnp.arange(batch_size))
     L = 0
     delay = find(net.effects, Delay)
     if delay is not None:

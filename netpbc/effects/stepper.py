@@ -12,8 +12,9 @@ At step ``k`` (``t_k = t0 + k dt``), before the RK4 step:
    (``q + q_std w``, ``v + v_std w``) and its saturated torque and edge-state rate are held.
 
 Then one RK4 step of the plant (forward dynamics of the held torque, or the law at every stage).
-Random draws use ``fold_in(fold_in(keys[b], tag), k)`` with one key per sample: the same key
-gives the same rollout, and samples are independent.
+Random draws use ``fold_in(fold_in(keys[b], tag), k)`` with one key per sample
+(:func:`sample_keys`): the same key gives the same rollout (on a given platform and JAX
+version), and samples are independent.
 """
 
 from __future__ import annotations
@@ -38,6 +39,15 @@ def _draw(keys, tag, k, shape, kind="normal"):
         return jax.random.normal(kk, shape) if kind == "normal" else jax.random.uniform(kk, shape)
 
     return jnp.moveaxis(jax.vmap(one)(keys), 0, -1)
+
+
+def sample_keys(key, ids):
+    """One key per sample: ``fold_in(key, ids[b])``, re-keyed for XLA's counter-based generator
+    (``impl="rbg"``: about 4x faster draws on CPU than threefry, the stream still a pure function
+    of ``(key, ids[b], step)``)."""
+    kb = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, ids)
+    data = jax.vmap(lambda k: jax.random.bits(k, (4,), jnp.uint32))(kb)
+    return jax.vmap(lambda d: jax.random.wrap_key_data(d, impl="rbg"))(data)
 
 
 def _steps(period, dt):

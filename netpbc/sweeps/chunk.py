@@ -34,13 +34,13 @@ def _observe(net: Network, t0, dt, metrics: tuple[Metric, ...], cs, k, t, x, tau
 def _effect_stepper(net: Network, fx: tuple, ids):
     """The :class:`~netpbc.effects.EffectRK4` of a network with stepper-level effects: ``fx =
     (buffer_len, key_data)``, sample ``b`` drawing from ``fold_in(key, ids[b])``."""
-    from ..effects import EffectRK4
+    from ..effects import EffectRK4, sample_keys
 
     buffer_len, key_data = fx
     keys = None
     if key_data is not None:
         key = jax.random.wrap_key_data(jnp.asarray(np.asarray(key_data, np.uint32)))
-        keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, ids)
+        keys = sample_keys(key, ids)
     return EffectRK4(keys=keys, buffer_len=buffer_len)
 
 
