@@ -8,6 +8,7 @@ import math
 import os
 from typing import Any, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -49,6 +50,10 @@ def _sweep_stepper(net: Network, stepper: Any, plant: str):
         stepper = Plant("mjx")
     if stepper is None:
         return None
+    if net.effects:
+        names = ", ".join(e.name for e in net.effects)
+        raise ValueError(f"stepper = {getattr(stepper, 'name', stepper)!r}: a sweep of a network with effects ({names}) "
+                         "runs on netpbc.effects' own RK4 stepper; drop stepper= (and plant=).")
     if not isinstance(stepper, Stepper):
         raise ValueError(f"stepper must be a netpbc.steppers.Stepper (e.g. netpbc.steppers.RK4()), got {type(stepper).__name__}.")
     if plant == "mjx" and not isinstance(stepper, Plant):
@@ -76,6 +81,7 @@ def sweep(
     floor: float | None = None,
     stepper: Any = None,
     plant: str = "model",
+    key: Any = None,
 ):
     """Simulate every sample and return one row of metrics per sample (see the module docstring).
 
@@ -105,6 +111,11 @@ def sweep(
             see every ``t_k = t0 + k dt`` in any case). Part of the problem hash.
         plant: ``"model"`` (default) or ``"mjx"`` (MJX steps the physics; the same as
             ``stepper=Plant("mjx")``).
+        key: PRNG key (``jax.random.key(0)``) or integer seed for the network's random effects
+            (:mod:`netpbc.effects`); sample ``i`` draws from ``fold_in(key, i)`` (a ``stream``
+            column records ``i``), so a resumed or re-chunked sweep gives the same rows. Effect
+            parameters are sampled like gains: ``Delay_seconds`` (alias ``delay``), ``PacketLoss_p``
+            (``loss``), ``MeasurementNoise_q_std`` (``q_std``), ``SampledData_period``, ...
 
     Returns:
         A :class:`pandas.DataFrame` indexed by ``sample`` (0..S-1) with the sample columns,
@@ -139,6 +150,21 @@ def sweep(
             f"executor must be None, a dask.distributed.Client or a concurrent.futures.Executor, got {type(executor).__name__}{hint}."
         )
     columns, custom = _resolve_metrics(metrics)
+    key_data = None
+    if net.effects:
+        from ..effects import configure, is_random
+        from ..sampling import from_arrays, join
+        from ..steppers import RK4
+
+        if is_random(net):
+            if key is None:
+                configure(net, RK4(), dt, None, 1)  # the error naming the random effects and the fix
+            if isinstance(key, (int, np.integer)):
+                key = jax.random.key(int(key))
+            key_data = tuple(int(w) for w in np.asarray(jax.random.key_data(key)).ravel())
+            if "stream" not in samples.names:
+                samples = join(samples, from_arrays(stream=np.arange(len(samples), dtype=float)))
+        configure(net, RK4(), dt, key, 1)
     kinds = _resolve(net, samples)
     stepper = _sweep_stepper(net, stepper, plant)
     x64 = float_dtype() == jnp.float64
@@ -155,6 +181,7 @@ def sweep(
         rate_rtol=float((1e-8 if x64 else 1e-3) if rate_rtol is None else rate_rtol),
         floor=float((1e-20 if x64 else 1e-8) if floor is None else floor),
         stepper=stepper,
+        key_data=key_data,
     )
     S = len(samples)
     C = int(min(chunk_size, S))
