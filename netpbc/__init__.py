@@ -26,6 +26,7 @@ __all__ = [
     "certify",
     "controllers",
     "io",
+    "effects",
     "models",
     "reference",
     "sampling",
@@ -51,8 +52,9 @@ def _import_all() -> None:
     from .simulation import Status, Trajectory, simulate, trace_count
     from .sweeps import sweep
 
+    effects = import_module(f"{__name__}.effects")  # after Network: effects build on it
     globals().update(
-        controllers=controllers, io=io, models=models, reference=reference, sampling=sampling, steppers=steppers,
+        controllers=controllers, effects=effects, io=io, models=models, reference=reference, sampling=sampling, steppers=steppers,
         PrecisionWarning=PrecisionWarning, Certificate=Certificate, certify=certify, Graph=Graph, Network=Network,
         State=State, Status=Status, Trajectory=Trajectory, simulate=simulate, trace_count=trace_count, sweep=sweep,
     )

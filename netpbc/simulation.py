@@ -49,8 +49,11 @@ class Trajectory(eqx.Module):
         t: ``(T,)`` saved times (s).
         q: ``(..., T, N, n)`` positions.
         v: ``(..., T, N, n)`` velocities.
-        zeta: ``(..., T, E, n)`` edge state, or None for laws without one.
-        tau: ``(..., T, N, n)`` applied torques (law output at the saved state).
+        zeta: ``(..., T, E, n)`` edge state, or None for laws without one; ``(..., T, 2E, n)``
+            under :class:`~netpbc.effects.Delay` or :class:`~netpbc.effects.PacketLoss` (each
+            endpoint's copy: rows ``0..E-1`` the tails', ``E..2E-1`` the heads').
+        tau: ``(..., T, N, n)`` applied torques (law output at the saved state; with effects, what
+            the plant receives: saturated, held).
         storage: ``(..., T)`` the law's storage function ``S``.
         status: ``(...,)`` int :class:`Status` codes (0 ok, 1 diverged, 2 non-finite).
         failure_time: ``(...,)`` time of the step that failed (s), ``inf`` when ok.
@@ -145,6 +148,10 @@ def _prepare_state(net: Network, q0, v0, zeta0):
         zeta0 = jnp.broadcast_to(zeta0, batch + (E, n))
         zeta0, _ = _batch_last(zeta0, (E, n))
     zeta = net.controller.init_edge_state(net, q, zeta0)
+    if net.effects:  # Delay / PacketLoss: each endpoint keeps its own copy (netpbc.effects)
+        from .effects.field import edge_state_copies
+
+        zeta = edge_state_copies(net, zeta)
     return State(q, v, zeta), batch
 
 
@@ -198,6 +205,7 @@ def simulate(
     stepper: Stepper | None = None,
     shard: bool | None = None,
     check_memory: str = "raise",
+    key: Any = None,
 ) -> Trajectory:
     """Simulate the closed loop from a batch of initial conditions in one jitted call.
 
@@ -252,6 +260,10 @@ def simulate(
         check_memory: ``"raise"`` (default), ``"warn"`` or ``"off"``: what to do when the run's
             memory estimate (:mod:`netpbc.memory`: state, RK4 stages, edge arrays, the saved
             trajectory, for the whole batch) exceeds the memory available now.
+        key: a PRNG key (``jax.random.key(0)``) for the network's random effects
+            (:class:`~netpbc.effects.MeasurementNoise`, :class:`~netpbc.effects.PacketLoss`):
+            split into one stream per sample, so the same key gives the same rollout and samples
+            are independent. Required when the network has one; traced.
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
@@ -300,6 +312,12 @@ def simulate(
             f"(e.g. {math.gcd(num_steps, save_every) or 1})."
         )
     x0, batch = _prepare_state(net, q0, v0, zeta0)
+    if net.effects:
+        from .effects import EffectRK4, configure
+
+        stepper = configure(net, stepper, dt, key, int(x0.q.shape[-1]))
+        if isinstance(stepper, EffectRK4):
+            shard = False  # the per-sample keys and buffers follow the batch on one device
     dtype = x0.q.dtype
     warn_float32_once(dtype, "simulate")
     _check_reference(net, t0)
@@ -308,10 +326,18 @@ def simulate(
     memory.check(net.num_agents, net.dim, net.num_edges, int(x0.q.shape[-1]), num_steps // save_every + 1,
                  jnp.dtype(dtype).itemsize, x0.zeta is not None, check_memory)
     dt_arr = jnp.asarray(dt, dtype=dtype)
-    if check_dt != "off" and isinstance(stepper, (RK4, Plant, TransitionMatrix)) and is_concrete((net, dt)):
+    from .effects.stepper import EffectRK4
+
+    fixed = (RK4, Plant, TransitionMatrix, EffectRK4)
+    if check_dt != "off" and isinstance(stepper, fixed) and is_concrete((net, dt)):
         from .stability import max_stable_dt
 
-        limit, rate = max_stable_dt(net, x0)
+        if net.effects:  # RK4's region of the nominal closed loop (effects off, one edge state per edge)
+            from .effects.field import nominal_state
+
+            limit, rate = max_stable_dt(net.replace(effects=()), nominal_state(net, x0))
+        else:
+            limit, rate = max_stable_dt(net, x0)
         if float(dt) > limit:
             msg = (
                 f"dt = {float(dt):g} s is outside RK4's stability region for this closed loop (fastest "
