@@ -1,7 +1,8 @@
 """What ``plant="mjx"`` and ``backend="mjx"`` cost on 7-joint arms (issue 11, items 3 and 6).
 
-Model: a Panda-like 7-joint arm written here (the Panda's published link inertias, joint
-limits, armature 0.1, actuators with ctrl/force ranges), MJCF ``integrator="RK4"``.
+Model: the Panda-like 7-joint arm of ``benchmarks/rigid_body.py`` (``panda_limited``: the link
+inertias of Gaz et al. 2019, Franka's joint limits, armature 0.1, motors with ctrl/force ranges),
+MJCF ``integrator="RK4"``.
 
 1. ``backend="mjx"``: one ``M(q)`` + bias at a batch of 1 and per state at a batch of 256
    (compiled once; best of 20), with and without :func:`netpbc.models.mjcf.unfused_mjx_scans`
@@ -12,8 +13,8 @@ limits, armature 0.1, actuators with ctrl/force ranges), MJCF ``integrator="RK4"
 
     python benchmarks/mjx_plant_ring.py [--seconds 1] [--backend mjx] [--skip-backend]
 
-Measured 2026-12-17 on the 2-core development machine, shared with other jobs (load 4-10, so
-compile times are upper bounds), float64:
+Measured 2026-12-17 (on the same arm with diagonal link inertias) on the 2-core development
+machine, shared with other jobs (load 4-10, so compile times are upper bounds), float64:
 
 ====================================================  ===========  ===========  ==============
 backend="mjx", 7-joint arm, M(q) + bias               compile+run  batch of 1   batch of 256
@@ -36,27 +37,12 @@ import contextlib
 import time
 import warnings
 
-LINKS = [  # body pos in parent, quat, mass, com, diaginertia, joint range (Panda, Franka's published values)
-    ("0 0 0.333", "1 0 0 0", 4.97, "0.003875 0.002081 -0.04762", "0.70337 0.70661 0.009117", "-2.8973 2.8973"),
-    ("0 0 0", "0.7071068 -0.7071068 0 0", 0.6469, "-0.003141 -0.02872 0.003495", "0.007962 0.02811 0.02596", "-1.7628 1.7628"),
-    ("0 -0.316 0", "0.7071068 0.7071068 0 0", 3.2286, "0.027518 0.039252 -0.066502", "0.037242 0.036155 0.01083", "-2.8973 2.8973"),
-    ("0.0825 0 0", "0.7071068 0.7071068 0 0", 3.5879, "-0.05317 0.104419 0.027454", "0.025853 0.019552 0.028323", "-3.0718 -0.0698"),
-    ("-0.0825 0.384 0", "0.7071068 -0.7071068 0 0", 1.2259, "-0.011953 0.041065 -0.038437", "0.035549 0.029474 0.008627", "-2.8973 2.8973"),
-    ("0 0 0", "0.7071068 0.7071068 0 0", 1.6666, "0.060149 -0.014117 -0.010517", "0.001964 0.004354 0.005433", "-0.0175 3.7525"),
-    ("0.088 0 0", "0.7071068 0.7071068 0 0", 0.7355, "0.010517 -0.004252 0.061597", "0.012516 0.010027 0.004815", "-2.8973 2.8973"),
-]
+from rigid_body import panda_limited
 
 
 def panda_xml() -> str:
-    body, close = "", ""
-    for i, (pos, quat, m, com, inertia, rng) in enumerate(LINKS):
-        body += (f'<body name="link{i + 1}" pos="{pos}" quat="{quat}"><inertial pos="{com}" mass="{m}" '
-                 f'diaginertia="{inertia}"/><joint name="joint{i + 1}" axis="0 0 1" armature="0.1" limited="true" '
-                 f'range="{rng}"/>')
-        close += "</body>"
-    act = "".join(f'<motor joint="joint{i + 1}" ctrlrange="-87 87" forcerange="-87 87"/>' for i in range(7))
-    return (f'<mujoco model="panda_like"><compiler angle="radian" inertiafromgeom="false"/><option integrator="RK4"/>'
-            f"<worldbody>{body}{close}</worldbody><actuator>{act}</actuator></mujoco>")
+    """The Panda-like arm of benchmarks/rigid_body.py with joint limits and motor ranges."""
+    return panda_limited()
 
 
 def best(fn, *args, k=20):

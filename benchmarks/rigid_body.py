@@ -58,16 +58,23 @@ _HEAD = ('<mujoco model="{name}"><compiler angle="radian" inertiafromgeom="false
          '<option integrator="RK4"/><worldbody>')
 
 
-def _chain(name: str, links: list, extra: str = "", extra_joints: tuple = (), armature: float = 0.0) -> str:
-    """MJCF of a serial chain: ``links`` = (pos, quat, joint axis, mass, com, inertia attribute)."""
+def _chain(name: str, links: list, extra: str = "", extra_joints: tuple = (), armature: float = 0.0,
+           joint_attrs: tuple = (), motor_attrs: str = "") -> str:
+    """MJCF of a serial chain: ``links`` = (pos, quat, joint axis, mass, com, inertia attribute).
+
+    ``joint_attrs``: extra attributes of each link's joint (e.g. ``'limited="true" range="-1 1"'``),
+    one string per link; ``motor_attrs``: extra attributes of every motor (e.g. force ranges).
+    """
     body, close = "", ""
     for i, (pos, quat, axis, m, com, inertia) in enumerate(links):
+        attrs = f" {joint_attrs[i]}" if i < len(joint_attrs) and joint_attrs[i] else ""
         body += (f'<body name="link{i + 1}" pos="{pos}" quat="{quat}"><joint name="j{i + 1}" axis="{axis}" '
-                 f'armature="{armature:g}"/>'
+                 f'armature="{armature:g}"{attrs}/>'
                  f'<inertial pos="{com}" mass="{m}" {inertia}/>')
         close += "</body>"
     joints = [f"j{i + 1}" for i in range(len(links))] + list(extra_joints)
-    act = "".join(f'<motor joint="{j}"/>' for j in joints)
+    motor = f" {motor_attrs}" if motor_attrs else ""
+    act = "".join(f'<motor joint="{j}"{motor}/>' for j in joints)
     return _HEAD.format(name=name) + body + extra + close + f"</worldbody><actuator>{act}</actuator></mujoco>"
 
 
@@ -104,8 +111,26 @@ _PANDA = [
 ]
 
 
+# Franka's published joint ranges (rad)
+PANDA_RANGES = ("-2.8973 2.8973", "-1.7628 1.7628", "-2.8973 2.8973", "-3.0718 -0.0698", "-2.8973 2.8973",
+                "-0.0175 3.7525", "-2.8973 2.8973")
+
+
+def panda_links() -> list:
+    """The Panda-like arm's links in :func:`_chain`'s form."""
+    return [(p, q, "0 0 1", m, c, f'fullinertia="{I}"') for p, q, m, c, I in _PANDA]
+
+
+def panda_limited(name: str = "panda_like", armature: float = 0.1, effort: float = 87.0) -> str:
+    """The Panda-like arm with Franka's joint limits and motors with ctrl and force ranges
+    (+-``effort``), as MuJoCo's own stepping (``plant="mjx"``) sees it."""
+    return _chain(name, panda_links(), armature=armature,
+                  joint_attrs=tuple(f'limited="true" range="{r}"' for r in PANDA_RANGES),
+                  motor_attrs=f'ctrlrange="-{effort:g} {effort:g}" forcerange="-{effort:g} {effort:g}"')
+
+
 def panda(finger: bool = False) -> str:
-    links = [(p, q, "0 0 1", m, c, f'fullinertia="{I}"') for p, q, m, c, I in _PANDA]
+    links = panda_links()
     hand = ('<body name="hand" pos="0 0 0.107" quat="0.9238795 0 0 -0.3826834">'
             '<inertial pos="0 0 0.03" mass="0.73" diaginertia="0.001 0.0025 0.0017"/>'
             '<body name="finger" pos="0 0 0.0584"><joint name="finger" type="slide" axis="0 1 0"/>'

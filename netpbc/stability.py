@@ -16,6 +16,8 @@ is estimated by power iteration on JVPs and the real-axis limit is used.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -80,7 +82,12 @@ def _equilibrium(net: Network, x0: State) -> State:
     return State(eq.q, eq.v, zeta)
 
 
-@jax.jit
+# One evaluation per call: XLA's backend optimisation (LLVM) is most of the compile and buys
+# nothing here (a 7-joint ring: about 3x less compile, the run stays a few 10 ms).
+_ONE_SHOT = {"xla_backend_optimization_level": 0}
+
+
+@functools.partial(jax.jit, compiler_options=_ONE_SHOT)
 def _jacobian(net: Network, x: State, t):
     """The closed loop's Jacobian ``(S, S)`` at one sample ``x`` (batch size 1), column by column.
 
@@ -103,7 +110,7 @@ def _jacobian(net: Network, x: State, t):
     return jnp.concatenate([leaf.reshape(-1, S) for leaf in jax.tree_util.tree_leaves(dy)], axis=0)
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames="iters", compiler_options=_ONE_SHOT)
 def _power_iteration(net: Network, x: State, t, w, iters: int = 60):
     f, z0 = _flat_field(net, x, t)
 

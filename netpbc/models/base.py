@@ -207,14 +207,19 @@ class Model(eqx.Module):
         return f"{type(self).__name__}({', '.join(parts)})"
 
 
+_SCALAR_CHOLESKY_MAX = 12  # above: rank-one updates on arrays (the scalar graph grows as n^3)
+
+
 def solve_spd(M: jax.Array, b: jax.Array) -> jax.Array:
     """Solve ``M x = b`` for a small symmetric positive definite ``M``: ``(n, n)``, ``(n,)``.
 
-    Closed form for ``n <= 2``; above, ``M = L L^T`` by ``n`` rank-one Schur updates and two
-    triangular solves, all as array operations: vmapped over thousands of states it is a few
-    fused XLA loops and never a batched LAPACK call (those serialise, and on a 2-core machine can
-    deadlock, inside one large program). A non-positive pivot gives NaN (flagged by the rollout),
-    never an exception.
+    Closed form for ``n <= 2``. Up to ``n = 12``: ``M = L L^T`` entry by entry (the
+    ``n (n + 1) / 2`` entries of ``L`` and the two triangular solves as scalar expressions, about
+    ``n^3 / 3`` multiply-adds): vmapped, every operation is one contiguous loop over the batch,
+    several times faster than array updates whose rows are ``n`` long. Above: ``n`` rank-one
+    Schur updates and two triangular solves as array operations. Never a batched LAPACK call
+    (those serialise, and on a 2-core machine can deadlock, inside one large program). A
+    non-positive pivot gives NaN (flagged by the rollout), never an exception.
     """
     n = M.shape[-1]
     if n == 1:
@@ -223,6 +228,8 @@ def solve_spd(M: jax.Array, b: jax.Array) -> jax.Array:
         a, c, d = M[0, 0], M[0, 1], M[1, 1]
         det = a * d - c * c
         return jnp.stack([d * b[0] - c * b[1], a * b[1] - c * b[0]]) / det
+    if n <= _SCALAR_CHOLESKY_MAX:
+        return _solve_spd_scalar(M, b)
     A = M
     cols, inv = [], []
     for j in range(n):
@@ -242,6 +249,37 @@ def solve_spd(M: jax.Array, b: jax.Array) -> jax.Array:
         xj = (y[j] - (cols[j] * x).sum(-1)) * inv[j]
         x = x + xj * np.eye(n)[j]
     return x
+
+
+def _solve_spd_scalar(M: jax.Array, b: jax.Array) -> jax.Array:
+    """:func:`solve_spd` with ``L`` (lower triangle of ``M = L L^T``) as scalar expressions;
+    ``inv[j] = 1 / L_jj``."""
+    n = len(M)
+    L = [[None] * n for _ in range(n)]
+    inv = [None] * n
+    for j in range(n):
+        s = M[j][j]
+        for k in range(j):
+            s = s - L[j][k] * L[j][k]
+        inv[j] = jax.lax.rsqrt(s)
+        for i in range(j + 1, n):
+            t = M[i][j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t * inv[j]
+    y = [None] * n
+    for i in range(n):  # L y = b
+        t = b[i]
+        for k in range(i):
+            t = t - L[i][k] * y[k]
+        y[i] = t * inv[i]
+    x = [None] * n
+    for i in reversed(range(n)):  # L^T x = y
+        t = y[i]
+        for k in range(i + 1, n):
+            t = t - L[k][i] * x[k]
+        x[i] = t * inv[i]
+    return jnp.stack(x)
 
 
 def lambda_max_upper(M: jax.Array) -> jax.Array:

@@ -418,16 +418,52 @@ def forward_dynamics(tree, q, v, tau, body_mass, body_inertia, passive: bool = T
     return solve_spd(crba(tree, kin), rhs)
 
 
+def _rnea_torque_pair(tree: RigidBodyTree, kin: Kinematics, v: jax.Array, a: jax.Array, w: jax.Array):
+    """:func:`rnea` of the two columns of :func:`computed_torque`, ``(2, n)``: ``M a + C(q, v) w +
+    g`` and ``C(q, v)(w - v)``.
+
+    The second column's velocity is ``W - V``; by linearity it needs no pass of its own:
+    ``V x (W - V) = V x W``, ``I (W - V) = I W - I V``, so its force is
+    ``F' = I (A' - 1/2 V x W) + 1/2 [V x* (I W) + W x* (I V)] - V x* (I V)`` with
+    ``A' = sum_{j <= l} V_j x S_j (w_j - v_j)``: four inertia applications and three force
+    cross products for both columns (five and four as two independent columns).
+    """
+    par = tree.parent
+    dtype = v.dtype
+    S = (kin.Sw, kin.Sv)
+    I = (kin.m, kin.h, kin.Ibar)
+    SU = tuple(s * jnp.stack([v, w])[:, :, None] for s in S)  # S_j v_j, S_j w_j: (2, n, 3)
+    VW = _stage(tuple(_tree_sum(par, x, 1, up=True) for x in SU))
+    V, W = (VW[0][:1], VW[1][:1]), (VW[0][1:], VW[1][1:])
+    VS = _cross_m(V, SU)  # V_j x S_j v_j, V_j x S_j w_j
+    g = tree.gravity.astype(dtype)
+    acc = (jnp.concatenate([S[0][None] * a[None, :, None] + VS[0][1:], VS[0][1:] - VS[0][:1]]),
+           jnp.concatenate([S[1][None] * a[None, :, None] + VS[1][1:], VS[1][1:] - VS[1][:1]]))
+    A = _stage(tuple(_tree_sum(par, x, 1, up=True) for x in acc))
+    A = (A[0], A[1] - jnp.asarray([1.0, 0.0], dtype)[:, None, None] * g)
+    VxW = _cross_m(V, W)
+    IX = _stage(_apply_inertia(I, tuple(jnp.concatenate([VW[i], A[i] - 0.5 * VxW[i]]) for i in range(2))))
+    IV, IW, IA = ((IX[0][:1], IX[1][:1]), (IX[0][1:2], IX[1][1:2]), (IX[0][2:], IX[1][2:]))
+    # V x* (I W), W x* (I V), V x* (I V) as one product over three rows
+    X = _cross_f((jnp.concatenate([V[0], W[0], V[0]]), jnp.concatenate([V[1], W[1], V[1]])),
+                 (jnp.concatenate([IW[0], IV[0], IV[0]]), jnp.concatenate([IW[1], IV[1], IV[1]])))
+    F = _stage(tuple(IA[i] + 0.5 * (X[i][:1] + X[i][1:2]) - jnp.asarray([0.0, 1.0], dtype)[:, None, None] * X[i][2:]
+                     for i in range(2)))
+    Fs = tuple(_tree_sum(par, f, 1, up=False) for f in F)  # sum over each link's subtree
+    tau = _dot(Fs[0], S[0]) + _dot(Fs[1], S[1])
+    return tau + jnp.stack([tree.armature.astype(dtype) * a, jnp.zeros_like(a)])
+
+
 def computed_torque(tree, q, v, a_r, w, f, body_mass, body_inertia, passive: bool = True):
     """``(tau, a)`` with ``tau = M a_r + C(q, v) w + g + f``, ``a = a_r + M^{-1}(C(q, v)(w - v) + f_p + f)``.
 
-    One kinematics pass, one two-column :func:`rnea` (``(a_r, w, g)`` and ``(0, w - v, 0)``),
-    one :func:`crba` and one Cholesky solve. All ``(n,)``; ``f_p`` the passive force.
+    One kinematics pass, one two-column RNEA (``(a_r, w, g)`` and ``(0, w - v, 0)``, sharing
+    their velocities: :func:`_rnea_torque_pair`), one :func:`crba` and one Cholesky solve. All
+    ``(n,)``; ``f_p`` the passive force.
     """
     kin = kinematics(tree, q, body_mass, body_inertia)
     dt = q.dtype
-    out = rnea(tree, kin, v, jnp.stack([a_r, jnp.zeros_like(a_r)]), jnp.stack([w, w - v]),
-               jnp.asarray([1.0, 0.0], dt))
+    out = _rnea_torque_pair(tree, kin, v, a_r, w)
     rhs = out[1] + f
     if passive:
         rhs = rhs + tree.astype(dt).passive(q, v)
