@@ -91,6 +91,8 @@ def main(argv=None):
     ap.add_argument("--wrist-armature", type=float, default=1e-5)
     ap.add_argument("--xml", default=None)
     ap.add_argument("--tols", default="1e-6,1e-8")
+    ap.add_argument("--methods", default="kvaerno5",
+                    help="comma-separated adaptive methods (simulate(method=...)), each run at every --tols")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (stiff block)")
@@ -137,12 +139,14 @@ def main(argv=None):
                                                 check_dt="off"), args.repeats)
     rows.append({"method": f"rk4 dt={dt:.3g}", "error": err(tr), "wall_s": wall, "compile_s": comp})
     print(rows[-1], flush=True)
-    for tol in [float(x) for x in args.tols.split(",")]:
-        tr, wall, comp = timed(lambda tol=tol: npc.simulate(net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1,
-                                                            method="kvaerno5", rtol=tol, atol=tol), args.repeats)
-        rows.append({"method": f"kvaerno5 tol={tol:g}", "error": err(tr), "wall_s": wall, "compile_s": comp,
-                     "status": int(np.asarray(tr.status))})
-        print(rows[-1], flush=True)
+    for method in args.methods.split(","):
+        for tol in [float(x) for x in args.tols.split(",")]:
+            tr, wall, comp = timed(lambda tol=tol, method=method: npc.simulate(
+                net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=method, rtol=tol, atol=tol),
+                args.repeats)
+            rows.append({"method": f"{method} tol={tol:g}", "error": err(tr), "wall_s": wall, "compile_s": comp,
+                         "status": int(np.asarray(tr.status))})
+            print(rows[-1], flush=True)
     res["rows"] = rows
     if args.write:
         write_block(res)

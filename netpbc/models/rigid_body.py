@@ -46,12 +46,13 @@ gives ``tau = M(q) a + C(q, v) w + g(q)`` with the Christoffel ``C``
 so ``Mdot - 2C`` is skew). ``B(V) = 1/2 [(V x*) I - I (V x) + (I V) xbar]`` is the
 Christoffel-consistent body Coriolis matrix; with ``w = v`` it is the usual ``V x* I V``. The
 pass is linear in ``(a, w, gravity)`` at fixed ``(q, v)``: :func:`rnea` runs ``K`` right-hand
-sides at once (leading axis ``K``), sharing the kinematics and ``V``.
+sides at once (leading axis ``K``), sharing the kinematics and ``V``; the computed-torque pair
+``(a_r, w, g)``, ``(0, w - v, 0)`` also shares ``I V`` and ``V x W`` (:func:`_rnea_torque_pair`).
 
 **CRBA**: composite inertias ``Ic_j = sum_{l >= j} I_l``; ``M_ij = S_i . Ic_j S_j`` for ``i``
 an ancestor of (or equal to) ``j``, mirrored, zero between links on different branches, plus
-``armature`` on the diagonal. ``M^{-1} b`` by a Cholesky factorisation written as ``n``
-rank-one updates (no LAPACK call; ``n`` up to about 10).
+``armature`` on the diagonal. ``M^{-1} b`` by :func:`netpbc.models.base.solve_spd`, a Cholesky
+factorisation written out entry by entry (no LAPACK call).
 
 Shapes: ``q, v, w, a: (n,)`` (rad and rad/s for hinges, m and m/s for slides); geometry in m;
 masses kg; inertias kg m^2; gravity m/s^2; outputs N m (hinges) or N (slides). Everything runs
