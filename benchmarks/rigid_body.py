@@ -327,7 +327,8 @@ def report(rows: list, ring_res: dict, machine: str) -> str:
                      f"{ring_res['err_end']:.1e} rad at t = {ring_res['t_final']:g} s.")
     analysis = (
         "\n\n**What limits `ct`.** It is one kinematics pass, a two-column modified RNEA (`(a_r, w, g)` and "
-        "`(0, w - v, 0)`), a CRBA and a Cholesky solve; `inverse_dynamics` alone (one column) costs about 0.7x "
+        "`(0, w - v, 0)`, sharing `V`, `I V` and `V x W`), a CRBA and a Cholesky solve written entry by entry "
+        "(a few percent of the total); `inverse_dynamics` alone (one column) costs about 0.55x "
         "Pinocchio's `rnea + aba`. Under `vmap` JAX puts the batch axis first, so every kernel runs over "
         "`(B, n, 3)` arrays with a length-3 innermost axis that does not vectorise; 3x3 products are written as "
         "three broadcast products (a `reduce` or `dot` over the length-3 axis becomes a library call per sample, "
