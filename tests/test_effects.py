@@ -402,3 +402,49 @@ def test_tuning_cost_with_effects_has_the_finite_difference_gradient():
     h = 1e-4
     assert float(g) == pytest.approx((float(J(12.0 + h)) - float(J(12.0 - h))) / (2 * h), rel=1e-6)
     assert float(J(12.0)) == float(J(12.0))  # the effect's seed: common random numbers
+
+
+# ---------------------------------------------------------------------- the loss process itself
+def _loss_record(net, p, recover, B=200, K=600):
+    """Run the PacketLoss stepper's message updates for ``K`` periods (``period = dt``) on a state
+    whose value changes every step; a half-edge's message is lost at step k iff its held value is
+    not the neighbour's current one. Returns ``lost: (K, 2E, n, B)`` bools."""
+    from netpbc.effects import field
+    from netpbc.effects.stepper import EffectRK4, sample_keys
+    from netpbc.network import State
+
+    dt = 1e-2
+    net = net.replace(effects=(fx.PacketLoss(p, period=dt, recover=recover),))
+    stepper = EffectRK4(keys=sample_keys(jax.random.key(3), jnp.arange(B)))
+    shape = (net.num_agents, net.dim, B)
+    x0 = State(jnp.zeros(shape), jnp.zeros(shape), None)
+    aux0 = stepper.init(net, x0, 0.0, dt, 1)
+
+    def one(aux, k):
+        val = (k + 1.0) * jnp.ones(shape)
+        x = State(val, val, None)
+        aux = stepper._prepare(net, aux, k * dt, x, dt)
+        lost = aux["rq"] != field.current_views(net, x.q, x.v)[0]
+        aux["k"] = aux["k"] + 1
+        return aux, lost
+
+    _, lost = jax.jit(lambda a: jax.lax.scan(one, a, jnp.arange(K)))(aux0)
+    return np.asarray(lost)
+
+
+def test_packet_loss_rates_and_gilbert_elliott_bursts(delayed_pair):
+    """Independent losses occur at rate ``p``; Gilbert-Elliott losses at the stationary rate
+    ``p / (p + r)`` with mean burst length ``1 / r`` periods (tolerances: 5 standard errors, the
+    Markov chain's correlation ``rho = 1 - p - r`` counted)."""
+    lost = _loss_record(delayed_pair, 0.2, None)
+    n = lost.size
+    assert abs(lost.mean() - 0.2) < 5 * math.sqrt(0.2 * 0.8 / n)
+    p, r = 0.1, 0.3
+    lost = _loss_record(delayed_pair, p, r)[100:]  # burn-in: every link starts good
+    pi, rho = p / (p + r), 1 - p - r
+    se = math.sqrt(pi * (1 - pi) / lost.size * (1 + rho) / (1 - rho))
+    assert abs(lost.mean() - pi) < 5 * se
+    seq = lost.reshape(lost.shape[0], -1).T  # one row per link and sample
+    starts = (seq[:, 1:] & ~seq[:, :-1]).sum()  # bursts that begin inside the record
+    mean_burst = seq[:, 1:].sum() / starts
+    assert abs(mean_burst - 1 / r) < 0.15 * (1 / r), mean_burst
