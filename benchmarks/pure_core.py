@@ -9,7 +9,8 @@ executor (threads over devices, unchanged).
 Each measurement runs in a fresh process (``--impl``): ``old`` imports the tree of commit
 ``--old`` (default a5d71fd, extracted with ``git archive`` into a temporary directory) and calls
 ``simulate`` with its default ``workers`` (all cores); ``new`` is this checkout's ``simulate``
-(one device); ``new-sharded`` is ``simulate_sharded`` over ``--devices`` CPU devices. Old and
+(one device); ``new-sharded`` is ``simulate_sharded`` over ``--devices`` CPU devices;
+``new-threads`` is ``simulate_threaded`` (the pure ``simulate`` in threads, one device). Old and
 new alternate ``--repeats`` times (the machine may be shared: compare within a round); each
 process reports the best of 3 timed calls after one compiling call. Throughput =
 trajectories per second of wall time, compile excluded.
@@ -41,6 +42,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CASES = ("pm", "pm-sparse", "arms", "arms-tsit5", "sweep")
+
+
+IMPLS = ("old", "new", "new-sharded", "new-threads")
 
 
 def worker(case: str, impl: str, devices: int) -> dict:
@@ -79,6 +83,10 @@ def worker(case: str, impl: str, devices: int) -> dict:
         import netpbc.parallel as par
 
         call = lambda: par.simulate_sharded(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
+    elif impl == "new-threads":
+        import netpbc.parallel as par
+
+        call = lambda: par.simulate_threaded(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
     else:
         call = lambda: npc.simulate(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
     t = time.perf_counter()
@@ -110,8 +118,8 @@ def main(argv=None):
     res: dict = {}
     for case in args.cases.split(","):
         for _ in range(args.repeats):
-            for impl in ("old", "new", "new-sharded"):
-                if case == "sweep" and impl == "new-sharded":
+            for impl in IMPLS:
+                if case == "sweep" and impl in ("new-sharded", "new-threads"):
                     continue
                 env = dict(os.environ, EQX_ON_ERROR="nan", PYTHONPATH=str(old if impl == "old" else ROOT))
                 out = subprocess.run([sys.executable, __file__, "--worker", case, impl, "--devices", str(args.devices)],
@@ -128,13 +136,14 @@ def main(argv=None):
     for case in args.cases.split(","):
         base = res.get((case, "old"))
         b = statistics.median(r["traj_per_s"] for r in base) if base else None
-        for impl in ("old", "new", "new-sharded"):
+        for impl in IMPLS:
             rs = res.get((case, impl))
             if not rs:
                 continue
             tp = statistics.median(r["traj_per_s"] for r in rs)
             label = {"old": f"old `simulate` ({args.old}, threads inside, default workers)", "new": "new `simulate` (pure, one device)",
-                     "new-sharded": "new `parallel.simulate_sharded`"}[impl]
+                     "new-sharded": "new `parallel.simulate_sharded`",
+                     "new-threads": "new `parallel.simulate_threaded` (explicit thread executor)"}[impl]
             if case == "sweep":
                 label = {"old": f"old `sweep` ({args.old})", "new": "new `sweep` (driver, same thread executor)"}[impl]
             rows.append(f"| {case} | {label} | {rs[0]['devices']} | {tp:,.0f} | {statistics.median(r['compile_s'] for r in rs):.1f} | "

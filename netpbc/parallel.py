@@ -17,7 +17,10 @@ batch over CPU devices:
    per step, slower than one device on a small machine): it is sharded only with ``shard=True``
    (:func:`simulate_sharded`), with the unsharded numbers.
 
-The sweep (:func:`netpbc.sweep`) has its own explicit executors (threads over devices, Dask).
+On a process with one CPU device, :func:`simulate_threaded` is the other explicit layer: threads
+that each run the pure ``simulate`` on a share of the batch (what ``simulate`` did inside itself
+before it became pure). The sweep (:func:`netpbc.sweep`) has its own explicit executors
+(threads over devices, Dask).
 """
 
 from __future__ import annotations
@@ -126,6 +129,57 @@ def simulate_sharded(net, q0, v0, *args, **kwargs):
         raise RuntimeError("simulate_sharded: this process has one device; call netpbc.parallel.use_cpu_devices(n) "
                            "before JAX starts, or set XLA_FLAGS=--xla_force_host_platform_device_count=n.")
     return simulate(net, q0, v0, *args, shard=True, **kwargs)
+
+
+def simulate_threaded(net, q0, v0, *args, workers: int | None = None, **kwargs):
+    """:func:`netpbc.simulate` of a batch split over ``workers`` Python threads (default: the
+    cores this process may use), an explicit executor around the pure function: each thread runs
+    the same compiled rollout on its share (the shares padded to one size, so one compilation
+    serves all), JAX releases the GIL while a compiled program runs, and the results are joined
+    along the batch axis. The numbers are those of one call. Use it on one CPU device, where it
+    is what ``simulate`` did before it became pure; with several devices, ``simulate`` shards.
+
+    Args:
+        net, q0, v0, *args, **kwargs: as :func:`netpbc.simulate`; ``q0: (B, N, n)`` (one batch
+            axis), ``v0`` the same shape or None, ``zeta0`` (keyword) ``(B, E, n)`` or None.
+        workers: number of threads (>= 1).
+
+    Returns:
+        The :class:`~netpbc.simulation.Trajectory` of the whole batch.
+
+    Raises:
+        ValueError: ``workers`` is not a positive integer, or ``q0`` has no batch axis.
+    """
+    import concurrent.futures as cf
+
+    from .simulation import Trajectory, simulate
+
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be a positive integer (threads), got {workers!r}.")
+    q0 = np.asarray(q0)
+    if q0.ndim != 3:
+        raise ValueError(f"q0 has shape {q0.shape}; simulate_threaded splits one batch axis: pass (B, N, n).")
+    B = q0.shape[0]
+    v0 = np.zeros_like(q0) if v0 is None else np.asarray(v0)
+    zeta0 = kwargs.pop("zeta0", None)
+    w = int(min(workers, B))
+    if w == 1:
+        return simulate(net, q0, v0, *args, zeta0=zeta0, **kwargs)
+    size = -(-B // w)
+    pad = lambda a: None if a is None else np.concatenate([a, np.repeat(a[:1], size * w - B, axis=0)])  # noqa: E731
+    qs, vs, zs = pad(q0), pad(v0), pad(None if zeta0 is None else np.asarray(zeta0))
+    parts = [slice(i * size, (i + 1) * size) for i in range(w)]
+    with cf.ThreadPoolExecutor(w) as ex:
+        futs = [ex.submit(simulate, net, qs[sl], vs[sl], *args, zeta0=None if zs is None else zs[sl], **kwargs)
+                for sl in parts]
+        outs = [f.result() for f in futs]
+    join = lambda *xs: None if xs[0] is None else jnp.concatenate(xs, axis=0)[:B]  # noqa: E731
+    first = outs[0]
+    fields = {k: join(*(getattr(o, k) for o in outs)) for k in ("q", "v", "zeta", "tau", "storage", "status",
+                                                                 "failure_time")}
+    return Trajectory(t=first.t, dt=first.dt, **fields)
 
 
 def _replicated(tree):

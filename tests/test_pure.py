@@ -182,6 +182,26 @@ def test_what_recompiles():
         assert npc.trace_count() > before
 
 
+def test_threaded_executor_equals_one_call():
+    """netpbc.parallel.simulate_threaded: an odd batch over 2 threads (shares padded to one size)
+    gives the plain call's trajectory, edge states and status bit for bit, in one compilation."""
+    import netpbc.parallel as par
+
+    net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.ArtificialSpring(), 0.1)
+    rng = np.random.default_rng(1)
+    q0 = rng.uniform(-1, 1, (7, 3, 1))
+    v0 = rng.uniform(-1, 1, (7, 3, 1))
+    a = npc.simulate(net, q0, v0, t_final=0.2, dt=1e-2, save_every=5)
+    before = npc.trace_count()
+    b = par.simulate_threaded(net, q0, v0, t_final=0.2, dt=1e-2, save_every=5, workers=2)
+    assert npc.trace_count() - before == 1  # both threads share the shape (4 samples each)
+    for name in ("q", "v", "zeta", "tau", "storage", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), err_msg=name)
+    np.testing.assert_array_equal(np.asarray(b.t), np.asarray(a.t))
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        par.simulate_threaded(net, q0, v0, t_final=0.2, dt=1e-2, workers=0)
+
+
 def test_sharded_over_cpu_devices_equals_one_device():
     """netpbc.parallel: in a process given two CPU devices (use_cpu_devices before JAX starts),
     simulate_sharded of an odd batch equals the plain call sample by sample."""
