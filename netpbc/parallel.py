@@ -148,7 +148,8 @@ def simulate_threaded(net, q0, v0, *args, workers: int | None = None, **kwargs):
         The :class:`~netpbc.simulation.Trajectory` of the whole batch.
 
     Raises:
-        ValueError: ``workers`` is not a positive integer, or ``q0`` has no batch axis.
+        ValueError: ``workers`` is not a positive integer, ``q0`` has no batch axis, or the
+            network has random effects (their streams are numbered over the whole batch).
     """
     import concurrent.futures as cf
 
@@ -158,6 +159,12 @@ def simulate_threaded(net, q0, v0, *args, workers: int | None = None, **kwargs):
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers must be a positive integer (threads), got {workers!r}.")
+    if getattr(net, "effects", ()):
+        from .effects import is_random
+
+        if is_random(net):  # each share would restart the per-sample streams at sample 0
+            raise ValueError("simulate_threaded: the network has random effects, whose per-sample streams are "
+                             "numbered over the whole batch; use simulate (or simulate_sharded) with key=.")
     q0 = np.asarray(q0)
     if q0.ndim != 3:
         raise ValueError(f"q0 has shape {q0.shape}; simulate_threaded splits one batch axis: pass (B, N, n).")

@@ -200,6 +200,9 @@ def test_threaded_executor_equals_one_call():
     np.testing.assert_array_equal(np.asarray(b.t), np.asarray(a.t))
     with pytest.raises(ValueError, match="workers must be a positive integer"):
         par.simulate_threaded(net, q0, v0, t_final=0.2, dt=1e-2, workers=0)
+    noisy = net.replace(effects=(npc.effects.MeasurementNoise(q_std=0.01, v_std=0.0),))
+    with pytest.raises(ValueError, match="random effects"):
+        par.simulate_threaded(noisy, q0, v0, t_final=0.2, dt=1e-2, workers=2, key=jax.random.key(0))
 
 
 def test_sharded_over_cpu_devices_equals_one_device():
