@@ -10,10 +10,13 @@ Each measurement runs in a fresh process (``--impl``): ``old`` imports the tree 
 ``--old`` (default a5d71fd, extracted with ``git archive`` into a temporary directory) and calls
 ``simulate`` with its default ``workers`` (all cores); ``new`` is this checkout's ``simulate``
 (one device); ``new-sharded`` is ``simulate_sharded`` over ``--devices`` CPU devices;
-``new-threads`` is ``simulate_threaded`` (the pure ``simulate`` in threads, one device). Old and
-new alternate ``--repeats`` times (the machine may be shared: compare within a round); each
-process reports the best of 3 timed calls after one compiling call. Throughput =
-trajectories per second of wall time, compile excluded.
+``new-threads`` is ``simulate_threaded`` (the pure ``simulate`` in threads, one device);
+``new-procs`` is :class:`netpbc.parallel.ProcessPool` with ``--devices`` worker processes (started
+before the clock). Old and new alternate ``--repeats`` times, every implementation once per round
+(the machine may be shared and noisy: compare within a round); each process reports the best of 3
+timed calls after one compiling call. Throughput = trajectories per second of wall time, compile
+excluded; "vs old" is the median over rounds of the ratio to that round's old run, with its
+range.
 
 Cases (float64):
 
@@ -44,7 +47,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CASES = ("pm", "pm-sparse", "arms", "arms-tsit5", "sweep")
 
 
-IMPLS = ("old", "new", "new-sharded", "new-threads")
+IMPLS = ("old", "new", "new-sharded", "new-threads", "new-procs")
 
 
 def worker(case: str, impl: str, devices: int) -> dict:
@@ -87,6 +90,12 @@ def worker(case: str, impl: str, devices: int) -> dict:
         import netpbc.parallel as par
 
         call = lambda: par.simulate_threaded(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
+    elif impl == "new-procs":
+        import netpbc.parallel as par
+
+        pool = par.ProcessPool(devices)
+        pool.start()
+        call = lambda: pool.simulate(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
     else:
         call = lambda: npc.simulate(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
     t = time.perf_counter()
@@ -98,7 +107,7 @@ def worker(case: str, impl: str, devices: int) -> dict:
         jax.block_until_ready(call())
         best = min(best, time.perf_counter() - t)
     return {"case": case, "impl": impl, "traj_per_s": B / best, "wall_s": best, "compile_s": first - best,
-            "devices": jax.device_count()}
+            "devices": devices if impl == "new-procs" else jax.device_count()}
 
 
 def main(argv=None):
@@ -119,7 +128,7 @@ def main(argv=None):
     for case in args.cases.split(","):
         for _ in range(args.repeats):
             for impl in IMPLS:
-                if case == "sweep" and impl in ("new-sharded", "new-threads"):
+                if case == "sweep" and impl in ("new-sharded", "new-threads", "new-procs"):
                     continue
                 env = dict(os.environ, EQX_ON_ERROR="nan", PYTHONPATH=str(old if impl == "old" else ROOT))
                 out = subprocess.run([sys.executable, __file__, "--worker", case, impl, "--devices", str(args.devices)],
@@ -131,7 +140,7 @@ def main(argv=None):
                 r = json.loads(line[0][7:])
                 print(r, flush=True)
                 res.setdefault((case, impl), []).append(r)
-    rows = ["| case | implementation | devices | trajectories/s (median of rounds) | compile (s) | vs old |",
+    rows = ["| case | implementation | devices | trajectories/s (median of rounds) | compile (s) | vs old (median of rounds, range) |",
             "|---|---|---|---|---|---|"]
     for case in args.cases.split(","):
         base = res.get((case, "old"))
@@ -141,13 +150,15 @@ def main(argv=None):
             if not rs:
                 continue
             tp = statistics.median(r["traj_per_s"] for r in rs)
+            ratios = [r["traj_per_s"] / o["traj_per_s"] for r, o in zip(rs, base or [])]
             label = {"old": f"old `simulate` ({args.old}, threads inside, default workers)", "new": "new `simulate` (pure, one device)",
                      "new-sharded": "new `parallel.simulate_sharded`",
-                     "new-threads": "new `parallel.simulate_threaded` (explicit thread executor)"}[impl]
+                     "new-threads": "new `parallel.simulate_threaded` (explicit thread executor)",
+                     "new-procs": "new `parallel.ProcessPool` (worker processes)"}[impl]
             if case == "sweep":
                 label = {"old": f"old `sweep` ({args.old})", "new": "new `sweep` (driver, same thread executor)"}[impl]
             rows.append(f"| {case} | {label} | {rs[0]['devices']} | {tp:,.0f} | {statistics.median(r['compile_s'] for r in rs):.1f} | "
-                        f"{'' if b is None else f'{tp / b:.2f}x'} |")
+                        f"{'' if not ratios else f'{statistics.median(ratios):.2f}x ({min(ratios):.2f}-{max(ratios):.2f})'} |")
     table = "\n".join(rows)
     print(table)
     if not args.no_write:

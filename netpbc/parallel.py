@@ -19,7 +19,10 @@ batch over CPU devices:
 
 On a process with one CPU device, :func:`simulate_threaded` is the other explicit layer: threads
 that each run the pure ``simulate`` on a share of the batch (what ``simulate`` did inside itself
-before it became pure). The sweep (:func:`netpbc.sweep`) has its own explicit executors
+before it became pure). :class:`ProcessPool` (and :func:`simulate_processes`) runs the shares in
+worker processes instead, each a fresh Python with its own single-threaded XLA that keeps its
+compiled rollouts between calls: nothing is shared between the shares (no GIL, no XLA thread
+pool), so the cores scale best, at the price of one compilation per worker. The sweep (:func:`netpbc.sweep`) has its own explicit executors
 (threads over devices, Dask).
 """
 
@@ -153,40 +156,155 @@ def simulate_threaded(net, q0, v0, *args, workers: int | None = None, **kwargs):
     """
     import concurrent.futures as cf
 
-    from .simulation import Trajectory, simulate
+    from .simulation import simulate
 
-    if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(f"workers must be a positive integer (threads), got {workers!r}.")
+    w = _check_workers(workers, "threads")
+    B, shares = _split_batch(net, q0, v0, kwargs, w, "simulate_threaded")
+    if len(shares) == 1:
+        q, v, z = shares[0]
+        return simulate(net, q[:B], v[:B], *args, zeta0=None if z is None else z[:B], **kwargs)
+    fields = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time")
+    with cf.ThreadPoolExecutor(len(shares)) as ex:
+        futs = [ex.submit(simulate, net, q, v, *args, zeta0=z, **kwargs) for q, v, z in shares]
+        outs = [{k: getattr(f.result(), k) for k in fields} for f in futs]
+    return _join(outs, B)
+
+
+def _split_batch(net, q0, v0, kwargs, workers: int, who: str):
+    """Validate a one-axis batch for an executor and cut it into ``workers`` equal shares (the
+    last padded with copies of sample 0, so one compilation serves all); returns
+    ``(B, [(q0, v0, zeta0) per share])`` as numpy arrays."""
     if getattr(net, "effects", ()):
         from .effects import is_random
 
         if is_random(net):  # each share would restart the per-sample streams at sample 0
-            raise ValueError("simulate_threaded: the network has random effects, whose per-sample streams are "
+            raise ValueError(f"{who}: the network has random effects, whose per-sample streams are "
                              "numbered over the whole batch; use simulate (or simulate_sharded) with key=.")
     q0 = np.asarray(q0)
     if q0.ndim != 3:
-        raise ValueError(f"q0 has shape {q0.shape}; simulate_threaded splits one batch axis: pass (B, N, n).")
+        raise ValueError(f"q0 has shape {q0.shape}; {who} splits one batch axis: pass (B, N, n).")
     B = q0.shape[0]
     v0 = np.zeros_like(q0) if v0 is None else np.asarray(v0)
     zeta0 = kwargs.pop("zeta0", None)
     w = int(min(workers, B))
-    if w == 1:
-        return simulate(net, q0, v0, *args, zeta0=zeta0, **kwargs)
     size = -(-B // w)
     pad = lambda a: None if a is None else np.concatenate([a, np.repeat(a[:1], size * w - B, axis=0)])  # noqa: E731
     qs, vs, zs = pad(q0), pad(v0), pad(None if zeta0 is None else np.asarray(zeta0))
     parts = [slice(i * size, (i + 1) * size) for i in range(w)]
-    with cf.ThreadPoolExecutor(w) as ex:
-        futs = [ex.submit(simulate, net, qs[sl], vs[sl], *args, zeta0=None if zs is None else zs[sl], **kwargs)
-                for sl in parts]
-        outs = [f.result() for f in futs]
-    join = lambda *xs: None if xs[0] is None else jnp.concatenate(xs, axis=0)[:B]  # noqa: E731
-    first = outs[0]
-    fields = {k: join(*(getattr(o, k) for o in outs)) for k in ("q", "v", "zeta", "tau", "storage", "status",
-                                                                 "failure_time")}
-    return Trajectory(t=first.t, dt=first.dt, **fields)
+    return B, [(qs[sl], vs[sl], None if zs is None else zs[sl]) for sl in parts]
+
+
+def _join(outs: list, B: int):
+    """One :class:`~netpbc.simulation.Trajectory` from the shares' field dicts (batch axis 0)."""
+    from .simulation import Trajectory
+
+    join = lambda *xs: None if xs[0] is None else jnp.concatenate([jnp.asarray(x) for x in xs], axis=0)[:B]  # noqa: E731
+    fields = {k: join(*(o[k] for o in outs)) for k in ("q", "v", "zeta", "tau", "storage", "status", "failure_time")}
+    return Trajectory(t=jnp.asarray(outs[0]["t"]), dt=jnp.asarray(outs[0]["dt"]), **fields)
+
+
+def _default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _check_workers(workers, what: str) -> int:
+    if workers is None:
+        return _default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers must be a positive integer ({what}), got {workers!r}.")
+    return int(workers)
+
+
+class ProcessPool:
+    """Worker processes that run :func:`netpbc.simulate` on shares of a batch, an explicit
+    executor around the pure function.
+
+    Each worker is a fresh Python (``spawn``) with its own JAX: one CPU device, XLA on one thread
+    (``single_thread``), the parent's ``jax_enable_x64``. A worker compiles a rollout the first
+    time it sees its shapes and keeps it, so repeated calls (a parameter study, a training loop
+    of many batches) pay no compilation; the numbers are those of one ``simulate`` call
+    (fixed-step and per-sample steppers act on each sample alone). The network, the law and the
+    model are sent to the workers by pickling, so their classes must be importable (defined in a
+    module, not in ``__main__`` of a notebook). Use it as a context manager, or call
+    :meth:`close`.
+
+    Args:
+        workers: number of processes (default: the cores this process may use).
+        single_thread: XLA on one thread per worker (the processes are the parallelism).
+
+    Example:
+        >>> with netpbc.parallel.ProcessPool(2) as pool:   # doctest: +SKIP
+        ...     traj = pool.simulate(net, q0, v0, t_final=1.0, dt=1e-3)
+    """
+
+    def __init__(self, workers: int | None = None, single_thread: bool = True):
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        from . import _procworker
+
+        self.workers = _check_workers(workers, "processes")
+        x64 = bool(jax.config.read("jax_enable_x64"))
+        self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                            initializer=_procworker.init, initargs=(x64, bool(single_thread)))
+
+    def start(self) -> list[int]:
+        """Start every worker now (JAX imported) and return their process ids; otherwise they start
+        on the first call."""
+        from . import _procworker
+
+        return [f.result() for f in [self._pool.submit(_procworker.ping) for _ in range(self.workers)]]
+
+    def simulate(self, net, q0, v0, *args, **kwargs):
+        """:func:`netpbc.simulate` of ``q0: (B, N, n)`` split over the workers.
+
+        Args:
+            net, q0, v0, *args, **kwargs: as :func:`netpbc.simulate`; ``q0: (B, N, n)`` (one batch
+                axis), ``v0`` the same shape or None, ``zeta0`` (keyword) ``(B, E, n)`` or None.
+
+        Returns:
+            The :class:`~netpbc.simulation.Trajectory` of the whole batch.
+
+        Raises:
+            ValueError: ``q0`` has no batch axis, or the network has random effects (their streams
+                are numbered over the whole batch). Errors of ``simulate`` itself are raised here
+                as the worker raised them.
+        """
+        from . import _procworker
+
+        B, shares = _split_batch(net, q0, v0, dict(kwargs), self.workers, "ProcessPool.simulate")
+        kwargs.pop("zeta0", None)
+        futs = [self._pool.submit(_procworker.simulate_share, net, q, v, args, dict(kwargs, zeta0=z))
+                for q, v, z in shares]
+        return _join([f.result() for f in futs], B)
+
+    def close(self) -> None:
+        """Stop the workers."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+_POOLS: dict = {}
+
+
+def simulate_processes(net, q0, v0, *args, workers: int | None = None, **kwargs):
+    """:func:`netpbc.simulate` of ``q0: (B, N, n)`` over ``workers`` processes: a
+    :class:`ProcessPool` kept for this process (one per ``workers``, closed at exit), so the
+    workers' compiled rollouts serve the next call. See :class:`ProcessPool` for what is sent to
+    the workers. Returns the :class:`~netpbc.simulation.Trajectory` of the whole batch."""
+    import atexit
+
+    w = _check_workers(workers, "processes")
+    pool = _POOLS.get(w)
+    if pool is None:
+        pool = _POOLS[w] = ProcessPool(w)
+        atexit.register(pool.close)
+    return pool.simulate(net, q0, v0, *args, **kwargs)
 
 
 def _replicated(tree):

@@ -205,6 +205,35 @@ def test_threaded_executor_equals_one_call():
         par.simulate_threaded(noisy, q0, v0, t_final=0.2, dt=1e-2, workers=2, key=jax.random.key(0))
 
 
+def test_process_pool_equals_one_call():
+    """netpbc.parallel.ProcessPool: an odd batch of an edge-state law over 2 worker processes
+    (fresh Pythons, single-threaded XLA, the parent's float64) gives the plain call's trajectory
+    and status bit for bit; a second call reuses the workers' compiled rollout; a worker's
+    validation error reaches the caller; random effects are refused."""
+    import netpbc.parallel as par
+
+    net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.ArtificialSpring(), 0.1)
+    rng = np.random.default_rng(2)
+    q0 = rng.uniform(-1, 1, (5, 3, 1))
+    v0 = rng.uniform(-1, 1, (5, 3, 1))
+    a = npc.simulate(net, q0, v0, t_final=0.2, dt=1e-2, save_every=5)
+    with par.ProcessPool(2) as pool:
+        b = pool.simulate(net, q0, v0, t_final=0.2, dt=1e-2, save_every=5)
+        c = pool.simulate(net.replace(K=2.0), q0, v0, t_final=0.2, dt=1e-2, save_every=5)
+        with pytest.raises(ValueError, match="t_final"):
+            pool.simulate(net, q0, v0, t_final=-1.0, dt=1e-2)
+        noisy = net.replace(effects=(npc.effects.MeasurementNoise(q_std=0.01, v_std=0.0),))
+        with pytest.raises(ValueError, match="random effects"):
+            pool.simulate(noisy, q0, v0, t_final=0.2, dt=1e-2, key=jax.random.key(0))
+    assert b.q.dtype == np.float64
+    for name in ("q", "v", "zeta", "tau", "storage", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), err_msg=name)
+    ref = npc.simulate(net.replace(K=2.0), q0, v0, t_final=0.2, dt=1e-2, save_every=5)
+    np.testing.assert_array_equal(np.asarray(c.q), np.asarray(ref.q))
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        par.ProcessPool(0)
+
+
 def test_sharded_over_cpu_devices_equals_one_device():
     """netpbc.parallel: in a process given two CPU devices (use_cpu_devices before JAX starts),
     simulate_sharded of an odd batch equals the plain call sample by sample."""
