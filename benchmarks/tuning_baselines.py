@@ -41,10 +41,19 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
+TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
 LAWS = ("arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync")
 
 
-def problem(name: str, quick: bool):
+UNEQUAL_MASSES = (0.5, 0.8, 1.0, 1.3, 1.7, 2.2)  # kg, the per-agent point-mass problems (heterogeneous agents)
+
+
+def problem(name: str, quick: bool, per_agent: bool = False):
+    """``(net, shape, (q0, v0), (qh, vh))``. ``per_agent``: every gain one entry per agent / per edge
+    (``(N,)`` or ``(E,)``, all starting at the file's value) and, for point masses, unequal masses."""
+    import jax.numpy as jnp
+
+    from netpbc.models import PointMass
     from netpbc.scenario import load
 
     root = HERE.parent / "examples"
@@ -58,12 +67,17 @@ def problem(name: str, quick: bool):
         net = sc.network(name)
         shape = dict(t_final=1.0, dt=5e-3)
         batch = 8 if quick else 16
+        if per_agent:
+            net = net.replace(model=PointMass(mass=jnp.asarray(UNEQUAL_MASSES), dim=1))
+    if per_agent:
+        c, N, E = net.controller, net.graph.num_agents, net.graph.num_edges
+        net = net.replace(**{k: jnp.full((N if k in c.node_gains else E,), float(c.gains[k])) for k in c.tunable_gains})
     q0, v0 = sc.initial_state(num=batch, seed=0)
     qh, vh = sc.initial_state(num=batch, seed=1000)
     return net, shape, (q0, v0), (qh, vh)
 
 
-def run_problem(name: str, budget: int, quick: bool, seed: int = 0) -> dict:
+def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, seed: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
     import optuna
@@ -74,9 +88,15 @@ def run_problem(name: str, budget: int, quick: bool, seed: int = 0) -> dict:
     from tuning.objectives import _forward, flatten_batch, horizon_steps
     from tuning.tuner import _value_and_grad
 
-    net, shape, (q0, v0), (qh, vh) = problem(name, quick)
+    net, shape, (q0, v0), (qh, vh) = problem(name, quick, per_agent)
     c = net.controller
     params = tuple(c.tunable_gains)
+    shapes = {k: np.shape(c.gains[k]) for k in params}
+    sizes = [int(np.prod(shapes[k], dtype=int)) for k in params]
+    cuts = np.cumsum([0] + sizes)
+
+    def flat(gains):  # {gain: array} -> (d,) in the order of params
+        return np.concatenate([np.ravel(np.asarray(gains[k], dtype=float)) for k in params])
     q0, v0, _ = flatten_batch(net, q0, v0)
     qh, vh, _ = flatten_batch(net, qh, vh)
     steps = horizon_steps(shape["t_final"], shape["dt"])
@@ -84,13 +104,13 @@ def run_problem(name: str, budget: int, quick: bool, seed: int = 0) -> dict:
     f64 = jnp.float64
     dt_a, tau_a, w_a = jnp.asarray(shape["dt"], f64), jnp.asarray(tau0, f64), jnp.asarray(1e-3, f64)
     upper = tuning.default_upper(net, shape["dt"], np.asarray(q0))
-    g0 = np.array([float(c.gains[k]) for k in params])
+    g0 = flat(c.gains)
     lo = np.log(g0 / 20)
-    hi = np.log(np.minimum(20 * g0, [0.999 * float(np.min(upper[k])) for k in params]))
-    d = len(params)
+    hi = np.log(np.minimum(20 * g0, np.concatenate([np.full(n, 0.999 * float(np.min(upper[k]))) for k, n in zip(params, sizes)])))
+    d = int(g0.size)
 
     def net_of(x):
-        return net.replace(**{k: jnp.exp(x[i]) for i, k in enumerate(params)})
+        return net.replace(**{k: jnp.exp(x[cuts[i]:cuts[i + 1]]).reshape(shapes[k]) for i, k in enumerate(params)})
 
     @jax.jit
     def fwd(x, qa, va):
@@ -127,9 +147,9 @@ def run_problem(name: str, budget: int, quick: bool, seed: int = 0) -> dict:
     n_steps = max(1, int(budget // ratio) - 1)
     t0 = time.time()
     res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
-                      bounds={k: (None, float(np.exp(hi[i]))) for i, k in enumerate(params)})
+                      bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)})
     h = res.history
-    xs = np.log(np.stack([np.array([float(h.gains[k][i]) for k in params]) for i in range(len(h))]))
+    xs = np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
     runs["gradient (tune)"] = (xs, np.where(h.accepted, h.cost, np.inf), ratio, time.time() - t0)
 
     # ---- cmaes.CMA
@@ -181,17 +201,17 @@ def run_problem(name: str, budget: int, quick: bool, seed: int = 0) -> dict:
     # ---- Optuna TPE and CMA-ES
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     for label, sampler in (("Optuna TPE", optuna.samplers.TPESampler(seed=seed)),
-                           ("Optuna CMA-ES", optuna.samplers.CmaEsSampler(x0={k: float(x0[i]) for i, k in enumerate(params)},
+                           ("Optuna CMA-ES", optuna.samplers.CmaEsSampler(x0={f"x{i}": float(x0[i]) for i in range(d)},
                                                                           sigma0=0.5, seed=seed))):
         xs = []
 
         def objective(trial):
-            x = np.array([trial.suggest_float(k, float(lo[i]), float(hi[i])) for i, k in enumerate(params)])
+            x = np.array([trial.suggest_float(f"x{i}", float(lo[i]), float(hi[i])) for i in range(d)])
             xs.append(x)
             return forward(x)
 
         study = optuna.create_study(sampler=sampler)
-        study.enqueue_trial({k: float(x0[i]) for i, k in enumerate(params)})  # start at the file's gains, as the others
+        study.enqueue_trial({f"x{i}": float(x0[i]) for i in range(d)})  # start at the file's gains, as the others
         t0 = time.time()
         study.optimize(objective, n_trials=budget)
         fs = np.array([t.value for t in study.trials])
@@ -202,15 +222,20 @@ def run_problem(name: str, budget: int, quick: bool, seed: int = 0) -> dict:
     gx, gy = curves["gradient (tune)"]
     rows = []
     for m, (x, y) in curves.items():
-        best = float(y[-1])
-        own = float(x[np.argmax(y <= best * (1 + 1e-12))])
-        hit = gy <= best * (1 + 1e-12)
-        grad_reach = float(gx[np.argmax(hit)]) if np.any(hit) else float("nan")
+        best = float(y.min())  # the incumbent's held-out cost is not monotone: its best over the run
+        own = float(x[np.argmax(y <= best)])
+
+        def reach(rtol):
+            hit = gy <= best * (1 + rtol)
+            return float(gx[np.argmax(hit)]) if np.any(hit) else float("nan")
+
+        grad_reach, grad_reach_tol = reach(0.0), reach(TOL)
+        own_tol = float(x[np.argmax(y <= best * (1 + TOL))])
         rows.append({"method": m, "best_heldout": best, "ratio_to_file_gains": best / h_init, "rollouts_to_best": own,
-                     "gradient_rollouts_to_it": grad_reach, "fraction": grad_reach / own if own > 0 else float("nan"),
-                     "wall_s": runs[m][3]})
-    return {"problem": name, "params": list(params), "ratio": ratio, "heldout_file_gains": h_init, "rows": rows,
-            "budget": budget, "shape": shape, "batch": int(q0.shape[0])}
+                     "gradient_rollouts_to_it": grad_reach, "fraction": grad_reach / own,
+                     "fraction_tol": grad_reach_tol / own_tol, "wall_s": runs[m][3]})
+    return {"problem": name, "per_agent": per_agent, "params": list(params), "num_params": d, "ratio": ratio,
+            "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0])}
 
 
 def _curve(xs, fs, cost_per_eval, heldout):
@@ -224,19 +249,39 @@ def _curve(xs, fs, cost_per_eval, heldout):
     return np.array(x), np.array(y)
 
 
-def summary(results) -> str:
-    """The verdict on the issue's target (fraction <= 1/5 against every baseline, every problem)."""
-    fr = [(r["problem"], row["method"], row["fraction"]) for r in results for row in r["rows"][1:]]
+def summary(results, key: str = "fraction") -> str:
+    """The verdict on the issue's target (``key`` <= 1/5 against every baseline, every problem)."""
+    fr = [(r["problem"], row["method"], row[key]) for r in results for row in r["rows"][1:]]
     met = [f for f in fr if np.isfinite(f[2]) and f[2] <= 0.2]
     never = [f for f in fr if not np.isfinite(f[2])]
     finite = [f[2] for f in fr if np.isfinite(f[2])]
     rng = f"{min(finite):.2f} to {max(finite):.2f}" if finite else "-"
-    return (f"**Verdict: target (<= 1/5 of each baseline's rollouts) met in {len(met)} of {len(fr)} (problem, "
-            f"baseline) pairs** ({', '.join(f'{p} / {m}' for p, m, _ in met) or 'none'}); fractions {rng}; "
-            f"{len(never)} baseline bests the tuner never reached within the budget "
-            f"({', '.join(f'{p} / {m}' for p, m, _ in never) or 'none'}). With 2 to 3 parameters the black-box "
-            "tuners are efficient, and most bests agree to 3 or 4 digits (the column 'x file's gains'), so "
-            "'reaching' a baseline's best is decided by the last 0.1%; the exact gradient pays where the parameters are many (benchmarks/tuning_vs_cmaes.py, per-agent gains).")
+    missed = [f for f in fr if np.isfinite(f[2]) and f[2] > 0.2]
+    return (f"target (<= 1/5 of each baseline's rollouts) met in **{len(met)} of {len(fr)}** (problem, baseline) pairs; "
+            f"fractions {rng}; missed: {', '.join(f'{p} / {m} ({x:.2f})' for p, m, x in missed) or 'none'}; "
+            f"baseline bests the tuner never reached within the budget: "
+            f"{', '.join(f'{p} / {m}' for p, m, _ in never) or 'none'}.")
+
+
+def table(r, tol_column: bool) -> list[str]:
+    """One problem's Markdown table."""
+    head = (f"### {r['problem']} ({', '.join(r['params'])}: {r['num_params']} parameters; batch {r['batch']}, "
+            f"T = {r['shape']['t_final']} s, dt = {r['shape']['dt']} s; a step = {r['ratio']:.2f} rollouts; held-out "
+            f"cost at the file's gains {r['heldout_file_gains']:.5g})")
+    cols = "| method | best held-out cost | x file's gains | its rollouts to it | gradient's rollouts to it | fraction |"
+    cols += " fraction within 0.1% |" if tol_column else ""
+    lines = [head, "", cols + " wall (s) |", "|---" * (8 if tol_column else 7) + "|"]
+    for row in r["rows"]:
+        cells = [row["method"], f"{row['best_heldout']:.6g}", f"{row['ratio_to_file_gains']:.4f}",
+                 f"{row['rollouts_to_best']:.0f}", _n(row["gradient_rollouts_to_it"]), _f(row["fraction"])]
+        if tol_column:
+            cells.append(_f(row["fraction_tol"]))
+        lines.append("| " + " | ".join(cells + [f"{row['wall_s']:.1f}"]) + " |")
+    return lines + [""]
+
+
+def _f(x) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.2f}"
 
 
 def _n(x) -> str:
@@ -257,40 +302,53 @@ def gradient_vs_horizon(name: str, horizons) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--budget", type=int, default=200, help="rollouts per method and problem (default 200)")
+    ap.add_argument("--budget", type=int, default=300, help="rollouts per method, per-agent problems (default 300)")
+    ap.add_argument("--shared-budget", type=int, default=150, help="rollouts per method, shared-gain problems (default 150)")
     ap.add_argument("--problems", default=",".join(LAWS + ("arm_ring",)))
+    ap.add_argument("--sections", default="per-agent,shared", help="comma list of 'per-agent' and 'shared'")
     bench.add_output_args(ap, "smoke run: budget 40, batch 8, two problems")
     args = ap.parse_args(argv)
     bench.enable_x64()
     quick = args.quick
-    budget = 40 if quick else args.budget
+    budgets = {"per-agent": 40 if quick else args.budget, "shared": 40 if quick else args.shared_budget}
     names = [p for p in args.problems.split(",") if p]
+    sections = [s for s in args.sections.split(",") if s]
     if quick:
         names = names[:1] + ["arm_ring"]
     t_start = time.time()
-    results = [run_problem(n, budget, quick) for n in names]
+    results = {sec: [run_problem(n, budgets[sec], quick, per_agent=sec == "per-agent") for n in names] for sec in sections}
     horizons = {n: gradient_vs_horizon(n, (0.5, 1.0, 2.0, 4.0) if n != "arm_ring" else (0.1, 0.3, 1.0))
                 for n in (["artificial_spring", "arm_ring"] if not quick else ["arm_ring"])}
     lines = ["## Gain tuning: gradient vs evosax, Optuna and cmaes (issue 14)", "",
-             f"`python benchmarks/tuning_baselines.py --budget {budget}` on {bench.machine()}; the script took "
+             f"`python benchmarks/tuning_baselines.py` on {bench.machine()}; the script took "
              f"{time.time() - t_start:.0f} s. Cost: the storage objective + 1e-3 effort; box: log-gains in "
-             "[g0/20, min(20 g0, default upper bound)]; every method starts at the file's gains and is scored on its "
-             "incumbent's held-out cost. A tuner step is charged its measured cost in forward rollouts. "
-             "*fraction* = the gradient tuner's rollouts to reach the baseline's best held-out cost / the "
-             "baseline's own rollouts to reach it (target <= 0.2; '-': the tuner never reached it).", ""]
-    for r in results:
-        lines += [f"### {r['problem']} ({', '.join(r['params'])}; batch {r['batch']}, T = {r['shape']['t_final']} s, "
-                  f"dt = {r['shape']['dt']} s; a step = {r['ratio']:.2f} rollouts; held-out cost at the file's gains "
-                  f"{r['heldout_file_gains']:.5g})", "",
-                  "| method | best held-out cost | x file's gains | its rollouts to it | gradient's rollouts to it | fraction | wall (s) |",
-                  "|---|---|---|---|---|---|---|"]
-        for row in r["rows"]:
-            frac = row["fraction"]
-            lines.append(f"| {row['method']} | {row['best_heldout']:.6g} | {row['ratio_to_file_gains']:.4f} | "
-                         f"{row['rollouts_to_best']:.0f} | {_n(row['gradient_rollouts_to_it'])} | "
-                         f"{'-' if not np.isfinite(frac) else f'{frac:.2f}'} | {row['wall_s']:.1f} |")
-        lines.append("")
-    lines += [summary(results), ""]
+             "[g0/20, min(20 g0, default upper bound)]; every method starts at the file's gains, gets the same budget "
+             "of forward rollouts of the training batch, and is scored on its incumbent's (best training point so "
+             "far) held-out cost. A tuner step (one `value_and_grad`) is charged its measured cost in forward "
+             "rollouts. **Criterion**: *fraction* = (the gradient tuner's rollouts until its incumbent's held-out "
+             "cost is <= the baseline's best held-out cost) / (the baseline's rollouts until it reached that best "
+             "itself); target <= 0.2; '-': the tuner never reached it within the budget.", ""]
+    if "per-agent" in results:
+        lines += [f"### Per-agent gains on heterogeneous agents (budget {budgets['per-agent']} rollouts per method)", "",
+                  "Every gain one entry per agent (node gains, `(N,)`) or per edge (edge gains, `(E,)`), all starting "
+                  f"at the file's value: 3 x 6 = 18 parameters (Arcak: 12). The point masses are unequal "
+                  f"({', '.join(f'{m:g}' for m in UNEQUAL_MASSES)} kg), so the per-agent optima differ; the arms "
+                  "are the six unequal arms of `examples/arms_ring.toml`. No tolerance: 'reached' means <= the "
+                  "baseline's best.", ""]
+        for r in results["per-agent"]:
+            lines += table(r, tol_column=False)
+        lines += ["**Verdict, per-agent gains: " + summary(results["per-agent"]) + "**", ""]
+    if "shared" in results:
+        lines += [f"### Shared scalar gains (2-3 parameters; budget {budgets['shared']} rollouts per method)", "",
+                  "The same problems with one scalar per gain and equal point masses (1 kg). With 2-3 parameters "
+                  "the black-box tuners are efficient and most bests agree to 3-4 digits ('x file's gains'), so "
+                  "'reaching' a best is decided by the last 0.1%. The extra column *fraction within 0.1%* is a "
+                  "**looser, tolerance-based** criterion (reached = within 0.1% of the baseline's best, for both "
+                  "counts), given for these shared problems only.", ""]
+        for r in results["shared"]:
+            lines += table(r, tol_column=True)
+        lines += ["**Verdict, shared gains (strict criterion): " + summary(results["shared"]) + "**", "",
+                  "Shared gains within 0.1% (looser): " + summary(results["shared"], "fraction_tol"), ""]
     lines += ["### Gradient norm against the horizon", "",
               "| problem | T (s) | cost J | norm of dJ/dlog g |", "|---|---|---|---|"]
     for n, hs in horizons.items():
