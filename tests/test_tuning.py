@@ -100,16 +100,34 @@ def check_gradients_and_shrinking(net, q0, v0, shape, sets=10, seed=0):
 
 # ---------------------------------------------------------------------- tests
 def test_paper_example_artificial_spring_improves_on_heldout_and_certifies(tmp_path):
-    """netpbc paper's closing run: Pi, K, K_zeta of Prop. 1 from the paper's gains, 64 training and
-    64 held-out initial conditions; the held-out cost drops and the tuned network is certified;
-    then Prop. 1's gradients against finite differences on the same compiled rollout."""
-    from tuning.paper import PAPER_RUN, paper_tuning_line
+    """netpbc paper's closing run: Pi, K of Prop. 1 from the paper's gains (K_zeta, the edge filter's
+    bandwidth, has no interior optimum: docs/TUNING.md), 64 training and 64 held-out initial
+    conditions; the held-out cost drops and the tuned network is certified; the optimum is interior
+    (strictly inside the box, gradient ~ 0, positive central-difference curvature along each gain,
+    so the minimum along each lies within 5% of the tuned value after 20 steps); then Prop. 1's gradients against
+    finite differences on the same compiled rollout."""
+    from tuning.paper import PAPER_PARAMS, PAPER_RUN, paper_tuning_line
 
     assert {k: PAPER_RUN[k] for k in PAPER_SHAPE} == PAPER_SHAPE  # the tests here share its rollout
     out = paper_tuning_line(SC, out=tmp_path, steps=20, quiet=True)
     res = out["result"]
     print("\nartificial_spring:", out["line"])
-    assert set(res.gains) == {"Pi", "K", "K_zeta"}
+    assert set(res.gains) == set(PAPER_PARAMS["artificial_spring"]) == {"Pi", "K"}
+    assert all(not f.any() for f in res.at_bound.values()) and "on a bound" not in out["line"]
+    J0, g0 = tuning.cost_and_grad(SC.network("artificial_spring"), QP, VP, params=("Pi", "K"), tau0=res.tau0,
+                                  **PAPER_SHAPE)
+    J, g = tuning.cost_and_grad(res.network, QP, VP, params=("Pi", "K"), tau0=res.tau0, **PAPER_SHAPE)
+    assert J == pytest.approx(res.final_cost, rel=1e-12)
+    h = 0.05
+    for k in ("Pi", "K"):
+        lo, hi = (float(b) for b in res.bounds[k])
+        assert 2 * lo < float(res.gains[k]) < hi / 1.5, (k, res.gains[k], lo, hi)  # far from the box
+        assert abs(float(g[k])) < 0.05 * abs(float(g0[k])), (k, g[k], g0[k])  # stationary (20 steps)
+        Jp, Jm = (tuning.cost_and_grad(res.network.replace(**{k: res.gains[k] * math.exp(s * h)}), QP, VP,
+                                       params=("Pi", "K"), tau0=res.tau0, **PAPER_SHAPE)[0] for s in (1, -1))
+        curv = (Jp + Jm - 2 * J) / h**2  # d2J / dlog g^2 > 0: a minimum, not a flat direction
+        print(f"{k}: dJ/dlog g {float(g[k]):.2e} (start {float(g0[k]):.2e}), d2J/dlog g2 {curv:.3e}, Newton step {float(g[k]) / curv:.2e}")
+        assert curv > 0 and abs(float(g[k]) / curv) < 0.05, (k, curv, g[k])
     assert res.heldout_ratio < 0.8, out["line"]
     assert out["certificate"].all_hold and "certificate holds (64/64)" in out["line"]
     assert res.refinement_ok

@@ -9,10 +9,17 @@ from netpbc.scenario import Scenario
 
 
 PAPER_RUN = {"t_final": 1.5, "dt": 2.5e-3, "batch": 64, "heldout": 64}
+#: Prop. 1's gains the closing run tunes. ``K_zeta`` stays at the file's value: it is the edge filter's
+#: bandwidth (``zeta' = B^T s - K_zeta zeta``; as ``K_zeta -> inf`` the coupling tends to the fixed
+#: ``u = -B B^T s``), and along it the cost has no interior minimum for any effort weight (it runs to the
+#: RK4 bound for ``effort_weight <= 0.03``, to 0 at 0.1), so tuning it only moves it onto the box
+#: (docs/TUNING.md, "On a bound"). With ``Pi, K`` the optimum is interior (tests/test_tuning.py).
+PAPER_PARAMS = {"artificial_spring": ("Pi", "K")}
 
 
 def paper_tuning_line(sc: Scenario, out: str | Path = ".", steps: int = 30, quiet: bool = False, pdf: bool = False) -> dict[str, Any]:
-    """Tune the scenario's ``artificial_spring`` law (else its first law) for ``steps`` steps, from its gains.
+    """Tune the scenario's ``artificial_spring`` law (else its first law) for ``steps`` steps, from its gains
+    (Prop. 1: ``Pi`` and ``K``, :data:`PAPER_PARAMS`; another law: all its gains).
 
     Training and held-out batches of 64 seeded initial conditions each (the scenario's ranges),
     horizon 1.5 s, ``dt = 2.5e-3``, the default optimiser (the scenario's ``[tuning]`` table
@@ -27,6 +34,8 @@ def paper_tuning_line(sc: Scenario, out: str | Path = ".", steps: int = 30, quie
     table = sc.raw.get("tuning", {})
     law = table.get("law", "artificial_spring" if "artificial_spring" in sc.laws else next(iter(sc.laws)))
     short = {k: v for k, v in PAPER_RUN.items() if k not in table}
+    if law in PAPER_PARAMS and "params" not in table:
+        short["params"] = list(PAPER_PARAMS[law])
     res = run(sc, out=out, quiet=True, pdf=pdf, progress=False, law=law, steps=int(steps), **short)
     if not quiet:
         print(res["line"])
