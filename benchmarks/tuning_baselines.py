@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
+GRADIENT = {"gradient (tune, iRprop-)": None, "gradient (tune, L-BFGS)": "lbfgs"}  # label -> tune(optimizer=)
 TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
 LAWS = ("arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync")
 
@@ -61,7 +62,7 @@ def problem(name: str, quick: bool, per_agent: bool = False):
         sc = load(root / "arms_ring.toml")
         net = sc.network("slotine_li_sync")
         shape = dict(t_final=0.3, dt=1e-3)
-        batch = 4
+        batch = 16 if per_agent and not quick else 4  # 18 parameters overfit 4 samples (held-out 2x training)
     else:
         sc = load(root / "paper_section5.toml")
         net = sc.network(name)
@@ -143,14 +144,16 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
           flush=True)
     runs = {}
 
-    # ---- gradient tuner
+    # ---- gradient tuner: the default (iRprop-) and L-BFGS with its backtracking line search
     n_steps = max(1, int(budget // ratio) - 1)
-    t0 = time.time()
-    res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
-                      bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)})
-    h = res.history
-    xs = np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
-    runs["gradient (tune)"] = (xs, np.where(h.accepted, h.cost, np.inf), ratio, time.time() - t0)
+    for label, opt in GRADIENT.items():
+        t0 = time.time()
+        res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
+                          optimizer=opt,
+                          bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)})
+        h = res.history
+        xs = np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
+        runs[label] = (xs, np.where(h.accepted, h.cost, np.inf), ratio, time.time() - t0)
 
     # ---- cmaes.CMA
     t0 = time.time()
@@ -219,21 +222,22 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     curves = {m: _curve(xs, fs, cost, heldout) for m, (xs, fs, cost, _) in runs.items()}
     h_init = heldout(x0)
-    gx, gy = curves["gradient (tune)"]
     rows = []
     for m, (x, y) in curves.items():
         best = float(y.min())  # the incumbent's held-out cost is not monotone: its best over the run
         own = float(x[np.argmax(y <= best)])
-
-        def reach(rtol):
-            hit = gy <= best * (1 + rtol)
-            return float(gx[np.argmax(hit)]) if np.any(hit) else float("nan")
-
-        grad_reach, grad_reach_tol = reach(0.0), reach(TOL)
         own_tol = float(x[np.argmax(y <= best * (1 + TOL))])
-        rows.append({"method": m, "best_heldout": best, "ratio_to_file_gains": best / h_init, "rollouts_to_best": own,
-                     "gradient_rollouts_to_it": grad_reach, "fraction": grad_reach / own,
-                     "fraction_tol": grad_reach_tol / own_tol, "wall_s": runs[m][3]})
+        row = {"method": m, "best_heldout": best, "ratio_to_file_gains": best / h_init, "rollouts_to_best": own,
+               "wall_s": runs[m][3]}
+        for g in GRADIENT:
+            gx, gy = curves[g]
+
+            def reach(rtol):
+                hit = gy <= best * (1 + rtol)
+                return float(gx[np.argmax(hit)]) if np.any(hit) else float("nan")
+
+            row[g] = {"rollouts": reach(0.0), "fraction": reach(0.0) / own, "fraction_tol": reach(TOL) / own_tol}
+        rows.append(row)
     return {"problem": name, "per_agent": per_agent, "params": list(params), "num_params": d, "ratio": ratio,
             "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0])}
 
@@ -249,33 +253,35 @@ def _curve(xs, fs, cost_per_eval, heldout):
     return np.array(x), np.array(y)
 
 
-def summary(results, key: str = "fraction") -> str:
-    """The verdict on the issue's target (``key`` <= 1/5 against every baseline, every problem)."""
-    fr = [(r["problem"], row["method"], row[key]) for r in results for row in r["rows"][1:]]
+def summary(results, grad: str, key: str = "fraction") -> str:
+    """The verdict on the issue's target (``key`` <= 1/5 against every baseline, every problem) for one gradient tuner."""
+    fr = [(r["problem"], row["method"], row[grad][key]) for r in results for row in r["rows"] if row["method"] not in GRADIENT]
     met = [f for f in fr if np.isfinite(f[2]) and f[2] <= 0.2]
     never = [f for f in fr if not np.isfinite(f[2])]
     finite = [f[2] for f in fr if np.isfinite(f[2])]
     rng = f"{min(finite):.2f} to {max(finite):.2f}" if finite else "-"
     missed = [f for f in fr if np.isfinite(f[2]) and f[2] > 0.2]
-    return (f"target (<= 1/5 of each baseline's rollouts) met in **{len(met)} of {len(fr)}** (problem, baseline) pairs; "
-            f"fractions {rng}; missed: {', '.join(f'{p} / {m} ({x:.2f})' for p, m, x in missed) or 'none'}; "
-            f"baseline bests the tuner never reached within the budget: "
-            f"{', '.join(f'{p} / {m}' for p, m, _ in never) or 'none'}.")
+    return (f"{grad}: target (<= 1/5 of each baseline's rollouts) met in **{len(met)} of {len(fr)}** (problem, baseline) "
+            f"pairs; fractions {rng}; missed: {', '.join(f'{p} / {m} ({x:.2f})' for p, m, x in missed) or 'none'}; "
+            f"never reached within the budget: {', '.join(f'{p} / {m}' for p, m, _ in never) or 'none'}.")
 
 
 def table(r, tol_column: bool) -> list[str]:
-    """One problem's Markdown table."""
-    head = (f"### {r['problem']} ({', '.join(r['params'])}: {r['num_params']} parameters; batch {r['batch']}, "
+    """One problem's Markdown table: per method its best held-out cost and rollouts to it, and per
+    gradient tuner its rollouts to that cost and the fraction."""
+    head = (f"#### {r['problem']} ({', '.join(r['params'])}: {r['num_params']} parameters; batch {r['batch']}, "
             f"T = {r['shape']['t_final']} s, dt = {r['shape']['dt']} s; a step = {r['ratio']:.2f} rollouts; held-out "
             f"cost at the file's gains {r['heldout_file_gains']:.5g})")
-    cols = "| method | best held-out cost | x file's gains | its rollouts to it | gradient's rollouts to it | fraction |"
-    cols += " fraction within 0.1% |" if tol_column else ""
-    lines = [head, "", cols + " wall (s) |", "|---" * (8 if tol_column else 7) + "|"]
+    cols = "| method | best held-out cost | x file's gains | its rollouts to it |"
+    for g in GRADIENT:
+        short = g.split(", ")[1].rstrip(")")
+        cols += f" {short}: rollouts to it | {short}: fraction |" + (f" {short}: within 0.1% |" if tol_column else "")
+    ncol = 4 + len(GRADIENT) * (3 if tol_column else 2) + 1
+    lines = [head, "", cols + " wall (s) |", "|---" * ncol + "|"]
     for row in r["rows"]:
-        cells = [row["method"], f"{row['best_heldout']:.6g}", f"{row['ratio_to_file_gains']:.4f}",
-                 f"{row['rollouts_to_best']:.0f}", _n(row["gradient_rollouts_to_it"]), _f(row["fraction"])]
-        if tol_column:
-            cells.append(_f(row["fraction_tol"]))
+        cells = [row["method"], f"{row['best_heldout']:.6g}", f"{row['ratio_to_file_gains']:.4f}", f"{row['rollouts_to_best']:.0f}"]
+        for g in GRADIENT:
+            cells += [_n(row[g]["rollouts"]), _f(row[g]["fraction"])] + ([_f(row[g]["fraction_tol"])] if tol_column else [])
         lines.append("| " + " | ".join(cells + [f"{row['wall_s']:.1f}"]) + " |")
     return lines + [""]
 
@@ -337,7 +343,7 @@ def main(argv=None) -> int:
                   "baseline's best.", ""]
         for r in results["per-agent"]:
             lines += table(r, tol_column=False)
-        lines += ["**Verdict, per-agent gains: " + summary(results["per-agent"]) + "**", ""]
+        lines += ["**Verdict, per-agent gains**:", ""] + [f"* {summary(results['per-agent'], g)}" for g in GRADIENT] + [""]
     if "shared" in results:
         lines += [f"### Shared scalar gains (2-3 parameters; budget {budgets['shared']} rollouts per method)", "",
                   "The same problems with one scalar per gain and equal point masses (1 kg). With 2-3 parameters "
@@ -347,8 +353,9 @@ def main(argv=None) -> int:
                   "counts), given for these shared problems only.", ""]
         for r in results["shared"]:
             lines += table(r, tol_column=True)
-        lines += ["**Verdict, shared gains (strict criterion): " + summary(results["shared"]) + "**", "",
-                  "Shared gains within 0.1% (looser): " + summary(results["shared"], "fraction_tol"), ""]
+        lines += ["**Verdict, shared gains (strict criterion)**:", ""] + [f"* {summary(results['shared'], g)}" for g in GRADIENT]
+        lines += ["", "Shared gains, the looser criterion (within 0.1%):", ""]
+        lines += [f"* {summary(results['shared'], g, 'fraction_tol')}" for g in GRADIENT] + [""]
     lines += ["### Gradient norm against the horizon", "",
               "| problem | T (s) | cost J | norm of dJ/dlog g |", "|---|---|---|---|"]
     for n, hs in horizons.items():

@@ -41,7 +41,7 @@ from netpbc.network import Network
 from . import bounds as _bounds
 from . import checkpoint as _ckpt
 from . import robust as _robust
-from .optim import irprop_minus
+from .optim import irprop_minus, lbfgs
 from .objectives import (
     _effort_scale,
     _forward,
@@ -68,6 +68,7 @@ class BoundWarning(UserWarning):
     """The cost has no minimiser inside the box (``effort_weight=0``): the tuned gains are the box's corner."""
 
 
+OPTIMIZERS = ("irprop", "lbfgs")  #: the optimisers ``tune(optimizer=...)`` takes by name (``None``: "irprop")
 BOUND_RTOL = 1e-3  #: a gain within this relative distance of a bound counts as on it (``TuneResult.at_bound``)
 
 
@@ -166,9 +167,11 @@ def _proposer(optimizer):
     if hit is not None and hit[0] is optimizer:
         return hit[1]
 
+    tx = optax.with_extra_args_support(optimizer)
+
     @jax.jit
-    def propose(grad, opt_state, theta, scale):
-        updates, new_state = optimizer.update(grad, opt_state, theta)
+    def propose(grad, opt_state, theta, scale, value):
+        updates, new_state = tx.update(grad, opt_state, theta, value=value)  # value: the cost at theta (line searches)
         new = jax.tree_util.tree_map(lambda t, u: t + scale * u.astype(t.dtype), theta, updates)
         return new, new_state
 
@@ -181,7 +184,7 @@ def _proposer(optimizer):
 _DEFAULT_OPTIMIZERS: dict[tuple, Any] = {}
 
 
-def default_optimizer(learning_rate: float = 0.2, stochastic: bool = False):
+def default_optimizer(learning_rate: float = 0.2, stochastic: bool = False, kind: str = "irprop"):
     """The default optimiser on the unconstrained log-gains (cached per settings and precision).
 
     Full batch (exact, deterministic gradients): :func:`tuning.optim.irprop_minus` (resilient
@@ -189,12 +192,16 @@ def default_optimizer(learning_rate: float = 0.2, stochastic: bool = False):
     gradient's sign holds, x0.5 when it flips, clipped to [1e-6, 1]), which converges fast and to
     full precision on these smooth few-parameter costs. With ``minibatch`` (noisy gradients): ``optax.adam(learning_rate / 4)``.
     Both wrapped in ``optax.inject_hyperparams`` so the learning rate lives in the optimiser state
-    (and in the checkpoint's problem hash).
+    (and in the checkpoint's problem hash). ``kind="lbfgs"`` (``tune(optimizer="lbfgs")``, full
+    batch only): :func:`tuning.optim.lbfgs`, L-BFGS with a backtracking line search whose every
+    trial point is one step of the loop; its first step moves the largest log-gain by ``learning_rate``.
     """
     dtype = np.dtype(float_dtype())
-    key = (float(learning_rate), bool(stochastic), dtype.str)
+    key = (float(learning_rate), bool(stochastic), dtype.str, kind)
     if key not in _DEFAULT_OPTIMIZERS:
-        if stochastic:
+        if kind == "lbfgs":
+            opt = lbfgs(learning_rate=float(learning_rate))
+        elif stochastic:
             opt = optax.inject_hyperparams(optax.adam, hyperparam_dtype=dtype)(learning_rate=0.25 * float(learning_rate))
         else:
             opt = optax.inject_hyperparams(irprop_minus, hyperparam_dtype=dtype)(
@@ -598,8 +605,11 @@ def tune(
         objective, effort_weight: see :func:`tuning.cost` (``"storage"``, ``"tracking"`` or a callable).
         steps: optimiser steps (each one ``value_and_grad`` rollout; rejected steps count).
         optimizer: an ``optax`` gradient transformation acting on the unconstrained parameters
-            (``~ log gains``); default :func:`default_optimizer`: iRprop- (full batch) or
-            ``optax.adam(learning_rate / 4)`` (``minibatch``).
+            (``~ log gains``; its ``update`` also gets ``value=`` the cost, for line searches), or a
+            name: ``"irprop"`` (= None, the default :func:`default_optimizer`: iRprop- on the full
+            batch, ``optax.adam(learning_rate / 4)`` with ``minibatch``) or ``"lbfgs"``
+            (:func:`tuning.optim.lbfgs`: L-BFGS with a backtracking line search, each trial point one
+            step; full batch only; fewer rollouts on many-parameter problems, e.g. per-agent gains).
         bounds: None (default rule: ``dt * fastest rate <= margin``), ``(low, high)`` for every
             tuned gain, or ``{gain: (low, high)}``; ``None`` entries take the default, see
             :mod:`tuning.bounds`.
@@ -651,7 +661,11 @@ def tune(
         raise ValueError(f"refine_rtol must be a positive number, got {refine_rtol!r}.")
     if not (isinstance(margin, (int, float)) and 0 < margin < _bounds.RK4_REAL_LIMIT):
         raise ValueError(f"margin must be in (0, {_bounds.RK4_REAL_LIMIT:.3f}) (RK4's real-axis limit), got {margin!r}.")
-    default_opt = optimizer is None
+    named_opt = optimizer if isinstance(optimizer, str) else None
+    if named_opt is not None and named_opt not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be an optax GradientTransformation (e.g. optax.adam(0.05)), None (the default, "
+                         f"iRprop-) or one of the names {list(OPTIMIZERS)}; got {optimizer!r}.")
+    default_opt = optimizer is None or named_opt is not None
     if default_opt:
         if not (isinstance(learning_rate, (int, float)) and learning_rate > 0 and math.isfinite(learning_rate)):
             raise ValueError(f"learning_rate must be a positive number, got {learning_rate!r}.")
@@ -665,8 +679,11 @@ def tune(
         if isinstance(minibatch, bool) or not isinstance(minibatch, (int, np.integer)) or not 1 <= minibatch <= B:
             raise ValueError(f"minibatch must be an integer in 1..{B} (the batch size) or None, got {minibatch!r}.")
         minibatch = None if minibatch == B else int(minibatch)
+    if named_opt == "lbfgs" and minibatch is not None:
+        raise ValueError(f"optimizer='lbfgs' needs exact full-batch costs (its line search compares them), but "
+                         f"minibatch = {minibatch}; use minibatch=None or the default optimiser.")
     if default_opt:
-        optimizer = default_optimizer(learning_rate, stochastic=minibatch is not None)
+        optimizer = default_optimizer(learning_rate, stochastic=minibatch is not None, kind=named_opt or "irprop")
     if heldout is not None:
         if not (isinstance(heldout, (tuple, list)) and len(heldout) == 2):
             raise ValueError("heldout must be a pair (q0, v0) of held-out initial conditions (B', N, n).")
@@ -721,7 +738,7 @@ def tune(
         "params": list(params), "t_final": float(t_final), "dt": float(dt), "objective": _objective_id(objective),
         "effort_weight": w, "tau0": "auto" if tau0 is None else tau0_val, "save_every": save_every, "minibatch": minibatch, "seed": int(seed),
         "max_failures": int(max_failures), "margin": float(margin), "dtype": npdt.str,
-        "optimizer": (f"default({'adam' if minibatch is not None else 'irprop-'}, learning_rate={float(learning_rate):g})"
+        "optimizer": (f"default({named_opt or ('adam' if minibatch is not None else 'irprop-')}, learning_rate={float(learning_rate):g})"
                       if default_opt else type(optimizer).__name__),
     }
     if draws is not None:
@@ -768,7 +785,7 @@ def tune(
     try:
         while st.stop_reason is None and st.step < steps:
             step = st.step + 1
-            prop, prop_state = propose(st.grad, st.opt_state, st.theta, np.asarray(st.scale, npdt))
+            prop, prop_state = propose(st.grad, st.opt_state, st.theta, np.asarray(st.scale, npdt), np.asarray(st.cost, npdt))
             prop = {k: np.asarray(v) for k, v in prop.items()}
             gains, dg = to_gains(prop)
             key = st.key
