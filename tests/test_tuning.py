@@ -193,6 +193,58 @@ def test_tune_result_api_no_recompile_save_load_and_dt4_check(tmp_path):
     assert "dt/4 check FAILED" in res.message
 
 
+def test_lbfgs_minimises_a_quadratic_exactly_one_evaluation_per_step():
+    """tuning.optim.lbfgs driven as tune drives it (update(grad, state, x, value=J) at every evaluated
+    point, the move applied whatever it is): on an ill-conditioned quadratic it reaches the closed-form
+    minimiser A^-1 b, with the cost never above the anchor's by more than Armijo allows."""
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    A = Q @ np.diag([1e-2, 0.1, 0.5, 1.0, 3.0, 10.0]) @ Q.T
+    b = A @ rng.uniform(-2.0, 2.0, 6)  # a minimiser within a few log-gain units (steps are capped at 1)
+    x_star = np.linalg.solve(A, b)
+
+    def f(x):
+        return 0.5 * x @ A @ x - b @ x, A @ x - b
+
+    opt = tuning.optim.lbfgs(learning_rate=0.2)
+    x = {"x": jnp.zeros(6)}
+    state = opt.init(x)
+    best = np.inf
+    for _ in range(60):
+        J, g = f(np.asarray(x["x"]))
+        best = min(best, J)
+        u, state = opt.update({"x": jnp.asarray(g)}, state, x, value=J)
+        x = {"x": x["x"] + u["x"]}
+    assert np.allclose(np.asarray(state.anchor_x), x_star, rtol=0, atol=1e-8)
+    assert best == pytest.approx(-0.5 * b @ x_star, rel=1e-12)
+
+
+def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
+    """tune(optimizer="lbfgs") on the paper run's problem: the cost drops (below iRprop-'s after the
+    same 8 steps), every iterate inside its box, and an interrupted run resumes bit-identically."""
+    net = SC.network("artificial_spring")
+    kw = paper(steps=8, refine=False, optimizer="lbfgs")
+    ref = tune(net, QP, VP, **kw)
+    rprop = tune(net, QP, VP, **dict(kw, optimizer=None))
+    assert ref.final_cost < ref.initial_cost and ref.final_cost < rprop.final_cost, (ref.final_cost, rprop.final_cost)
+    assert ref.options["optimizer"] == "default(lbfgs, learning_rate=0.2)"
+    for k, (lo, hi) in ref.bounds.items():
+        assert np.all(ref.history.gains[k] > lo) and np.all(ref.history.gains[k] <= hi)
+    path = tmp_path / "lbfgs.ckpt.npz"
+
+    def interrupt_after_5(info):
+        if info["step"] == 5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(net, QP, VP, checkpoint=path, checkpoint_every=2, callback=interrupt_after_5, **kw)
+    res = tune(net, QP, VP, checkpoint=path, **kw)
+    assert res.options["resumed_from"] == 5
+    assert np.array_equal(res.history.cost, ref.history.cost)
+    for k in ref.gains:
+        assert np.array_equal(res.gains[k], ref.gains[k])
+
+
 def test_grad_matches_finite_differences_slotine_li():
     check_gradients_and_shrinking(SC.network("slotine_li_sync"), Q0, V0, SMALL, seed=2)
 
@@ -385,6 +437,7 @@ def test_errors_are_raised_before_tracing():
         (dict(steps=-3), "steps must be an integer >= 0"),
         (dict(t_final=0.5, dt=0.3), "not a whole number of steps"),
         (dict(optimizer="adam"), "optimizer must be an optax GradientTransformation"),
+        (dict(optimizer="lbfgs", minibatch=2), "optimizer='lbfgs' needs exact full-batch costs"),
         (dict(minibatch=99), "minibatch must be an integer in 1..4"),
         (dict(heldout=Q0), "heldout must be a pair"),
     ]
