@@ -9,18 +9,26 @@ Baselines, each given the same budget of forward rollouts of the training batch 
   each candidate clipped into the box) and tells;
 * Optuna's ``TPESampler`` and ``CmaEsSampler`` (one trial per rollout, ``suggest_float(log=True)``).
 
-The gradient tuner is ``tuning.tune`` with its defaults; a step (one ``value_and_grad``
-rollout) is charged its measured cost in forward rollouts (the larger of the wall and CPU
-ratios). Every method is scored on its incumbent's (best training point so far) cost on a
-held-out batch. For each baseline ``b`` the table gives its best held-out cost, the rollouts it
-needed to reach it, the rollouts the gradient tuner needed to reach it, and their ratio (the
-issue's target: at most 1/5). Then the norm of the cost's gradient (w.r.t. the log-gains, at the
-file's gains) against the horizon, which stays bounded for the normalised cost.
+The gradient tuner is ``tuning.tune`` twice: with its default optimiser (iRprop-) and with
+``optimizer="lbfgs"``, both from the file's gains, upper bounds as above and no lower bound (the
+parametrisation keeps gains positive). A step (one ``value_and_grad`` rollout) is charged its
+measured cost in forward rollouts (the larger of the wall and CPU ratios). Every method is
+scored on its incumbent's (best training point so far) cost on a held-out batch. For each
+baseline ``b`` the table gives its best held-out cost, the rollouts it needed to reach it, the
+rollouts each gradient tuner needed to reach it, and their ratio (the issue's target: at most
+1/5, strict: "reach" means <=, no tolerance). Then the norm of the cost's gradient (w.r.t. the
+log-gains, at the file's gains) against the horizon, which stays bounded for the normalised cost.
 
-Problems: the paper's ring of six point masses under the four laws, and the ring of six
-two-link arms of ``examples/arms_ring.toml`` under Cor. 1.
+Problems, in two sections:
 
-    python benchmarks/tuning_baselines.py                    # ~15 min on 2 quiet cores
+* per-agent gains (the main one): every gain one entry per agent / per edge (18 parameters;
+  Arcak 12) on heterogeneous agents: six point masses of unequal mass (``UNEQUAL_MASSES``) on the
+  paper's ring under the four laws, and the six unequal two-link arms of
+  ``examples/arms_ring.toml`` under Cor. 1 (16 training initial conditions);
+* shared scalar gains (2-3 parameters): the paper's unit point masses and the arm ring (4
+  initial conditions), with an extra, looser column (reach = within 0.1%) said as such.
+
+    python benchmarks/tuning_baselines.py                    # ~8 min on 2 cores (load 4)
     python benchmarks/tuning_baselines.py --quick --no-write # smoke run
 """
 
@@ -253,6 +261,18 @@ def _curve(xs, fs, cost_per_eval, heldout):
     return np.array(x), np.array(y)
 
 
+PER_AGENT_NOTE = (
+    "Where it misses (from the 2026-12-17 19:43 run, a fixed text in the script): Arcak's per-agent cost is "
+    "multimodal. Optuna TPE and evosax find a basin with small `K` on the two heaviest agents (TPE: K = 0.69, 0.94 for "
+    "the 1.7 and 2.2 kg agents, training cost 0.144); both gradient tuners converge from the file's gains to a local "
+    "minimum with large `K` everywhere (training cost 0.175-0.177 for learning rates 0.2, 0.5 and 1, with or without "
+    "the baselines' lower bounds g0/20), so those two bests are never reached: a local method's limit, not a budget "
+    "effect. On the arm ring evosax's vmapped CMA-ES is the strongest baseline (fraction 0.27-0.28). On the per-agent "
+    "problems L-BFGS (`tune(optimizer=\"lbfgs\")`) needs fewer rollouts than the default iRprop- in 17 of the 18 "
+    "reachable pairs (its line search costs nothing extra: each trial point is one counted step); on the shared "
+    "problems neither is consistently faster.")
+
+
 def summary(results, grad: str, key: str = "fraction") -> str:
     """The verdict on the issue's target (``key`` <= 1/5 against every baseline, every problem) for one gradient tuner."""
     fr = [(r["problem"], row["method"], row[grad][key]) for r in results for row in r["rows"] if row["method"] not in GRADIENT]
@@ -344,6 +364,7 @@ def main(argv=None) -> int:
         for r in results["per-agent"]:
             lines += table(r, tol_column=False)
         lines += ["**Verdict, per-agent gains**:", ""] + [f"* {summary(results['per-agent'], g)}" for g in GRADIENT] + [""]
+        lines += [PER_AGENT_NOTE, ""]
     if "shared" in results:
         lines += [f"### Shared scalar gains (2-3 parameters; budget {budgets['shared']} rollouts per method)", "",
                   "The same problems with one scalar per gain and equal point masses (1 kg). With 2-3 parameters "
