@@ -100,16 +100,34 @@ def check_gradients_and_shrinking(net, q0, v0, shape, sets=10, seed=0):
 
 # ---------------------------------------------------------------------- tests
 def test_paper_example_artificial_spring_improves_on_heldout_and_certifies(tmp_path):
-    """netpbc paper's closing run: Pi, K, K_zeta of Prop. 1 from the paper's gains, 64 training and
-    64 held-out initial conditions; the held-out cost drops and the tuned network is certified;
-    then Prop. 1's gradients against finite differences on the same compiled rollout."""
-    from tuning.paper import PAPER_RUN, paper_tuning_line
+    """netpbc paper's closing run: Pi, K of Prop. 1 from the paper's gains (K_zeta, the edge filter's
+    bandwidth, has no interior optimum: docs/TUNING.md), 64 training and 64 held-out initial
+    conditions; the held-out cost drops and the tuned network is certified; the optimum is interior
+    (strictly inside the box, gradient ~ 0, positive central-difference curvature along each gain,
+    so the minimum along each lies within 5% of the tuned value after 20 steps); then Prop. 1's gradients against
+    finite differences on the same compiled rollout."""
+    from tuning.paper import PAPER_PARAMS, PAPER_RUN, paper_tuning_line
 
     assert {k: PAPER_RUN[k] for k in PAPER_SHAPE} == PAPER_SHAPE  # the tests here share its rollout
     out = paper_tuning_line(SC, out=tmp_path, steps=20, quiet=True)
     res = out["result"]
     print("\nartificial_spring:", out["line"])
-    assert set(res.gains) == {"Pi", "K", "K_zeta"}
+    assert set(res.gains) == set(PAPER_PARAMS["artificial_spring"]) == {"Pi", "K"}
+    assert all(not f.any() for f in res.at_bound.values()) and "on a bound" not in out["line"]
+    J0, g0 = tuning.cost_and_grad(SC.network("artificial_spring"), QP, VP, params=("Pi", "K"), tau0=res.tau0,
+                                  **PAPER_SHAPE)
+    J, g = tuning.cost_and_grad(res.network, QP, VP, params=("Pi", "K"), tau0=res.tau0, **PAPER_SHAPE)
+    assert J == pytest.approx(res.final_cost, rel=1e-12)
+    h = 0.05
+    for k in ("Pi", "K"):
+        lo, hi = (float(b) for b in res.bounds[k])
+        assert 2 * lo < float(res.gains[k]) < hi / 1.5, (k, res.gains[k], lo, hi)  # far from the box
+        assert abs(float(g[k])) < 0.05 * abs(float(g0[k])), (k, g[k], g0[k])  # stationary (20 steps)
+        Jp, Jm = (tuning.cost_and_grad(res.network.replace(**{k: res.gains[k] * math.exp(s * h)}), QP, VP,
+                                       params=("Pi", "K"), tau0=res.tau0, **PAPER_SHAPE)[0] for s in (1, -1))
+        curv = (Jp + Jm - 2 * J) / h**2  # d2J / dlog g^2 > 0: a minimum, not a flat direction
+        print(f"{k}: dJ/dlog g {float(g[k]):.2e} (start {float(g0[k]):.2e}), d2J/dlog g2 {curv:.3e}, Newton step {float(g[k]) / curv:.2e}")
+        assert curv > 0 and abs(float(g[k]) / curv) < 0.05, (k, curv, g[k])
     assert res.heldout_ratio < 0.8, out["line"]
     assert out["certificate"].all_hold and "certificate holds (64/64)" in out["line"]
     assert res.refinement_ok
@@ -173,6 +191,58 @@ def test_tune_result_api_no_recompile_save_load_and_dt4_check(tmp_path):
         res = tune(net, QP, VP, t_final=30.0, dt=0.05, steps=1, bounds=(None, np.inf), progress=False)
     assert res.refinement_ok is False and res.refinement["initial"]["rel_diff"] >= 0.01
     assert "dt/4 check FAILED" in res.message
+
+
+def test_lbfgs_minimises_a_quadratic_exactly_one_evaluation_per_step():
+    """tuning.optim.lbfgs driven as tune drives it (update(grad, state, x, value=J) at every evaluated
+    point, the move applied whatever it is): on an ill-conditioned quadratic it reaches the closed-form
+    minimiser A^-1 b, with the cost never above the anchor's by more than Armijo allows."""
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    A = Q @ np.diag([1e-2, 0.1, 0.5, 1.0, 3.0, 10.0]) @ Q.T
+    b = A @ rng.uniform(-2.0, 2.0, 6)  # a minimiser within a few log-gain units (steps are capped at 1)
+    x_star = np.linalg.solve(A, b)
+
+    def f(x):
+        return 0.5 * x @ A @ x - b @ x, A @ x - b
+
+    opt = tuning.optim.lbfgs(learning_rate=0.2)
+    x = {"x": jnp.zeros(6)}
+    state = opt.init(x)
+    best = np.inf
+    for _ in range(60):
+        J, g = f(np.asarray(x["x"]))
+        best = min(best, J)
+        u, state = opt.update({"x": jnp.asarray(g)}, state, x, value=J)
+        x = {"x": x["x"] + u["x"]}
+    assert np.allclose(np.asarray(state.anchor_x), x_star, rtol=0, atol=1e-8)
+    assert best == pytest.approx(-0.5 * b @ x_star, rel=1e-12)
+
+
+def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
+    """tune(optimizer="lbfgs") on the paper run's problem: the cost drops (below iRprop-'s after the
+    same 8 steps), every iterate inside its box, and an interrupted run resumes bit-identically."""
+    net = SC.network("artificial_spring")
+    kw = paper(steps=8, refine=False, optimizer="lbfgs")
+    ref = tune(net, QP, VP, **kw)
+    rprop = tune(net, QP, VP, **dict(kw, optimizer=None))
+    assert ref.final_cost < ref.initial_cost and ref.final_cost < rprop.final_cost, (ref.final_cost, rprop.final_cost)
+    assert ref.options["optimizer"] == "default(lbfgs, learning_rate=0.2)"
+    for k, (lo, hi) in ref.bounds.items():
+        assert np.all(ref.history.gains[k] > lo) and np.all(ref.history.gains[k] <= hi)
+    path = tmp_path / "lbfgs.ckpt.npz"
+
+    def interrupt_after_5(info):
+        if info["step"] == 5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(net, QP, VP, checkpoint=path, checkpoint_every=2, callback=interrupt_after_5, **kw)
+    res = tune(net, QP, VP, checkpoint=path, **kw)
+    assert res.options["resumed_from"] == 5
+    assert np.array_equal(res.history.cost, ref.history.cost)
+    for k in ref.gains:
+        assert np.array_equal(res.gains[k], ref.gains[k])
 
 
 def test_grad_matches_finite_differences_slotine_li():
@@ -367,6 +437,7 @@ def test_errors_are_raised_before_tracing():
         (dict(steps=-3), "steps must be an integer >= 0"),
         (dict(t_final=0.5, dt=0.3), "not a whole number of steps"),
         (dict(optimizer="adam"), "optimizer must be an optax GradientTransformation"),
+        (dict(optimizer="lbfgs", minibatch=2), "optimizer='lbfgs' needs exact full-batch costs"),
         (dict(minibatch=99), "minibatch must be an integer in 1..4"),
         (dict(heldout=Q0), "heldout must be a pair"),
     ]
