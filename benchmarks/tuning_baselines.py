@@ -95,7 +95,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     import tuning
     from tuning.objectives import _forward, flatten_batch, horizon_steps
-    from tuning.tuner import _value_and_grad
+    from tuning.tuner import _value_and_grad, use_forward
 
     net, shape, (q0, v0), (qh, vh) = problem(name, quick, per_agent)
     c = net.controller
@@ -136,7 +136,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     def vg_once():
         bench.block(_value_and_grad(gains0, net, q0, v0, None, dt_a, tau_a, w_a, num_steps=steps, save_every=1,
-                                    objective="storage"))
+                                    objective="storage", forward=use_forward("auto", gains0)))  # what tune runs
 
     x0 = np.log(g0)
     forward(x0)

@@ -249,6 +249,26 @@ def test_grad_matches_finite_differences_slotine_li():
     check_gradients_and_shrinking(SC.network("slotine_li_sync"), Q0, V0, SMALL, seed=2)
 
 
+def test_forward_and_reverse_mode_gradients_agree_and_auto_picks_by_size():
+    """grad_mode: forward mode (jax.jacfwd, what "auto" uses for <= 4 scalar gains: cheaper to
+    compile) and reverse mode give the same gradient to round-off; per-agent gains (6 x 3) go to
+    reverse mode under "auto"; an unknown mode is refused before any rollout."""
+    from tuning.tuner import use_forward
+
+    net = SC.network("slotine_li_sync")
+    kw = dict(SMALL, effort_weight=0.05, tau0=10.0)
+    Jf, gf = tuning.cost_and_grad(net, Q0, V0, **kw, grad_mode="forward")
+    Jr, gr = tuning.cost_and_grad(net, Q0, V0, **kw, grad_mode="reverse")
+    assert Jf == pytest.approx(Jr, rel=1e-14)
+    for k in gr:
+        np.testing.assert_allclose(gf[k], gr[k], rtol=1e-11, atol=1e-14 * Jr, err_msg=k)
+    gains = net.controller.gains
+    assert use_forward("auto", gains)
+    assert not use_forward("auto", {k: np.full(6, float(np.mean(v))) for k, v in gains.items()})
+    with pytest.raises(ValueError, match="grad_mode must be one of"):
+        tune(net, Q0, V0, **SMALL, grad_mode="adjoint", progress=False)
+
+
 def test_bounds_respected_and_nonfinite_steps_rejected_halved_recorded_and_stopped():
     net = SC.network("artificial_spring")
     opt = optax.chain(optax.scale_by_sign(), optax.scale(-0.5))  # big steps

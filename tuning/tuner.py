@@ -132,10 +132,35 @@ def trace_count() -> int:
 
 
 # ---------------------------------------------------------------------- compiled pieces
-@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk"))
+GRAD_MODES = ("auto", "forward", "reverse")
+FORWARD_MAX_PARAMS = 4  # "auto": forward mode up to this many scalar gains (cheaper to compile, and to run)
+
+
+def use_forward(grad_mode: str, gains: dict) -> bool:
+    """Whether ``grad_mode`` (``"auto"``, ``"forward"``, ``"reverse"``) means forward mode for these gains.
+
+    ``"auto"``: forward mode (one JVP per scalar gain, pushed together) for at most
+    :data:`FORWARD_MAX_PARAMS` scalar gains, where it compiles about 2x faster than reverse mode
+    and runs faster too (no checkpointed backward pass); reverse mode above (its cost does not grow
+    with the number of gains: per-agent gains).
+
+    Raises:
+        ValueError: an unknown ``grad_mode``.
+    """
+    if grad_mode not in GRAD_MODES:
+        raise ValueError(f"grad_mode must be one of {GRAD_MODES}, got {grad_mode!r}.")
+    if grad_mode != "auto":
+        return grad_mode == "forward"
+    return sum(int(np.size(v)) for v in gains.values()) <= FORWARD_MAX_PARAMS
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward"))
 def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
-                    draws=None, apply_draw=None, k_risk=None):
+                    draws=None, apply_draw=None, k_risk=None, forward=False):
     """``(J, dJ/dgains, (effort, S0, status, J_d))`` for gains ``{name: array}``; everything but sizes traced.
+
+    ``forward``: the gradient by forward mode (``jax.jacfwd``: every scalar gain's tangent in one
+    batched JVP of the rollout) instead of reverse mode; the same numbers to round-off.
 
     With ``draws`` (a PyTree with a leading draw axis D) the cost is the risk measure
     (:func:`tuning.robust.risk_measure`, the mean of the ``k_risk`` largest) of the per-draw costs
@@ -154,6 +179,9 @@ def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_step
         Jd, (eff, S0, status) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
         return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd)
 
+    if forward:
+        grad, (val, aux) = jax.jacfwd(lambda g: (lambda va: (va[0], va))(J(g)), has_aux=True)(gains)
+        return val, grad, aux
     (val, aux), grad = jax.value_and_grad(J, has_aux=True)(gains)
     return val, grad, aux
 
@@ -225,14 +253,16 @@ def _check_problem(net, params, objective, effort_weight, t_final, dt, save_ever
 def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None = None, t_final: float = 5.0,
                   dt: float = 1e-3, objective: str | Callable = "storage", effort_weight: float = 1e-3, *,
                   tau0: Any = None, zeta0: Any = None, save_every: int = 1, draws: Any = None, risk: str = "mean",
-                  alpha: float = 0.2, apply_draw: Callable | None = None) -> tuple[float, dict[str, np.ndarray]]:
+                  alpha: float = 0.2, apply_draw: Callable | None = None,
+                  grad_mode: str = "auto") -> tuple[float, dict[str, np.ndarray]]:
     """``(J, {gain: dJ/d log gain})``: :func:`tuning.cost` and its gradient w.r.t. the log-gains.
 
     The compiled ``jax.value_and_grad`` rollout that :func:`tune` steps with (gains traced: one
     compilation per problem shape, whatever the gain values). Same arguments as :func:`tuning.cost`;
     ``params`` (default all gains) selects the gradient's entries. With ``draws`` (model draws,
     :func:`tuning.sample_models`): the robust cost, ``risk`` of the per-draw costs
-    (:mod:`tuning.robust`), as :func:`tune` minimises it.
+    (:mod:`tuning.robust`), as :func:`tune` minimises it. ``grad_mode``: ``"auto"``, ``"forward"``
+    or ``"reverse"`` (:func:`use_forward`).
     """
     params, objective, w, num_steps, save_every = _check_problem(net, params, objective, effort_weight, t_final, dt,
                                                                  save_every)
@@ -240,13 +270,14 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
     q0, v0, zeta0 = flatten_batch(net, q0, v0, zeta0)
     dtype = q0.dtype
     gains = {k: jnp.asarray(net.controller.gains[k], dtype) for k in params}
+    rob["forward"] = use_forward(grad_mode, gains)
     dt_arr = jnp.asarray(dt, dtype)
     if tau0 is None:
         ref = reference_network(net)
         ref_gains = {k: jnp.asarray(ref.controller.gains[k], dtype) for k in params}
         tau0 = _effort_scale(ref, q0, v0, zeta0, dt, num_steps, save_every, evaluate=lambda: _value_and_grad(
             ref_gains, ref, q0, v0, zeta0, dt_arr, jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype),
-            num_steps=num_steps, save_every=save_every, objective=objective)[2][0])
+            num_steps=num_steps, save_every=save_every, objective=objective, forward=rob["forward"])[2][0])
     J, g, _ = _value_and_grad(gains, net, q0, v0, zeta0, dt_arr, jnp.asarray(tau0, dtype), jnp.asarray(w, dtype),
                               num_steps=num_steps, save_every=save_every, objective=objective, **rob)
     return float(J), {k: np.asarray(g[k]) * np.asarray(gains[k]) for k in params}
@@ -593,6 +624,7 @@ def tune(
     alpha: float = 0.2,
     apply_draw: Callable | None = None,
     heldout_draws: Any = None,
+    grad_mode: str = "auto",
 ) -> TuneResult:
     """Tune the law's gains by gradient descent on :func:`tuning.cost`, positive and bounded at every step.
 
@@ -642,6 +674,9 @@ def tune(
         heldout_draws: draws never trained on: the risk (and per-draw costs) before and after on them
             (on the ``heldout`` initial conditions when given, else the training ones) is reported
             in ``result.robust``.
+        grad_mode: ``"auto"`` (default: forward mode for at most :data:`FORWARD_MAX_PARAMS`
+            scalar gains, reverse mode above), ``"forward"`` or ``"reverse"`` (:func:`use_forward`);
+            the same gradient to round-off.
 
     Returns:
         A :class:`TuneResult`.
@@ -712,10 +747,12 @@ def tune(
         pairs = {k: _bounds.theta_to_gain_np(np.asarray(theta[k]), *box[k], dtype=npdt) for k in params}
         return {k: p[0] for k, p in pairs.items()}, {k: p[1] for k, p in pairs.items()}
 
+    fwd_mode = use_forward(grad_mode, initial_gains)
+
     def vg(gains, qa=q0, va=v0, za=zeta0, robust=rob):
         return _value_and_grad({k: jnp.asarray(v, dtype) for k, v in gains.items()}, net, qa, va, za, dt_arr,
                                tau0_arr, w_arr, num_steps=num_steps, save_every=save_every, objective=objective,
-                               **robust)
+                               forward=fwd_mode, **robust)
 
     # ------------------------------------------------------------ tau0 (fixed, gain-independent)
     if tau0 is None:
@@ -724,7 +761,7 @@ def tune(
 
         def ref_effort():
             return _value_and_grad(ref_gains, ref, q0, v0, zeta0, dt_arr, jnp.asarray(1.0, dtype), jnp.asarray(0.0, dtype),
-                                   num_steps=num_steps, save_every=save_every, objective=objective)[2][0]
+                                   num_steps=num_steps, save_every=save_every, objective=objective, forward=fwd_mode)[2][0]
 
         tau0_val = float(_effort_scale(ref, q0, v0, zeta0, dt, num_steps, save_every, evaluate=ref_effort))
     else:
@@ -738,6 +775,7 @@ def tune(
         "params": list(params), "t_final": float(t_final), "dt": float(dt), "objective": _objective_id(objective),
         "effort_weight": w, "tau0": "auto" if tau0 is None else tau0_val, "save_every": save_every, "minibatch": minibatch, "seed": int(seed),
         "max_failures": int(max_failures), "margin": float(margin), "dtype": npdt.str,
+        "grad": "forward" if fwd_mode else "reverse",
         "optimizer": (f"default({named_opt or ('adam' if minibatch is not None else 'irprop-')}, learning_rate={float(learning_rate):g})"
                       if default_opt else type(optimizer).__name__),
     }
