@@ -140,6 +140,50 @@ def panda(finger: bool = False) -> str:
     return _chain("panda", links, armature=0.1)
 
 
+# KUKA LBR iiwa 14 link inertials and kinematics (mujoco_menagerie kuka_iiwa_14/iiwa14.xml; the
+# fixed base body dropped): light wrist (link 7: 1.2 kg, 0.001 kg m^2 about its axis), no armature
+_IIWA14 = [
+    ("0 0 0.1575", "1 0 0 0", 5.76, "0 -0.03 0.12", "0.0333 0.033 0.0123"),
+    ("0 0 0.2025", "0 0 1 1", 6.35, "0.0003 0.059 0.042", "0.0305 0.0304 0.011"),
+    ("0 0.2045 0", "0 0 1 1", 3.5, "0 0.03 0.13", "0.025 0.0238 0.0076"),
+    ("0 0 0.2155", "1 1 0 0", 3.5, "0 0.067 0.034", "0.017 0.0164 0.006"),
+    ("0 0.1845 0", "0 0 1 1", 3.5, "0.0001 0.021 0.076", "0.01 0.0087 0.00449"),
+    ("0 0 0.2155", "1 1 0 0", 1.8, "0 0.0006 0.0004", "0.0049 0.0047 0.0036"),
+    ("0 0.081 0", "0 0 1 1", 1.2, "0 0 0.02", "0.001 0.001 0.001"),
+]
+
+# UFACTORY xArm7 link inertials and kinematics (mujoco_menagerie ufactory_xarm7/xarm7.xml) without
+# the gripper, the joints' armature, damping and friction loss: a very light wrist (link 7: 0.17 kg)
+_XARM7 = [
+    ("0 0 0.267", "1 0 0 0", 2.382, "-0.0002 0.02905 -0.01233", "0.978953 -0.202769 -0.00441617 -0.0227264",
+     "0.00569127 0.00533384 0.00293865"),
+    ("0 0 0", "1 -1 0 0", 1.869, "0.00022 -0.12856 0.01735", "0.50198 0.86483 -0.00778841 0.00483285",
+     "0.00959898 0.00937717 0.00201315"),
+    ("0 -0.293 0", "1 1 0 0", 1.6383, "0.0466 -0.02463 -0.00768", "0.913819 0.289775 0.281481 -0.0416455",
+     "0.00351721 0.00294089 0.00195868"),
+    ("0.0525 0 0", "1 1 0 0", 1.7269, "0.07047 -0.11575 0.012", "0.422108 0.852026 -0.126025 0.282832",
+     "0.00657137 0.00647948 0.00186763"),
+    ("0.0775 -0.3425 0", "1 1 0 0", 1.3203, "-0.00032 0.01604 -0.026", "0.999311 -0.0304457 0.000577067 0.0212082",
+     "0.00534729 0.00499076 0.0013489"),
+    ("0 0 0", "1 1 0 0", 1.325, "0.06469 0.03278 0.02141", "-0.217672 0.772419 0.16258 0.574069",
+     "0.00245421 0.00221646 0.00107273"),
+    ("0.076 0.097 0", "1 -1 0 0", 0.17, "0 -0.00677 -0.01098", "0.487612 0.512088 -0.512088 0.487612",
+     "0.000132176 9.3e-05 5.85236e-05"),
+]
+
+
+def iiwa14(armature: float = 0.0) -> str:
+    """The iiwa14-like 7-joint arm (RK4 limit about 2e-4 s under Cor. 1 at K = 12, no armature)."""
+    links = [(p, q, "0 0 1", m, c, f'diaginertia="{I}"') for p, q, m, c, I in _IIWA14]
+    return _chain("iiwa14_like", links, armature=armature)
+
+
+def xarm7(armature: float = 0.0) -> str:
+    """The xArm7-like 7-joint arm, no gripper (RK4 limit about 2e-5 s under Cor. 1 at K = 12, no armature)."""
+    links = [(p, q, "0 0 1", m, c, f'quat="{iq}" diaginertia="{I}"') for p, q, m, c, iq, I in _XARM7]
+    return _chain("xarm7_like", links, armature=armature)
+
+
 ARMS = {"2-link": two_link, "UR5e-like (6)": ur5e, "Panda-like (7)": panda, "Panda + finger (8)": lambda: panda(True)}
 
 

@@ -12,6 +12,8 @@ compiled program (changing them recompiles), its array fields are traced.
   (:mod:`netpbc.linear`), the same trajectory as :class:`RK4` to round-off.
 * :class:`Exact`: exact discretisation ``expm(block dt A)`` of an affine closed loop with a
   constant reference, one matmul per saved block.
+* :class:`netpbc.rosenbrock.RosenbrockW` (``method="rosw"``): an adaptive linearly-implicit
+  Rosenbrock-W method (ROS34PW2) whose W matrix is the per-agent Jacobian (stiff arms).
 * :class:`Diffrax`: an adaptive diffrax solver (``Diffrax(diffrax.Tsit5(), rtol, atol)``, also
   implicit ones such as ``diffrax.Kvaerno5()`` for stiff arms), one shared step size for the
   batch, or one per sample (``per_sample=True``).
@@ -342,7 +344,7 @@ class Diffrax(Stepper):
 
 # ---------------------------------------------------------------------- the method= strings
 ADAPTIVE = ("tsit5", "dopri5", "dopri8", "kvaerno5")
-METHODS = ("rk4", "exact") + ADAPTIVE
+METHODS = ("rk4", "exact") + ADAPTIVE + ("rosw",)
 
 
 def diffrax_solver(name: str):
@@ -358,7 +360,8 @@ def from_method(net: Network, method: str = "rk4", plant: str = "model", linear:
     """The stepper object that ``simulate(method=..., plant=..., linear=...)`` names.
 
     ``"rk4"`` on an affine closed loop of state size ``<= netpbc.linear.LINEAR_MAX_STATE`` maps
-    to :class:`TransitionMatrix` unless ``linear=False``; ``"kvaerno5"`` is solved per sample.
+    to :class:`TransitionMatrix` unless ``linear=False``; ``"kvaerno5"`` is solved per sample;
+    ``"rosw"`` is :class:`netpbc.rosenbrock.RosenbrockW` (one step size for the batch).
     """
     from . import linear as lin
     from .reference import Constant
@@ -375,6 +378,10 @@ def from_method(net: Network, method: str = "rk4", plant: str = "model", linear:
         return EffectRK4()
     if method == "exact":
         return Exact()
+    if method == "rosw":
+        from .rosenbrock import RosenbrockW
+
+        return RosenbrockW(rtol, atol)
     if method in ADAPTIVE:
         return Diffrax(diffrax_solver(method), rtol, atol, int(max_steps), per_sample=method == "kvaerno5")
     if linear is None:
