@@ -13,26 +13,38 @@ Hairer & Wanner (Solving ODEs II, Sec. IV.7, eq. (7.25)), one step of ``h`` from
 ``A``, ``Gamma``, ``b``, ``bhat``; :data:`ROS34PW2`). ``f_t`` is taken as 0, which a W-method
 allows (the time column of the augmented system's ``T``).
 
-``T`` here: the *per-agent* Jacobian of the accelerations, obtained by seeding the same local
-coordinate of ALL agents at once (``2 n`` JVPs, one batched evaluation of the field, instead
-of ``2 N n``): agent ``i``'s rows get ``J_ii + sum_k J_ik``, for the Laplacian couplings of the
-laws the decoupled agent's Jacobian. The stiff modes of an arm (a light wrist under the damping
-gain ``K``: rate ``~ K / I_wrist``) are agent-local, so they are treated implicitly; the
-couplings are not stiff. With the mechanical structure ``T_i = [[0, I], [A_i, B_i]]`` the stage
-solve is one ``n x n`` solve per agent and sample::
+``T``: the Jacobian of the closed loop, refreshed once per saved block (``refresh="block"``;
+the W property makes the lag harmless to the order), with the field's time derivative ``f_t``
+(one JVP in ``t``) in the stages' ``gamma_i h f_t`` term. With the mechanical structure
+``T = [[0, I], [A, B]]`` (``A = d a / d q``, ``B = d a / d v`` of the accelerations ``a``) the
+stage solve reduces to half the size::
 
-    (c^2 I - c B_i - A_i) u_v = c r_v + A_i r_q,    u_q = (r_q + u_v) / c,    c = 1 / (h gamma)
+    (c^2 I - c B - A) u_v = c r_v + A r_q,    u_q = (r_q + u_v) / c,    c = 1 / (h gamma)
 
-by an unrolled LU factorisation with partial pivoting (array operations over agents and
-samples, no LAPACK call inside the loop), factored once per step. Edge states (``zeta``,
-the laws that have them) are treated explicitly (``T = 0`` in their rows).
+factored once per step (LAPACK LU of a small dense matrix per sample). Two choices of ``T``:
+
+* ``jacobian="network"`` (default): the exact ``A, B`` of the whole network, ``N n x N n`` per
+  sample, from ``2 N n`` JVPs (one ``vmap``-ed JVP of the field per block);
+* ``jacobian="agent"``: seed the same local coordinate of ALL agents at once (``2 n`` JVPs):
+  agent ``i``'s rows get ``J_ii + sum_k J_ik``, for the laws' Laplacian couplings the decoupled
+  agent's Jacobian, and the solve is ``N`` separate ``n x n`` ones. Cheaper per block, but it
+  misses the couplings' stiff part (under Cor. 1, ``d a_i / d q_k = -M_i^-1 K Delta_ik``, of the
+  size of the wrist's own rate), so the error control takes about twice as many steps on a
+  ring of 7-joint arms (benchmarks/RESULTS.md, stiff_7joint): for networks too large for a
+  dense per-sample solve.
+
+Edge states (``zeta``, the laws that have them) are treated explicitly (``T = 0`` in their
+rows and columns).
 
 Step-size control: an I-controller on the embedded error (RMS over the state of
 ``err / (atol + rtol max(|y|, |y_1|))``, step factor ``0.9 err^(-1/3)`` clipped to
 ``[0.2, 5]``, no growth after a rejection), inside each saved block (the steps end exactly on
-the block's end; the proposed step carries over to the next block). ``per_sample=False``: one
-step size for the whole batch (the largest sample error decides; a sample whose error is not
-finite is left out, and flagged by the guard); ``True``: every sample has its own.
+the block's end; the proposed step carries over to the next block). ``per_sample=True``
+(default): every sample has its own step size (a ``vmap`` of the block's while loop: the loop
+runs as long as the slowest sample, the others masked, so it is as wide as a shared step, and
+a failing sample cannot shrink the others' steps); ``False``: one step size for the whole
+batch (the largest sample error decides; a sample whose error is not finite is left out and
+flagged by the guard, but a finite, badly-scaled sample can exhaust ``max_steps`` for all).
 ``adaptive=False``: fixed steps of the rollout's ``dt`` (order studies; no error control).
 
 Shapes: the rollout's batch-last state ``q, v: (N, n, B)`` (rad, rad/s), ``zeta: (E, n, B)``;
@@ -54,12 +66,12 @@ from .steppers import Stepper, guard
 
 # ---------------------------------------------------------------------- the tableau
 def _transformed(gamma: float, A, Gamma, b, bhat):
-    """``(alpha, a, c, m, e)`` of the transformed form from the published ``A, Gamma, b, bhat``."""
+    """``(alpha, gamma_i, a, c, m, e)`` of the transformed form from the published ``A, Gamma, b, bhat``."""
     A, Gamma, b, bhat = (np.asarray(x, float) for x in (A, Gamma, b, bhat))
     Gi = np.linalg.inv(Gamma)
     a = A @ Gi
     c = np.diag(np.full(len(b), 1.0 / gamma)) - Gi
-    return A.sum(1), a, c, b @ Gi, (b - bhat) @ Gi
+    return A.sum(1), Gamma.sum(1), a, c, b @ Gi, (b - bhat) @ Gi
 
 
 _G = 0.435866521508459  # gamma of ROS34PW2
@@ -73,53 +85,6 @@ ROS34PW2 = dict(
     bhat=[0.37810903145819369, -0.096042292212423178, 0.5, 0.2179332607542295],
     order=3,
 )  #: Rang & Angermann (2005), Table 4.2 (the published Rosenbrock form)
-
-
-# ---------------------------------------------------------------------- small dense algebra
-def lu_factor(rows: list) -> tuple:
-    """LU with partial pivoting of ``n x n`` matrices given as ``n`` rows ``(..., n, B)`` (the
-    matrix index second to last), written out as array operations over the leading and batch
-    axes. Returns ``(U rows, multipliers, pivot choices, inverse pivots)`` for :func:`lu_solve`."""
-    n = len(rows)
-    rows = list(rows)
-    L, picks, inv = {}, [], []
-    for k in range(n):
-        best, pick = rows[k], jnp.zeros(rows[k].shape[:-2] + rows[k].shape[-1:], jnp.int32) + k
-        for i in range(k + 1, n):
-            take = jnp.abs(rows[i][..., k, :]) > jnp.abs(best[..., k, :])
-            best = jnp.where(take[..., None, :], rows[i], best)
-            pick = jnp.where(take, i, pick)
-        old_k = rows[k]
-        rows[k] = best
-        for i in range(k + 1, n):
-            rows[i] = jnp.where((pick == i)[..., None, :], old_k, rows[i])
-        picks.append(pick)
-        inv.append(1.0 / rows[k][..., k, :])
-        for i in range(k + 1, n):
-            L[i, k] = rows[i][..., k, :] * inv[k]
-            rows[i] = rows[i] - L[i, k][..., None, :] * rows[k]
-    return rows, L, picks, inv
-
-
-def lu_solve(fac: tuple, rhs: list) -> list:
-    """Solve with :func:`lu_factor`'s factors; ``rhs``: ``n`` entries ``(..., B)``."""
-    U, L, picks, inv = fac
-    n = len(U)
-    y = list(rhs)
-    for k in range(n):  # the row swaps and the forward elimination, in factorisation order
-        old_k = y[k]
-        y[k] = sum(jnp.where(picks[k] == i, y[i], 0.0) for i in range(k, n))
-        for i in range(k + 1, n):
-            y[i] = jnp.where(picks[k] == i, old_k, y[i])
-        for i in range(k + 1, n):
-            y[i] = y[i] - L[i, k] * y[k]
-    x = [None] * n
-    for i in reversed(range(n)):
-        acc = y[i]
-        for j in range(i + 1, n):
-            acc = acc - U[i][..., j, :] * x[j]
-        x[i] = acc * inv[i]
-    return x
 
 
 # ---------------------------------------------------------------------- the stepper
@@ -148,9 +113,14 @@ class RosenbrockW(Stepper):
         rtol, atol: tolerances (traced: new values reuse the compiled rollout).
         max_steps: step budget (accepted plus rejected) of one saved block; a block that runs
             out flags every sample still in it (status 1).
-        per_sample: one step size per sample (True) or one for the batch (False, default).
-        jacobian: ``"step"`` (default): the W matrix's Jacobian at every step; ``"block"``: once
-            per saved block at its start (a W-method keeps its order with a lagged matrix).
+        per_sample: one step size per sample (True, default: a sample's failure stays its own,
+            and the vmapped loop is as wide as a shared one) or one for the batch (False).
+        jacobian: ``"network"`` (default): ``T`` is the exact Jacobian of the whole network per
+            sample (``2 N n`` JVPs, the stage solve one dense ``N n x N n`` LU per sample);
+            ``"agent"``: the per-agent Jacobian (``2 n`` JVPs, ``N`` solves of ``n x n``), for
+            large networks (see the module docstring for what it misses).
+        refresh: ``"block"`` (default): ``T`` and ``f_t`` once per saved block, at its start (a
+            W-method keeps its order with a lagged matrix); ``"step"``: at every step.
         adaptive: False: fixed steps of ``dt`` (no error control), for order studies.
 
     Differentiable in reverse mode (``jax.grad``: a checkpointed while loop,
@@ -161,14 +131,17 @@ class RosenbrockW(Stepper):
     remat_block: ClassVar[bool] = False  # the checkpointed while loop checkpoints itself
     rtol: Any = 1e-8
     atol: Any = 1e-8
-    max_steps: int = eqx.field(static=True, default=20_000)
-    per_sample: bool = eqx.field(static=True, default=False)
-    jacobian: str = eqx.field(static=True, default="step")
+    max_steps: int = eqx.field(static=True, default=4096)
+    per_sample: bool = eqx.field(static=True, default=True)
+    jacobian: str = eqx.field(static=True, default="network")
+    refresh: str = eqx.field(static=True, default="block")
     adaptive: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
-        if self.jacobian not in ("step", "block"):
-            raise ValueError(f"RosenbrockW(jacobian={self.jacobian!r}): use 'step' or 'block'.")
+        if self.jacobian not in ("network", "agent"):
+            raise ValueError(f"RosenbrockW(jacobian={self.jacobian!r}): use 'network' or 'agent'.")
+        if self.refresh not in ("block", "step"):
+            raise ValueError(f"RosenbrockW(refresh={self.refresh!r}): use 'block' or 'step'.")
         if not (isinstance(self.max_steps, (int, np.integer)) and self.max_steps >= 1):
             raise ValueError(f"RosenbrockW(max_steps={self.max_steps!r}): give a positive integer.")
 
@@ -190,50 +163,77 @@ class RosenbrockW(Stepper):
         tab = self.tableau
         return _transformed(tab["gamma"], tab["A"], tab["Gamma"], tab["b"], tab["bhat"])
 
-    def block_jacobian(self, net: Network, t, x: State):
-        """The per-agent Jacobian of the accelerations, ``(A, B)``: ``A[i][:, a, :, s]`` =
-        ``sum_k d a_(i,a) / d q_(k,b)`` as rows ``A[a]: (N, n, B)`` over ``b`` (likewise ``B``
-        for ``v``), from ``2 n`` JVPs with the same coordinate of all agents seeded."""
-        n = x.q.shape[1]
+    def _jacobian(self, net: Network, t, x: State):
+        """``(A, B)``, the Jacobians of the accelerations in ``q`` and ``v`` as batches of
+        matrices: ``"network"``: ``(B, Nn, Nn)`` per sample (``2 N n`` JVPs, one seed per
+        coordinate); ``"agent"``: ``(N, B, n, n)``, agent ``i``'s ``sum_k d a_i / d q_k`` (``2 n``
+        JVPs, the same coordinate of all agents seeded at once). One ``vmap`` over the seeds of
+        one JVP of the field (the primal is evaluated once)."""
+        N, n, Bs = x.q.shape
         accel = lambda q, v: net.vector_field(t, State(q, v, x.zeta))[0].v  # noqa: E731
-        eye = jnp.eye(n, dtype=x.q.dtype)
-        seeds = jnp.broadcast_to(eye[:, None, :, None], (n,) + x.q.shape)  # (n_b, N, n, B)
+        if self.jacobian == "network":
+            eye = jnp.eye(N * n, dtype=x.q.dtype).reshape(N * n, N, n, 1)
+        else:
+            eye = jnp.broadcast_to(jnp.eye(n, dtype=x.q.dtype)[:, None, :, None], (n, N, n, 1))
+        seeds = jnp.broadcast_to(eye, eye.shape[:-1] + (Bs,))
         zero = jnp.zeros_like(seeds)
-        tq = jnp.concatenate([seeds, zero])
-        tv = jnp.concatenate([zero, seeds])
-        cols = jax.vmap(lambda a, b: jax.jvp(accel, (x.q, x.v), (a, b))[1])(tq, tv)  # (2n, N, n_a, B)
-        Aq = jnp.moveaxis(cols[:n], 0, 2)  # (N, n_a, n_b, B)
-        Bv = jnp.moveaxis(cols[n:], 0, 2)
-        return Aq, Bv
+        cols = jax.vmap(lambda a, b: jax.jvp(accel, (x.q, x.v), (a, b))[1])(
+            jnp.concatenate([seeds, zero]), jnp.concatenate([zero, seeds]))  # (2m, N, n, B)
+        m = seeds.shape[0]
+        if self.jacobian == "network":
+            cols = cols.reshape(2 * m, N * n, Bs)
+            to_mat = lambda c: jnp.transpose(c, (2, 1, 0))  # noqa: E731  (col, row, B) -> (B, row, col)
+        else:
+            to_mat = lambda c: jnp.transpose(c, (1, 3, 2, 0))  # noqa: E731  (col, N, row, B) -> (N, B, row, col)
+        return to_mat(cols[:m]), to_mat(cols[m:])
+
+    def _vec(self, y):
+        """``(N, n, B)`` to the matrices' vector layout."""
+        N, n, Bs = y.shape
+        return y.reshape(N * n, Bs).T if self.jacobian == "network" else jnp.transpose(y, (0, 2, 1))
+
+    def _unvec(self, u, shape):
+        N, n, Bs = shape
+        return u.T.reshape(N, n, Bs) if self.jacobian == "network" else jnp.transpose(u, (0, 2, 1))
+
+    def linearize(self, net: Network, t, x: State):
+        """``(A, B, f_t)``: the W matrix's Jacobians (:meth:`_jacobian`) and the field's time
+        derivative ``f_t`` (a :class:`State`, one JVP in ``t``: the reference's rate enters the
+        stiff rows, so it is kept rather than set to 0)."""
+        Aq, Bv = self._jacobian(net, t, x)
+        t = jnp.asarray(t, x.q.dtype)
+        ft = jax.tree_util.tree_map(jnp.asarray, jax.jvp(lambda s: net.vector_field(s, x)[0], (t,), (jnp.ones_like(t),))[1])
+        return Aq, Bv, ft
 
     def _w_factor(self, Aq, Bv, c):
-        """Factor ``c^2 I - c B - A`` per agent and sample; ``c``: scalar or ``(B,)``."""
-        n = Aq.shape[1]
-        eye = jnp.eye(n, dtype=Aq.dtype)[None, :, :, None]
-        Mw = (c * c) * eye - c * Bv - Aq
-        return lu_factor([Mw[:, a] for a in range(n)])
+        """LU factors of ``c^2 I - c B - A`` (a batch of small dense matrices)."""
+        m = Aq.shape[-1]
+        return jax.scipy.linalg.lu_factor((c * c) * jnp.eye(m, dtype=Aq.dtype) - c * Bv - Aq)
 
     def _w_solve(self, fac, Aq, c, r: State) -> State:
-        n = Aq.shape[1]
-        Ar = sum(Aq[:, :, b] * r.q[:, None, b] for b in range(n))  # (N, n, B)
-        rhs = c * r.v + Ar
-        uv = jnp.stack(lu_solve(fac, [rhs[:, a] for a in range(n)]), axis=1)
-        uq = (r.q + uv) / c
-        uz = None if r.zeta is None else r.zeta / c
-        return State(uq, uv, uz)
+        """The stage solve ``(I / (h gamma) - T) u = r`` in the mechanical reduction."""
+        rq = self._vec(r.q)
+        rhs = c * self._vec(r.v) + jnp.einsum("...ij,...j->...i", Aq, rq)
+        lu, piv = fac
+        lead = lu.shape[:-2]
+        solve = lambda l, p, y: jax.scipy.linalg.lu_solve((l, p), y)  # noqa: E731
+        for _ in lead:
+            solve = jax.vmap(solve)
+        uv = self._unvec(solve(lu, piv, rhs), r.q.shape)
+        return State((r.q + uv) / c, uv, None if r.zeta is None else r.zeta / c)
 
     def _step(self, net, t, x: State, h, jac):
         """One step of ``h`` (scalar or ``(B,)``): ``(x_1, err)``."""
-        alpha, a, cc, m, e = self._coefficients()
+        alpha, gsum, a, cc, m, e = self._coefficients()
         gamma = self.tableau["gamma"]
-        Aq, Bv = jac if jac is not None else self.block_jacobian(net, t, x)
+        Aq, Bv, ft = jac if jac is not None else self.linearize(net, t, x)
         c = 1.0 / (h * gamma)
         fac = self._w_factor(Aq, Bv, c)
         us = []
         for i in range(len(m)):
             xi = _combine(x, a[i, :i], us)
             fi = net.vector_field(t + alpha[i] * h, xi)[0]
-            ri = fi
+            ri = _tree(lambda f, d, g=gsum[i]: f + (g * h) * d, fi, ft)
             for j in range(i):
                 if cc[i, j] != 0.0:
                     ri = _tree(lambda r, u, cij=cc[i, j]: r + (cij / h) * u, ri, us[j])
@@ -270,7 +270,7 @@ class RosenbrockW(Stepper):
 
         span = t1 - t0
         order = self.tableau["order"]
-        jac0 = self.block_jacobian(net, t0, x) if self.jacobian == "block" else None
+        jac0 = None if self.refresh == "step" else self.linearize(net, t0, x)
 
         def cond(carry):
             t, _, _, steps, ok = carry
