@@ -59,26 +59,28 @@ def light_wrist_xml(mass: float, armature: float) -> str:
     return re.sub(r"<!--.*?-->", "", xml, flags=re.S)
 
 
+def arm_xml(args):
+    """The MJCF text of the arm: ``--arm iiwa14|xarm7`` (benchmarks/rigid_body.py), ``--xml PATH``
+    or the light-wrist three-link arm."""
+    if args.arm:
+        import sys
+
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+        import rigid_body
+
+        return {"iiwa14": rigid_body.iiwa14, "xarm7": rigid_body.xarm7, "panda_noarm":
+                lambda: rigid_body._chain("panda_noarm", rigid_body.panda_links(), armature=0)}[args.arm]()
+    return Path(args.xml) if args.xml else light_wrist_xml(args.wrist_mass, args.wrist_armature)
+
+
 def build(args):
-    model = npc.models.from_mjcf(Path(args.xml) if args.xml else light_wrist_xml(args.wrist_mass, args.wrist_armature))
+    model = npc.models.from_mjcf(arm_xml(args))
     law = npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=args.K)
     net = npc.Network(npc.Graph.ring(args.agents), model, law, npc.reference.Sinusoid(0.3, 1.0))
     rng = np.random.default_rng(0)
     q0 = rng.uniform(-0.5, 0.5, (args.agents, model.dim))
     v0 = rng.uniform(-0.3, 0.3, (args.agents, model.dim))
     return net, q0, v0
-
-
-def timed(fn, repeats):
-    t = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    first = time.perf_counter() - t
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return out, best, first - best
 
 
 def main(argv=None):
@@ -90,14 +92,18 @@ def main(argv=None):
     ap.add_argument("--wrist-mass", type=float, default=0.01)
     ap.add_argument("--wrist-armature", type=float, default=1e-5)
     ap.add_argument("--xml", default=None)
-    ap.add_argument("--tols", default="1e-6,1e-8")
-    ap.add_argument("--methods", default="kvaerno5",
+    ap.add_argument("--arm", default=None, choices=["iiwa14", "xarm7", "panda_noarm"],
+                    help="a 7-joint arm of benchmarks/rigid_body.py instead of --xml")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds of the main rows")
+    ap.add_argument("--context", default="",
+                    help="comma-separated method:tol rows timed once after the rounds (e.g. kvaerno5:1e-8,tsit5:1e-10)")
+    ap.add_argument("--tols", default="1e-9,3e-10,1e-10")
+    ap.add_argument("--methods", default="rosw",
                     help="comma-separated adaptive methods (simulate(method=...)), each run at every --tols")
-    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (stiff block)")
     args = ap.parse_args(argv)
-    res = {"args": vars(args)}
+    res = {"args": vars(args), "argv": list(argv) if argv is not None else __import__("sys").argv[1:]}
     t = time.perf_counter()
     net, q0, v0 = build(args)
     res["build_s"] = time.perf_counter() - t
@@ -130,23 +136,48 @@ def main(argv=None):
         Z = np.concatenate([np.asarray(tr.q).reshape(len(ts), -1), np.asarray(tr.v).reshape(len(ts), -1)], axis=1)
         return float(np.abs(Z - Zref).max())
 
-    rows = []
     dt = min(1e-4, 0.5 * limit)
     steps = int(round(args.t_final / dt))
     dt = args.t_final / steps
     every = int(round(args.save / dt))
-    tr, wall, comp = timed(lambda: npc.simulate(net, q0, v0, dt=dt, num_steps=every * n_saves, save_every=every,
-                                                check_dt="off"), args.repeats)
-    rows.append({"method": f"rk4 dt={dt:.3g}", "error": err(tr), "wall_s": wall, "compile_s": comp})
-    print(rows[-1], flush=True)
+    runs = {f"rk4 dt={dt:.3g}": lambda: npc.simulate(net, q0, v0, dt=dt, num_steps=every * n_saves, save_every=every,
+                                                       check_dt="off")}
     for method in args.methods.split(","):
         for tol in [float(x) for x in args.tols.split(",")]:
-            tr, wall, comp = timed(lambda tol=tol, method=method: npc.simulate(
-                net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=method, rtol=tol, atol=tol),
-                args.repeats)
-            rows.append({"method": f"{method} tol={tol:g}", "error": err(tr), "wall_s": wall, "compile_s": comp,
-                         "status": int(np.asarray(tr.status))})
-            print(rows[-1], flush=True)
+            runs[f"{method} tol={tol:g}"] = lambda tol=tol, method=method: npc.simulate(
+                net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=method, rtol=tol, atol=tol)
+    rows = {}
+    for name, fn in runs.items():  # first calls: compile (a later tolerance reuses the program)
+        t = time.perf_counter()
+        tr = jax.block_until_ready(fn())
+        rows[name] = {"method": name, "first_s": time.perf_counter() - t, "error": err(tr),
+                      "status": int(np.asarray(tr.status)), "walls": []}
+        print(name, "first call", rows[name]["first_s"], "error", rows[name]["error"], flush=True)
+    for r in range(args.rounds):  # interleaved rounds: every method once per round
+        for name, fn in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            rows[name]["walls"].append(time.perf_counter() - t)
+        print("round", r, {k: round(v["walls"][-1], 3) for k, v in rows.items()}, flush=True)
+    for row in rows.values():
+        w = np.asarray(row["walls"])
+        row.update(wall_s=float(np.median(w)), wall_min=float(w.min()), wall_max=float(w.max()),
+                   compile_s=row["first_s"] - float(np.median(w)))
+    for spec in [c for c in args.context.split(",") if c]:
+        method, tol = spec.split(":")
+        fn = lambda method=method, tol=float(tol): npc.simulate(  # noqa: E731
+            net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=method, rtol=tol, atol=tol)
+        t = time.perf_counter()
+        tr = jax.block_until_ready(fn())
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        wall = time.perf_counter() - t
+        name = f"{method} tol={float(tol):g}"
+        rows[name] = {"method": name, "error": err(tr), "wall_s": wall, "wall_min": wall, "wall_max": wall,
+                      "compile_s": first - wall, "status": int(np.asarray(tr.status)), "walls": [wall], "context": True}
+        print(rows[name], flush=True)
+    rows = list(rows.values())
     res["rows"] = rows
     if args.write:
         write_block(res)
@@ -158,21 +189,25 @@ def main(argv=None):
 def write_block(res):
     a = res["args"]
     c = res["check_dt"]
-    arm = a["xml"] or f"three_link_arm.xml, wrist {a['wrist_mass']:g} kg, armature {a['wrist_armature']:g}"
-    lines = [f"Written by `benchmarks/stiff.py` ({time.strftime('%Y-%m-%d')}): ring of {a['agents']} arms ({arm}), "
-             f"Cor. 1 (K = {a['K']:g}), {a['t_final']:g} s, one initial condition, outputs every {a['save']:g} s. "
-             f"check_dt: RK4 limit {c['limit_s']:.3g} s (fastest rate {c['rate']:.3g} 1/s), {c['wall_s']:.1f} s "
-             f"including its compile (state size {c['state_size']}). Reference: Radau, rtol = atol = 1e-12.", "",
-             "| method | max error vs Radau | wall (s) | compile (s) |", "|---|---|---|---|"]
-    for r in res["rows"]:
-        comp = f"{r['compile_s']:.1f}" if r["compile_s"] > 0.5 else "reused (tolerances are traced)"
-        lines.append(f"| {r['method']} | {r['error']:.2e} | {r['wall_s']:.3f} | {comp} |")
+    arm = a["arm"] or a["xml"] or f"three_link_arm.xml, wrist {a['wrist_mass']:g} kg, armature {a['wrist_armature']:g}"
     import sys
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import _bench as bench
 
-    bench.write_section("stiff", "\n".join(lines))
+    lines = [f"`python benchmarks/stiff.py {' '.join(res.get('argv', []))}` ({bench.machine()}): ring of {a['agents']} "
+             f"arms ({arm}), Cor. 1 (Pi = 3.5, Delta = 1, K = {a['K']:g}), {a['t_final']:g} s, one initial condition, "
+             f"outputs every {a['save']:g} s. check_dt: RK4 limit {c['limit_s']:.3g} s (fastest rate {c['rate']:.3g} 1/s), "
+             f"{c['wall_s']:.1f} s including its compile (state size {c['state_size']}). Error: max over the saved "
+             f"points and states against Radau, rtol = atol = 1e-12 ({res['reference']['wall_s']:.0f} s). Wall: median "
+             f"of {a['rounds']} interleaved rounds (min-max), compile excluded; context rows timed once.", "",
+             "| method | max error vs Radau | wall (s) | min-max (s) | compile (s) | status |", "|---|---:|---:|---:|---:|---:|"]
+    for r in res["rows"]:
+        comp = f"{r['compile_s']:.1f}" if r["compile_s"] > 0.5 else "reused (tolerances are traced)"
+        lines.append(f"| {r['method']}{' (context)' if r.get('context') else ''} | {r['error']:.2e} | {r['wall_s']:.3f} | "
+                     f"{r['wall_min']:.3f}-{r['wall_max']:.3f} | {comp} | {r['status']} |")
+    bench.write_section(f"stiff_{a['arm']}" if a["arm"] else "stiff", "\n".join(lines))
+
 
 if __name__ == "__main__":
     main()
