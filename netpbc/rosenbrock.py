@@ -36,7 +36,14 @@ factored once per step (LAPACK LU of a small dense matrix per sample). Two choic
 Edge states (``zeta``, the laws that have them) are treated explicitly (``T = 0`` in their
 rows and columns).
 
-Step-size control: an I-controller on the embedded error (RMS over the state of
+Error estimate: the embedded difference filtered as in RADAU5 (Hairer & Wanner, Sec. IV.8):
+``(I - h gamma T)^-1 err`` (one more stage solve). Unfiltered, the embedded method's
+``Rhat(-inf) = 0.478`` (against ``R(-inf) = 0`` for the L-stable main method) makes the estimate
+of a decaying stiff mode about 0.48 of its amplitude whatever the step, so the decay of a light
+wrist's transient would be resolved to the tolerance at steps of ``~ tol^(1/4) / |lambda|``;
+filtered, it is ``~ 1 / (gamma |h lambda|)`` times that, close to the true error (``R(z) - e^z``).
+
+Step-size control: an I-controller on that error (RMS over the state of
 ``err / (atol + rtol max(|y|, |y_1|))``, step factor ``0.9 err^(-1/3)`` clipped to
 ``[0.2, 5]``, no growth after a rejection), inside each saved block (the steps end exactly on
 the block's end; the proposed step carries over to the next block). ``per_sample=True``
@@ -122,6 +129,8 @@ class RosenbrockW(Stepper):
         refresh: ``"block"`` (default): ``T`` and ``f_t`` once per saved block, at its start (a
             W-method keeps its order with a lagged matrix); ``"step"``: at every step.
         adaptive: False: fixed steps of ``dt`` (no error control), for order studies.
+        filter_error: True (default): the error estimate is ``(I - h gamma T)^-1 err``
+            (module docstring); False: the raw embedded difference.
 
     Differentiable in reverse mode (``jax.grad``: a checkpointed while loop,
     ``equinox.internal.while_loop``) and ``vmap``-able; forward mode (``jax.jvp``) only with
@@ -131,11 +140,12 @@ class RosenbrockW(Stepper):
     remat_block: ClassVar[bool] = False  # the checkpointed while loop checkpoints itself
     rtol: Any = 1e-8
     atol: Any = 1e-8
-    max_steps: int = eqx.field(static=True, default=4096)
+    max_steps: int = eqx.field(static=True, default=16384)
     per_sample: bool = eqx.field(static=True, default=True)
     jacobian: str = eqx.field(static=True, default="network")
     refresh: str = eqx.field(static=True, default="block")
     adaptive: bool = eqx.field(static=True, default=True)
+    filter_error: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if self.jacobian not in ("network", "agent"):
@@ -240,6 +250,8 @@ class RosenbrockW(Stepper):
             us.append(self._w_solve(fac, Aq, c, ri))
         x1 = _combine(x, m, us)
         err = _combine(_tree(jnp.zeros_like, x), e, us)
+        if self.filter_error:  # (I - h gamma T)^-1 err = c (I / (h gamma) - T)^-1 err
+            err = _tree(lambda u: c * u, self._w_solve(fac, Aq, c, err))
         return x1, err
 
     def _error_norm(self, x, x1, err):

@@ -246,6 +246,10 @@ def simulate(
               shared solve, the batch is solved again sample by sample.
             * ``"kvaerno5"``: the implicit (L-stable ESDIRK) diffrax solver, per sample: stiff
               arms (light, stiffly-gained wrists) at a step set by accuracy, not stability.
+            * ``"rosw"``: :class:`~netpbc.rosenbrock.RosenbrockW`, an adaptive linearly-implicit
+              Rosenbrock-W method (ROS34PW2, order 3, L-stable) with the network's Jacobian
+              refreshed once per saved block, per-sample step control: stiff arms for less than
+              RK4 costs at its step limit (benchmarks/RESULTS.md, stiff_iiwa14).
         plant: ``"model"``: the agents follow the model's ``M``, ``C``, ``g``;
             ``"mjx"``: MuJoCo MJX steps the physics of an MJCF model (:mod:`netpbc.plants`;
             the stepper :class:`~netpbc.steppers.Plant`).
@@ -342,7 +346,7 @@ def simulate(
             msg = (
                 f"dt = {float(dt):g} s is outside RK4's stability region for this closed loop (fastest "
                 f"linearized rate {rate:.4g} 1/s); the largest stable dt is about {limit:.4g} s. "
-                "Use a smaller dt, lower the gains, a stiff method (method='kvaerno5'), or pass check_dt='off'."
+                "Use a smaller dt, lower the gains, a stiff method (method='rosw'), or pass check_dt='off'."
             )
             if check_dt == "raise":
                 raise ValueError(msg)
