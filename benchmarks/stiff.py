@@ -1,28 +1,32 @@
-"""Stiff wrists: the implicit stepper against RK4 at equal accuracy, and check_dt at robot scale
+"""Stiff wrists: the Rosenbrock-W stepper against RK4 at equal accuracy, and check_dt at robot scale
 (issue 11, item 6).
 
 Problem: a ring of ``--agents`` arms under Slotine-Li sync (Cor. 1: Pi = 3.5, Delta = 1, K), one
-initial condition, float64, ``--t-final`` seconds. The arm is ``examples/three_link_arm.xml``
-with a very light wrist (mass ``--wrist-mass`` kg, inertia scaled with it, armature
-``--wrist-armature``), which puts a fast mode ``|lambda| ~ K / m_wrist`` into the closed loop as
-the wrists of real 7-joint arms do (RK4's step limit 2e-4 s for an iiwa14, 3e-5 s for an xarm7).
-``--xml PATH`` takes any MJCF arm instead (e.g. a 7-joint arm once the recursive kernel lands:
-``--xml iiwa14.xml --agents 6 --t-final 10``), with its own wrist.
+initial condition, float64, ``--t-final`` seconds. The arm: ``--arm iiwa14`` or ``--arm xarm7``
+(7-joint arms with the link inertials of mujoco_menagerie's ``kuka_iiwa_14/iiwa14.xml`` and
+``ufactory_xarm7/xarm7.xml``, embedded in benchmarks/rigid_body.py, no armature: RK4 step
+limits 2.1e-4 s and 3.2e-5 s at K = 12), ``--arm panda_noarm``, ``--xml PATH``, or by default
+``examples/three_link_arm.xml`` with a very light wrist (mass ``--wrist-mass`` kg, inertia
+scaled with it, armature ``--wrist-armature``).
 
-Measured, each in this process (compile excluded, best of ``--repeats``; compile reported):
+Measured, in this process:
 
 * ``check_dt``: :func:`netpbc.stability.max_stable_dt` at the equilibrium and the IC (the limit
   and the fastest rate), wall time including its compile;
 * the reference: ``scipy.integrate.solve_ivp(method="Radau", rtol=atol=1e-12)`` of netpbc's
   own vector field (jitted; its Jacobian by ``jax.jacfwd``) at the saved times;
-* RK4 at ``dt = 1e-4`` (or half the stability limit when that is smaller), and
-  ``method="kvaerno5"`` (diffrax's L-stable ESDIRK, per sample) at ``rtol = atol`` from
-  ``--tols``: max error against the reference over the saved points, and wall time.
+* main rows, timed in ``--rounds`` interleaved rounds (every row once per round; median and
+  min-max reported, compile = first call minus the median): RK4 at ``dt = 1e-4`` (or half the
+  stability limit when that is smaller) and every ``--methods`` x ``--tols`` (default
+  ``method="rosw"``, :class:`netpbc.rosenbrock.RosenbrockW`): max error against the reference
+  over the saved points and states;
+* context rows (``--context method:tol,...``, e.g. ``kvaerno5:1e-8,tsit5:1e-10``), timed once.
 
-Target: Kvaerno5 reaches RK4-at-1e-4's error for less than RK4-at-1e-4's time.
+Target: the stiff method reaches RK4's error for less than RK4's time (compile excluded).
 
-    python benchmarks/stiff.py                      # 3 three-link arms, 1 s, ~2 min
-    python benchmarks/stiff.py --agents 6 --t-final 10 --xml path/to/7dof.xml
+    python benchmarks/stiff.py                      # 3 three-link arms, 1 s
+    python benchmarks/stiff.py --arm iiwa14 --agents 6 --t-final 1 --tols 3e-10,2e-10 \
+        --context kvaerno5:1e-8,tsit5:1e-10 --write   # the stiff_iiwa14 block of RESULTS.md
 """
 
 from __future__ import annotations
@@ -136,10 +140,9 @@ def main(argv=None):
         Z = np.concatenate([np.asarray(tr.q).reshape(len(ts), -1), np.asarray(tr.v).reshape(len(ts), -1)], axis=1)
         return float(np.abs(Z - Zref).max())
 
-    dt = min(1e-4, 0.5 * limit)
-    steps = int(round(args.t_final / dt))
-    dt = args.t_final / steps
-    every = int(round(args.save / dt))
+    # a whole number of steps per output: RK4's saved times are exactly the reference's
+    every = int(np.ceil(args.save / min(1e-4, 0.5 * limit) - 1e-9))
+    dt = args.save / every
     runs = {f"rk4 dt={dt:.3g}": lambda: npc.simulate(net, q0, v0, dt=dt, num_steps=every * n_saves, save_every=every,
                                                        check_dt="off")}
     for method in args.methods.split(","):

@@ -118,8 +118,9 @@ class RosenbrockW(Stepper):
 
     Attributes:
         rtol, atol: tolerances (traced: new values reuse the compiled rollout).
-        max_steps: step budget (accepted plus rejected) of one saved block; a block that runs
-            out flags every sample still in it (status 1).
+        max_steps: step budget (accepted plus rejected) of the whole rollout, as for
+            :class:`~netpbc.steppers.Diffrax` (checked after each block; a block itself may take
+            up to ``max_steps``); a sample that runs out is flagged (status 1).
         per_sample: one step size per sample (True, default: a sample's failure stays its own,
             and the vmapped loop is as wide as a shared one) or one for the batch (False).
         jacobian: ``"network"`` (default): ``T`` is the exact Jacobian of the whole network per
@@ -140,7 +141,7 @@ class RosenbrockW(Stepper):
     remat_block: ClassVar[bool] = False  # the checkpointed while loop checkpoints itself
     rtol: Any = 1e-8
     atol: Any = 1e-8
-    max_steps: int = eqx.field(static=True, default=16384)
+    max_steps: int = eqx.field(static=True, default=100_000)
     per_sample: bool = eqx.field(static=True, default=True)
     jacobian: str = eqx.field(static=True, default="network")
     refresh: str = eqx.field(static=True, default="block")
@@ -329,7 +330,8 @@ class RosenbrockW(Stepper):
 
     # -------------------------------------------------------------- the contract
     def init(self, net, x0, t0, dt, block):
-        """``aux = (h, steps)``: the proposed step (s; ``(B,)`` per sample) and the steps taken."""
+        """``aux = (h, steps)``: the proposed step (s) and the steps taken so far (accepted and
+        rejected), each ``(B,)`` per sample (``per_sample=True``) or scalars."""
         h_block = block * dt
         if not self.adaptive:
             return (jnp.asarray(dt), jnp.zeros((), jnp.int32))
@@ -337,7 +339,7 @@ class RosenbrockW(Stepper):
             h = self._per_sample(lambda x: self._initial_step(net, t0, x, h_block), x0)
         else:
             h = self._initial_step(net, t0, x0, h_block)
-        return (h, jnp.zeros((), jnp.int32))
+        return (h, jnp.zeros(jnp.shape(h), jnp.int32))
 
     def advance(self, net, aux, t, x, dt, block, status, tfail):
         h, used = aux
@@ -348,10 +350,10 @@ class RosenbrockW(Stepper):
             return x_new, None, (h, used + block), status, tfail
         if self.per_sample:
             x1, h, steps, ok = self._per_sample(lambda xx, hh: self._solve_block(net, t, t1, xx, hh), x, h)
-            x1 = _tree(lambda a: jnp.moveaxis(a, 0, -1)[..., 0, :], x1)
-            steps = jnp.max(steps)
+            x1 = _tree(lambda a: jnp.moveaxis(a, 0, -1)[..., 0, :], x1)  # steps: (B,)
         else:
             x1, h, steps, ok = self._solve_block(net, t, t1, x, h)
             ok = jnp.broadcast_to(ok, status.shape)
-        x_new, status, tfail = guard(t, block * dt, x, x1, status, tfail, ~ok)
-        return x_new, None, (h, used + steps), status, tfail
+        used = used + steps
+        x_new, status, tfail = guard(t, block * dt, x, x1, status, tfail, ~ok | (used > self.max_steps))
+        return x_new, None, (h, used), status, tfail

@@ -381,7 +381,7 @@ def from_method(net: Network, method: str = "rk4", plant: str = "model", linear:
     if method == "rosw":
         from .rosenbrock import RosenbrockW
 
-        return RosenbrockW(rtol, atol)
+        return RosenbrockW(rtol, atol, int(max_steps))
     if method in ADAPTIVE:
         return Diffrax(diffrax_solver(method), rtol, atol, int(max_steps), per_sample=method == "kvaerno5")
     if linear is None:

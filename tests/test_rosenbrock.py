@@ -119,7 +119,7 @@ def test_rosw_matches_radau_on_a_stiff_arm_ring_and_cost_does_not_grow_with_stif
             Z = np.concatenate([np.asarray(xs.q[..., b]).reshape(BLOCKS - 1, -1),
                                 np.asarray(xs.v[..., b]).reshape(BLOCKS - 1, -1)], axis=1)
             np.testing.assert_allclose(Z, _radau(qb[b], vb[b], arm)[:-1], rtol=0, atol=1e-8)
-        steps.append(int(used))
+        steps.append(int(np.max(used)))
     assert steps[1] < 1.5 * steps[0], steps
 
 
