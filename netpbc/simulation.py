@@ -249,7 +249,7 @@ def simulate(
             * ``"rosw"``: :class:`~netpbc.rosenbrock.RosenbrockW`, an adaptive linearly-implicit
               Rosenbrock-W method (ROS34PW2, order 3, L-stable) with the network's Jacobian
               refreshed once per saved block, per-sample step control: stiff arms for less than
-              RK4 costs at its step limit (benchmarks/RESULTS.md, stiff_iiwa14).
+              RK4 costs at its step limit (benchmarks/RESULTS.md, stiff_xarm7).
         plant: ``"model"``: the agents follow the model's ``M``, ``C``, ``g``;
             ``"mjx"``: MuJoCo MJX steps the physics of an MJCF model (:mod:`netpbc.plants`;
             the stepper :class:`~netpbc.steppers.Plant`).
