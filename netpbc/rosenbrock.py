@@ -1,4 +1,4 @@
-"""A linearly-implicit Rosenbrock-W stepper for stiff arms, with a cheap per-agent W matrix.
+"""A linearly-implicit Rosenbrock-W stepper for stiff arms (``method="rosw"``).
 
 Method: ROS34PW2 of Rang & Angermann (2005), "New Rosenbrock W-methods of order 3 for partial
 differential algebraic equations of index 1", BIT 45, 761-787 (Table 4.2): four stages, order 3
@@ -7,15 +7,16 @@ order 3 for any matrix ``T`` in place of the Jacobian ``f_y``. In the transforme
 Hairer & Wanner (Solving ODEs II, Sec. IV.7, eq. (7.25)), one step of ``h`` from ``(t, y)``::
 
     (I / (h gamma) - T) u_i = f(t + alpha_i h, y + sum_{j<i} a_ij u_j) + sum_{j<i} (c_ij / h) u_j
+                              + gamma_i h f_t
     y_1 = y + sum_i m_i u_i,        err = sum_i (m_i - mhat_i) u_i
 
 (``a = A Gamma^-1``, ``C = diag(1/gamma) - Gamma^-1``, ``m = b Gamma^-1`` from the published
-``A``, ``Gamma``, ``b``, ``bhat``; :data:`ROS34PW2`). ``f_t`` is taken as 0, which a W-method
-allows (the time column of the augmented system's ``T``).
+``A``, ``Gamma``, ``b``, ``bhat``; ``gamma_i`` the row sums of ``Gamma``; :data:`ROS34PW2`).
 
 ``T``: the Jacobian of the closed loop, refreshed once per saved block (``refresh="block"``;
 the W property makes the lag harmless to the order), with the field's time derivative ``f_t``
-(one JVP in ``t``) in the stages' ``gamma_i h f_t`` term. With the mechanical structure
+(one JVP in ``t``; a W-method would allow 0, but the reference's rate enters the stiff rows
+through ``K``, and leaving it out cost a third more steps). With the mechanical structure
 ``T = [[0, I], [A, B]]`` (``A = d a / d q``, ``B = d a / d v`` of the accelerations ``a``) the
 stage solve reduces to half the size::
 
@@ -42,6 +43,8 @@ Error estimate: the embedded difference filtered as in RADAU5 (Hairer & Wanner, 
 of a decaying stiff mode about 0.48 of its amplitude whatever the step, so the decay of a light
 wrist's transient would be resolved to the tolerance at steps of ``~ tol^(1/4) / |lambda|``;
 filtered, it is ``~ 1 / (gamma |h lambda|)`` times that, close to the true error (``R(z) - e^z``).
+(On the iiwa14-like ring the steps are set by the non-stiff motion, and the filter saves a few
+per cent of them.)
 
 Step-size control: an I-controller on that error (RMS over the state of
 ``err / (atol + rtol max(|y|, |y_1|))``, step factor ``0.9 err^(-1/3)`` clipped to
