@@ -141,14 +141,15 @@ def test_divergent_sample_is_flagged_and_the_other_is_untouched(ring):
 
 # ---------------------------------------------------------------------- jit and grad
 def test_grad_through_adaptive_rosw_equals_central_differences():
-    """jax.jit(jax.grad) of sum q(T)^2 w.r.t. K through method="rosw" (a checkpointed while
-    loop inside each saved block) equals central differences of the plain cost; the jitted
-    value equals the plain one."""
+    """jax.jit(jax.grad) of sum q(T)^2 w.r.t. K through the adaptive stepper (a checkpointed
+    while loop inside each saved block; the shared-step variant, the other tests run per
+    sample) equals central differences of the plain cost; the jitted value equals the plain one."""
     net = point_mass_ring()
     q0 = np.array([[0.5], [-0.2], [0.1]])
 
     def cost(K):
-        tr = npc.simulate(net.replace(K=K), q0, None, dt=0.1, num_steps=3, method="rosw", rtol=1e-11, atol=1e-11)
+        tr = npc.simulate(net.replace(K=K), q0, None, dt=0.1, num_steps=3,
+                          method=RosenbrockW(1e-11, 1e-11, per_sample=False))
         return jnp.sum(tr.q[-1] ** 2)
 
     val, g = jax.jit(jax.value_and_grad(cost))(2.0)
