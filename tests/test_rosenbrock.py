@@ -5,7 +5,7 @@ of the fixed-step method, with the exact and with the per-agent W matrix); a tig
 ``solve_ivp(Radau)`` of the independent numpy network of tests/_reference.py (a ring of
 two-link arms with light wrists, as in tests/test_stiff.py); central finite differences for a
 gradient. One compiled rollout of the arm ring serves the accuracy, stiffness and divergence
-tests (wrist masses, initial states and tolerances are traced).
+checks (wrist masses and initial states are traced).
 """
 
 from __future__ import annotations
@@ -103,10 +103,11 @@ def _radau(q0, v0, arm=ARM):
     return ref.y.T
 
 
-def test_rosw_matches_radau_on_a_stiff_arm_ring_and_cost_does_not_grow_with_stiffness(ring):
+def test_rosw_matches_radau_on_a_stiff_arm_ring_cost_does_not_grow_and_divergence_is_flagged(ring):
     """rtol = atol = 1e-10, outputs every 0.05 s (about 100 RK4 step limits): both samples agree
     with Radau (1e-12) to 1e-8; ten times lighter wrists (ten times the fastest rate, a tenth of
-    RK4's step limit) take less than 1.5 times the steps, and agree with Radau as well."""
+    RK4's step limit) take less than 1.5 times the steps, and agree with Radau as well; a
+    divergent sample is flagged and leaves the other untouched."""
     net, qb, vb = ring
     st = RosenbrockW(1e-10, 1e-10)
     steps = []
@@ -120,16 +121,11 @@ def test_rosw_matches_radau_on_a_stiff_arm_ring_and_cost_does_not_grow_with_stif
                                 np.asarray(xs.v[..., b]).reshape(BLOCKS - 1, -1)], axis=1)
             np.testing.assert_allclose(Z, _radau(qb[b], vb[b], arm)[:-1], rtol=0, atol=1e-8)
         steps.append(int(np.max(used)))
+        if factor == 1.0:
+            clean = xs
     assert steps[1] < 1.5 * steps[0], steps
-
-
-def test_divergent_sample_is_flagged_and_the_other_is_untouched(ring):
-    """One sample started at 1e8 rad/s is flagged (status != 0) and frozen; the other sample's
-    states equal those of the run without it (per-sample step control)."""
-    net, qb, vb = ring
-    st = RosenbrockW(1e-10, 1e-10)
-    x0, _ = _prepare_state(net, qb, vb, None)
-    clean, _, _ = _run(st, net, x0, BLOCKS - 1)
+    # the same compiled rollout: a sample started at 1e8 rad/s is flagged (status != 0) and the
+    # other sample's states equal those of the run without it (per-sample step control)
     bad = vb.copy()
     bad[1] += 1e8
     x1, _ = _prepare_state(net, qb, bad, None)
