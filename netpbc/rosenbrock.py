@@ -16,7 +16,7 @@ Hairer & Wanner (Solving ODEs II, Sec. IV.7, eq. (7.25)), one step of ``h`` from
 ``T``: the Jacobian of the closed loop, refreshed once per saved block (``refresh="block"``;
 the W property makes the lag harmless to the order), with the field's time derivative ``f_t``
 (one JVP in ``t``; a W-method would allow 0, but the reference's rate enters the stiff rows
-through ``K``, and leaving it out cost a third more steps). With the mechanical structure
+through ``K``, and leaving it out cost 1.5x the steps). With the mechanical structure
 ``T = [[0, I], [A, B]]`` (``A = d a / d q``, ``B = d a / d v`` of the accelerations ``a``) the
 stage solve reduces to half the size::
 
