@@ -102,15 +102,6 @@ def _tree(f, *xs):
     return jax.tree_util.tree_map(f, *xs)
 
 
-def _combine(x: State, coefs, us) -> State:
-    """``x + sum_j coefs[j] us[j]`` (Python-float coefficients; zeros skipped)."""
-    out = x
-    for cj, uj in zip(coefs, us):
-        if cj != 0.0:
-            out = _tree(lambda o, u, cj=cj: o + cj * u, out, uj)
-    return out
-
-
 class RosenbrockW(Stepper):
     """Adaptive Rosenbrock-W method ROS34PW2 (order 3(2), L-stable) with a per-agent W matrix.
 
@@ -237,23 +228,33 @@ class RosenbrockW(Stepper):
         return State((r.q + uv) / c, uv, None if r.zeta is None else r.zeta / c)
 
     def _step(self, net, t, x: State, h, jac):
-        """One step of ``h`` (scalar or ``(B,)``): ``(x_1, err)``."""
+        """One step of ``h`` (scalar or ``(B,)``): ``(x_1, err)``.
+
+        The stages run in a ``lax.fori_loop`` over the tableau's rows, so the compiled program
+        holds one copy of the vector field (not one per stage: a 7-joint ring compiles about
+        that much faster); the stage increments ``u_j`` ride in the loop stacked along a leading
+        stage axis, zero until computed, so the row sums over ``j < i`` are dense contractions.
+        """
         alpha, gsum, a, cc, m, e = self._coefficients()
         gamma = self.tableau["gamma"]
         Aq, Bv, ft = jac if jac is not None else self.linearize(net, t, x)
         c = 1.0 / (h * gamma)
         fac = self._w_factor(Aq, Bv, c)
-        us = []
-        for i in range(len(m)):
-            xi = _combine(x, a[i, :i], us)
-            fi = net.vector_field(t + alpha[i] * h, xi)[0]
-            ri = _tree(lambda f, d, g=gsum[i]: f + (g * h) * d, fi, ft)
-            for j in range(i):
-                if cc[i, j] != 0.0:
-                    ri = _tree(lambda r, u, cij=cc[i, j]: r + (cij / h) * u, ri, us[j])
-            us.append(self._w_solve(fac, Aq, c, ri))
-        x1 = _combine(x, m, us)
-        err = _combine(_tree(jnp.zeros_like, x), e, us)
+        S = len(m)
+        dtype = x.q.dtype
+        a_, cc_, alpha_, gsum_ = (jnp.asarray(np.asarray(v, dtype=float), dtype) for v in (a, cc, alpha, gsum))
+        rows = lambda w, us: _tree(lambda u: jnp.tensordot(w, u, axes=1), us)  # noqa: E731  sum_j w_j u_j
+
+        def stage(i, us):
+            xi = _tree(jnp.add, x, rows(a_[i], us))
+            fi = net.vector_field(t + alpha_[i] * h, xi)[0]
+            ri = _tree(lambda f, d, cu: f + (gsum_[i] * h) * d + cu / h, fi, ft, rows(cc_[i], us))
+            ui = self._w_solve(fac, Aq, c, ri)
+            return _tree(lambda U, u: U.at[i].set(u), us, ui)
+
+        us = jax.lax.fori_loop(0, S, stage, _tree(lambda leaf: jnp.zeros((S,) + leaf.shape, leaf.dtype), x))
+        x1 = _tree(jnp.add, x, rows(jnp.asarray(np.asarray(m, dtype=float), dtype), us))
+        err = rows(jnp.asarray(np.asarray(e, dtype=float), dtype), us)
         if self.filter_error:  # (I - h gamma T)^-1 err = c (I / (h gamma) - T)^-1 err
             err = _tree(lambda u: c * u, self._w_solve(fac, Aq, c, err))
         return x1, err
@@ -317,11 +318,12 @@ class RosenbrockW(Stepper):
         return x1, h, steps, ok
 
     def _fixed_block(self, net, t0, x, dt, block):
-        def one(x, j):
+        def one(carry, _):
+            x, j = carry
             x1, _ = self._step(net, t0 + j.astype(dt.dtype) * dt, x, dt, None)
-            return x1, None
+            return (x1, j + 1), None
 
-        x1, _ = jax.lax.scan(one, x, jnp.arange(block))
+        (x1, _), _ = jax.lax.scan(one, (x, jnp.zeros((), jnp.int32)), None, length=block)
         return x1
 
     def _per_sample(self, fn, *args):

@@ -134,21 +134,23 @@ class FixedStep(Stepper):
     def advance(self, net, aux, t, x, dt, block, status, tfail):
         # remat: under reverse-mode AD a block stores one state per step and each step's stages
         # are recomputed (memory O(T + block), about 3 forward passes plus one backward)
+        # The step index rides in the carry, not as the scan's xs: a slice of an index array
+        # would be fused into (and recomputed by) every elementwise kernel that uses t_j.
         @jax.checkpoint
-        def one(carry, j):
-            x, status, tfail, tau_keep = carry
+        def one(carry, _):
+            x, status, tfail, j = carry
             tj = t + j.astype(dt.dtype) * dt
             x_new, tau = self.step(net, aux, tj, x, dt)
             x_new, status, tfail = guard(tj, dt, x, x_new, status, tfail)
-            tau_keep = jnp.where(j == 0, tau, tau_keep)
-            return (x_new, status, tfail, tau_keep), None
+            return (x_new, status, tfail, j + 1), None
 
+        # the first step is peeled off the loop: it also gives tau(t, x) at the block's start
+        x1, tau = self.step(net, aux, t, x, dt)
+        x1, status, tfail = guard(t, dt, x, x1, status, tfail)
         if block == 1:  # the sweep's per-step blocks: no inner loop
-            x_new, tau = self.step(net, aux, t, x, dt)
-            x_new, status, tfail = guard(t, dt, x, x_new, status, tfail)
-            return x_new, tau, aux, status, tfail
-        carry = (x, status, tfail, jnp.zeros_like(x.q))
-        (x, status, tfail, tau), _ = jax.lax.scan(one, carry, jnp.arange(block))
+            return x1, tau, aux, status, tfail
+        carry = (x1, status, tfail, jnp.ones((), jnp.int32))
+        (x, status, tfail, _), _ = jax.lax.scan(one, carry, None, length=block - 1)
         return x, tau, aux, status, tfail
 
 
@@ -207,12 +209,13 @@ class TransitionMatrix(Stepper):
         D, c0 = aux
 
         @jax.checkpoint
-        def one(z, j):
+        def one(carry, _):
+            z, j = carry
             c = linear.rk4_offset(net, t + j.astype(dt.dtype) * dt, dt, x, rk4_increment) if self.time_varying else c0
-            return z + (D @ z + c[:, None]), None
+            return (z + (D @ z + c[:, None]), j + 1), None
 
         z0 = linear.flatten(x)
-        z, _ = jax.lax.scan(one, z0, jnp.arange(block))
+        (z, _), _ = jax.lax.scan(one, (z0, jnp.zeros((), jnp.int32)), None, length=block)
         z, status, tfail = guard(t, block * dt, z0, z, status, tfail)
         return linear.unflatten(z, x), None, aux, status, tfail
 
