@@ -303,3 +303,25 @@ def rss_mb() -> float:
 
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r / 1024.0 if sys.platform != "darwin" else r / 2**20
+
+
+def cmaes_search(forward, x0, lo, hi, budget: int, sigma: float = 0.5, seed: int = 0, population_size=None):
+    """``cmaes.CMA`` on ``forward(x) -> float`` (one rollout per point) in the box ``[lo, hi]``,
+    ``budget`` points; a non-finite value is told as ``1e30``. Returns ``(xs (budget, d), fs
+    (budget,))``, every evaluated point and its raw value in evaluation order."""
+    import numpy as np
+    from cmaes import CMA
+
+    opt = CMA(mean=np.asarray(x0, dtype=float).copy(), sigma=sigma, bounds=np.stack([lo, hi], 1), seed=seed,
+              population_size=population_size)
+    xs, fs = [], []
+    while len(fs) < budget:
+        sols = []
+        for _ in range(opt.population_size):
+            x = opt.ask()
+            f = forward(x)
+            sols.append((x, f if np.isfinite(f) else 1e30))
+            xs.append(x)
+            fs.append(f)
+        opt.tell(sols)
+    return np.array(xs[:budget]), np.array(fs[:budget])

@@ -90,7 +90,6 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     import jax
     import jax.numpy as jnp
     import optuna
-    from cmaes import CMA
     from evosax.algorithms import CMA_ES
 
     import tuning
@@ -165,18 +164,8 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     # ---- cmaes.CMA
     t0 = time.time()
-    opt = CMA(mean=x0.copy(), sigma=0.5, bounds=np.stack([lo, hi], 1), seed=seed)
-    xs, fs = [], []
-    while len(fs) < budget:
-        sols = []
-        for _ in range(opt.population_size):
-            x = opt.ask()
-            f = forward(x)
-            sols.append((x, f))
-            xs.append(x)
-            fs.append(f)
-        opt.tell(sols)
-    runs["cmaes CMA-ES"] = (np.array(xs[:budget]), np.array(fs[:budget]), 1.0, time.time() - t0)
+    xs, fs = bench.cmaes_search(forward, x0, lo, hi, budget, sigma=0.5, seed=seed)
+    runs["cmaes CMA-ES"] = (xs, fs, 1.0, time.time() - t0)
 
     # ---- evosax CMA-ES: ask, the vmapped fitness and tell in one jitted program per generation
     pop = 4 + int(3 * math.log(d))

@@ -129,7 +129,7 @@ def main(argv=None) -> int:
 def run_problem(name, net, sc, args):
     import jax
     import jax.numpy as jnp
-    from cmaes import CMA
+    import _bench as bench
 
     import tuning
     from tuning.objectives import _forward, flatten_batch, horizon_steps
@@ -204,18 +204,8 @@ def run_problem(name, net, sc, args):
 
     # CMA-ES
     t0 = time.time()
-    opt = CMA(mean=np.log(g0), sigma=args.sigma, bounds=np.stack([lo, hi], 1), seed=args.seed, population_size=args.popsize)
-    xs, fs = [], []
-    while len(fs) < budget:
-        sols = []
-        for _ in range(opt.population_size):
-            x = opt.ask()
-            f = forward(x)
-            sols.append((x, f if np.isfinite(f) else 1e30))
-            xs.append(x)
-            fs.append(f)
-        opt.tell(sols)
-    xs, fs = np.array(xs[:budget]), np.array(fs[:budget])
+    xs, fs = bench.cmaes_search(forward, np.log(g0), lo, hi, budget, sigma=args.sigma, seed=args.seed,
+                                population_size=args.popsize)
     walls["CMA-ES"] = time.time() - t0
     curves["CMA-ES"] = _curve(xs, fs, 1.0, budget, heldout)
     finals["CMA-ES"] = (np.exp(xs[np.nanargmin(fs)]), budget, budget)

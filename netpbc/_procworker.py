@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 
 SINGLE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+#: the :class:`~netpbc.simulation.Trajectory` fields a share returns (joined by ``netpbc.parallel``)
+FIELDS = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time")
 
 
 def init(x64: bool, single_thread: bool) -> None:
@@ -28,8 +30,7 @@ def simulate_share(net, q0, v0, args, kwargs) -> dict:
     from .simulation import simulate
 
     traj = simulate(net, q0, v0, *args, **kwargs)
-    return {k: (None if getattr(traj, k) is None else np.asarray(getattr(traj, k)))
-            for k in ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time")}
+    return {k: (None if getattr(traj, k) is None else np.asarray(getattr(traj, k))) for k in FIELDS}
 
 
 def ping() -> int:

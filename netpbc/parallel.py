@@ -158,22 +158,23 @@ def simulate_threaded(net, q0, v0, *args, workers: int | None = None, **kwargs):
 
     from .simulation import simulate
 
+    from ._procworker import FIELDS
+
     w = _check_workers(workers, "threads")
-    B, shares = _split_batch(net, q0, v0, kwargs, w, "simulate_threaded")
+    B, shares = _split_batch(net, q0, v0, kwargs.pop("zeta0", None), w, "simulate_threaded")
     if len(shares) == 1:
         q, v, z = shares[0]
-        return simulate(net, q[:B], v[:B], *args, zeta0=None if z is None else z[:B], **kwargs)
-    fields = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time")
+        return simulate(net, q, v, *args, zeta0=z, **kwargs)
     with cf.ThreadPoolExecutor(len(shares)) as ex:
         futs = [ex.submit(simulate, net, q, v, *args, zeta0=z, **kwargs) for q, v, z in shares]
-        outs = [{k: getattr(f.result(), k) for k in fields} for f in futs]
+        outs = [{k: getattr(f.result(), k) for k in FIELDS} for f in futs]
     return _join(outs, B)
 
 
-def _split_batch(net, q0, v0, kwargs, workers: int, who: str):
+def _split_batch(net, q0, v0, zeta0, workers: int, who: str):
     """Validate a one-axis batch for an executor and cut it into ``workers`` equal shares (the
     last padded with copies of sample 0, so one compilation serves all); returns
-    ``(B, [(q0, v0, zeta0) per share])`` as numpy arrays."""
+    ``(B, [(q0, v0, zeta0) per share])`` as numpy arrays (``zeta0`` None stays None)."""
     if getattr(net, "effects", ()):
         from .effects import is_random
 
@@ -185,7 +186,6 @@ def _split_batch(net, q0, v0, kwargs, workers: int, who: str):
         raise ValueError(f"q0 has shape {q0.shape}; {who} splits one batch axis: pass (B, N, n).")
     B = q0.shape[0]
     v0 = np.zeros_like(q0) if v0 is None else np.asarray(v0)
-    zeta0 = kwargs.pop("zeta0", None)
     w = int(min(workers, B))
     size = -(-B // w)
     pad = lambda a: None if a is None else np.concatenate([a, np.repeat(a[:1], size * w - B, axis=0)])  # noqa: E731
@@ -200,6 +200,7 @@ def _join(outs: list, B: int):
 
     join = lambda *xs: None if xs[0] is None else jnp.concatenate([jnp.asarray(x) for x in xs], axis=0)[:B]  # noqa: E731
     fields = {k: join(*(o[k] for o in outs)) for k in ("q", "v", "zeta", "tau", "storage", "status", "failure_time")}
+    # (t and dt are the same in every share)
     return Trajectory(t=jnp.asarray(outs[0]["t"]), dt=jnp.asarray(outs[0]["dt"]), **fields)
 
 
@@ -272,8 +273,7 @@ class ProcessPool:
         """
         from . import _procworker
 
-        B, shares = _split_batch(net, q0, v0, dict(kwargs), self.workers, "ProcessPool.simulate")
-        kwargs.pop("zeta0", None)
+        B, shares = _split_batch(net, q0, v0, kwargs.pop("zeta0", None), self.workers, "ProcessPool.simulate")
         futs = [self._pool.submit(_procworker.simulate_share, net, q, v, args, dict(kwargs, zeta0=z))
                 for q, v, z in shares]
         return _join([f.result() for f in futs], B)

@@ -180,7 +180,11 @@ def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_step
         return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd)
 
     if forward:
-        grad, (val, aux) = jax.jacfwd(lambda g: (lambda va: (va[0], va))(J(g)), has_aux=True)(gains)
+        def J_and_aux(g):  # jacfwd's aux must also carry the value, which jacfwd does not return
+            val, aux = J(g)
+            return val, (val, aux)
+
+        grad, (val, aux) = jax.jacfwd(J_and_aux, has_aux=True)(gains)
         return val, grad, aux
     (val, aux), grad = jax.value_and_grad(J, has_aux=True)(gains)
     return val, grad, aux
