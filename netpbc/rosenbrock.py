@@ -103,7 +103,7 @@ def _tree(f, *xs):
 
 
 class RosenbrockW(Stepper):
-    """Adaptive Rosenbrock-W method ROS34PW2 (order 3(2), L-stable) with a per-agent W matrix.
+    """Adaptive Rosenbrock-W method ROS34PW2 (order 3(2), L-stable) for stiff arms.
 
     ``simulate(net, q0, v0, dt=..., save_every=..., method="rosw", rtol=..., atol=...)`` or
     ``stepper=RosenbrockW(rtol, atol)``: each saved block of ``save_every * dt`` seconds is

@@ -13,7 +13,7 @@ compiled program (changing them recompiles), its array fields are traced.
 * :class:`Exact`: exact discretisation ``expm(block dt A)`` of an affine closed loop with a
   constant reference, one matmul per saved block.
 * :class:`netpbc.rosenbrock.RosenbrockW` (``method="rosw"``): an adaptive linearly-implicit
-  Rosenbrock-W method (ROS34PW2) whose W matrix is the per-agent Jacobian (stiff arms).
+  Rosenbrock-W method (ROS34PW2), W the network's Jacobian once per saved block (stiff arms).
 * :class:`Diffrax`: an adaptive diffrax solver (``Diffrax(diffrax.Tsit5(), rtol, atol)``, also
   implicit ones such as ``diffrax.Kvaerno5()`` for stiff arms), one shared step size for the
   batch, or one per sample (``per_sample=True``).
@@ -364,7 +364,7 @@ def from_method(net: Network, method: str = "rk4", plant: str = "model", linear:
 
     ``"rk4"`` on an affine closed loop of state size ``<= netpbc.linear.LINEAR_MAX_STATE`` maps
     to :class:`TransitionMatrix` unless ``linear=False``; ``"kvaerno5"`` is solved per sample;
-    ``"rosw"`` is :class:`netpbc.rosenbrock.RosenbrockW` (one step size for the batch).
+    ``"rosw"`` is :class:`netpbc.rosenbrock.RosenbrockW` (one step size per sample).
     """
     from . import linear as lin
     from .reference import Constant
