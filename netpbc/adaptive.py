@@ -3,8 +3,10 @@
 ``simulate(..., method="tsit5" | "dopri5" | "dopri8", rtol=..., atol=...)`` (or
 ``method=netpbc.steppers.Diffrax(diffrax.Tsit5(), rtol, atol)``) integrates the closed loop
 (:meth:`Network.vector_field`, batch axis last) with a diffrax Runge-Kutta pair and a PID
-step-size controller, one ``diffeqsolve`` per saved block ``[t0 + j h, t0 + (j+1) h]``
-(``h = save_every * dt``), the step size and the solver's state carried from block to block.
+step-size controller: one ``diffeqsolve`` over the whole horizon, the states at
+``t0 + j h`` (``h = save_every * dt``) taken from the pair's own dense output, so no step is cut
+to land on a saved point (``Diffrax(one_solve=False)``: one solve per saved block instead, the
+step size and the solver's state carried from block to block; the default for implicit solvers).
 Sharing one step size over the batch keeps every solver operation a wide vector operation
 (the layout XLA runs best); its cost is that the stiffest sample sets the step for all. When
 a sample fails in the shared solve (a divergent sample drives the step to zero, or

@@ -56,6 +56,8 @@ def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, bl
     (``inf`` when ok), ``outs`` the stacked observer outputs ``(num_blocks, ...)``.
     """
     B = x0.q.shape[-1]
+    if stepper.whole_horizon:
+        return _observe_solved(stepper, net, x0, t0, dt, num_blocks, block, observe, acc0, need_tau, with_aux)
     aux = stepper.init(net, x0, t0, dt, block)
 
     def one_block(carry, _):
@@ -77,6 +79,26 @@ def drive(stepper: Stepper, net: Network, x0: State, t0, dt, num_blocks: int, bl
     (xT, auxT, status, tfail, k, acc), outs = jax.lax.scan(one_block, carry, None, length=num_blocks)
     out = (xT, t0 + k.astype(dt.dtype) * dt, status, tfail, acc, outs)
     return out + (auxT,) if with_aux else out
+
+
+def _observe_solved(stepper, net, x0, t0, dt, num_blocks, block, observe, acc0, need_tau, with_aux):
+    """:func:`drive` for a stepper that solves the whole horizon at once (``stepper.solve``):
+    the observer runs over the block-start states it returns."""
+    xs, sts, tfail = stepper.solve(net, x0, t0, dt, num_blocks, block)
+
+    def one_block(carry, inp):
+        k, acc = carry
+        x, status = inp
+        t = t0 + k.astype(dt.dtype) * dt
+        tau = net.applied_torque(t, x) if need_tau else None
+        acc, out = observe(acc, k, t, x, tau, status)
+        return (k + block, acc), out
+
+    head = jax.tree_util.tree_map(lambda a: a[:-1], xs)
+    (k, acc), outs = jax.lax.scan(one_block, (jnp.zeros((), jnp.int32), acc0), (head, sts[:-1]))
+    xT = jax.tree_util.tree_map(lambda a: a[-1], xs)
+    out = (xT, t0 + k.astype(dt.dtype) * dt, sts[-1], tfail, acc, outs)
+    return out + (None,) if with_aux else out
 
 
 def _save(net: Network, acc, k, t, x, tau, status):

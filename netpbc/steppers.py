@@ -25,6 +25,11 @@ The contract (what :func:`netpbc.rollout.drive` calls):
   ``block`` steps from time ``t``; ``tau`` is the law's torque at ``(t, x)`` ``(N, n, B)`` or
   None when the stepper does not compute it. A sample whose state becomes non-finite or exceeds
   :data:`DIVERGENCE_BOUND` is frozen at its last good state and flagged (:func:`guard`).
+* or, for a stepper whose ``whole_horizon`` is True, ``solve(net, x0, t0, dt, num_blocks, block)
+  -> (xs, status, tfail)``: every block-start state at once, ``xs`` with a leading axis of
+  ``num_blocks + 1`` and ``status (num_blocks + 1, B)`` as :func:`guard` would have left it
+  before each block (:func:`freeze_saved` turns raw saved states into these); the driver then only
+  observes. :class:`Diffrax` does this for explicit pairs (one solve, saved by dense output).
 """
 
 from __future__ import annotations
@@ -95,6 +100,38 @@ def guard(t, dt, x_old, x_new, status, tfail, failed=None):
     return x_new, status, tfail
 
 
+def freeze_saved(ts, xs, ok):
+    """:func:`guard`'s outcome from states saved by one solve: ``(xs, status, tfail)``.
+
+    ``ts (T,)`` the saved times, ``xs`` the saved states (leading axis ``T``, batch axis last),
+    ``ok (B,)`` the solver's success per sample (an unsuccessful solve leaves ``inf`` after the
+    point where it stopped). A sample's first saved point that is non-finite or beyond
+    :data:`DIVERGENCE_BOUND` gets status 1 (2 when non-finite and the solver succeeded) from there
+    on, ``tfail`` its time, and the state before it in its place (frozen, as :func:`guard` does).
+    A failed solve with no bad point is flagged at the last point. ``status (T, B)``, ``tfail (B,)``.
+    """
+    m = jax.vmap(sample_max)(xs)  # (T, B)
+    bad = ~(m <= DIVERGENCE_BOUND)
+    bad = bad.at[-1].set(bad[-1] | ~ok)
+    after = jnp.cumsum(bad, axis=0) > 0  # (T, B)
+    first = jnp.argmax(bad, axis=0)
+    cols = jnp.arange(m.shape[1])
+    code = jnp.where(jnp.isfinite(m[first, cols]) | ~ok, 1, 2).astype(jnp.int32)
+    status = jnp.where(after, code[None], 0).astype(jnp.int32)
+    tfail = jnp.where(after[-1], ts[first], jnp.inf).astype(ts.dtype)
+    last_good = jnp.maximum(first - 1, 0)  # the first point is the initial state: finite
+
+    idx = jnp.where(after, last_good[None], jnp.arange(m.shape[0])[:, None])  # (T, B): the point kept
+
+    def take(a):
+        # a: (T, ..., B); gather along T per sample
+        flat = a.reshape(a.shape[0], -1, a.shape[-1])
+        out = jnp.take_along_axis(flat, idx[:, None, :], axis=0)
+        return out.reshape(a.shape)
+
+    return jax.tree_util.tree_map(take, xs), status, tfail
+
+
 # ---------------------------------------------------------------------- the stepper interface
 class Stepper(eqx.Module):
     """Base class of the steppers (see the module docstring for the contract).
@@ -104,6 +141,15 @@ class Stepper(eqx.Module):
     """
 
     remat_block: ClassVar[bool] = True
+
+    @property
+    def whole_horizon(self) -> bool:
+        """True when :meth:`solve` computes every block-start state at once (module docstring)."""
+        return False
+
+    def solve(self, net: Network, x0: State, t0, dt, num_blocks: int, block: int):
+        """Every block-start state at once: ``(xs, status, tfail)`` (module docstring)."""
+        raise NotImplementedError
 
     def init(self, net: Network, x0: State, t0, dt, block: int) -> Any:
         """Precomputation before the first block (default: nothing)."""
@@ -248,12 +294,18 @@ class Exact(Stepper):
 class Diffrax(Stepper):
     """An adaptive diffrax solver with a PID step-size controller, ``rtol``, ``atol``.
 
-    Each saved block ``[t, t + block dt]`` is one ``diffrax.diffeqsolve`` in the block's own
-    time ``s = (t' - t) / (block dt) in [0, 1]`` (errors are measured in state units, so the
-    rescaling changes nothing, and ``s``'s bounds are Python constants diffrax checks while
-    tracing); the last step size and the solver's own state (FSAL stage) carry over to the
-    next block. ``max_steps`` bounds the steps of the whole rollout (checked after each block;
-    a block itself may take up to ``max_steps``).
+    ``one_solve=True``: one ``diffrax.diffeqsolve`` over the whole horizon, the block-start
+    states saved by the solver's dense output (``SaveAt(ts=...)``), so the steps are set by the
+    tolerance alone and never cut to land on a saved point (about 10% fewer steps on the arms of
+    ``benchmarks/pure_core.py``); ``max_steps`` bounds the steps of the rollout. The default
+    (None) is True for explicit Runge-Kutta pairs (``Tsit5``, ``Dopri5``, ``Dopri8``: each has an
+    interpolant of its own order) and False for implicit solvers, whose third-order Hermite
+    interpolant would not meet the tolerance between steps as large as a stiff solve takes.
+    ``one_solve=False``: one ``diffeqsolve`` per saved block, the last step
+    size and the solver's own state (FSAL stage) carried over to the next block (``max_steps``
+    checked after each block; a block itself may take up to ``max_steps``). Either runs in the
+    rescaled time ``s = (t' - t0) / (block dt)`` (errors are measured in state units, so the
+    rescaling changes nothing, and the bounds are Python constants diffrax checks while tracing).
 
     ``per_sample=False``: the batch is one system with one shared step size (wide vector
     operations; the stiffest sample sets the step of all). ``True``: every sample is solved on
@@ -271,10 +323,43 @@ class Diffrax(Stepper):
     atol: Any = 1e-10
     max_steps: int = eqx.field(static=True, default=100_000)
     per_sample: bool = eqx.field(static=True, default=False)
+    one_solve: bool | None = eqx.field(static=True, default=None)
 
     @property
     def name(self) -> str:
         return f"Diffrax({type(self.solver).__name__})"
+
+    @property
+    def whole_horizon(self) -> bool:
+        if self.one_solve is not None:
+            return bool(self.one_solve)
+        import diffrax
+
+        return isinstance(self.solver, diffrax.AbstractERK)
+
+    def _solve_whole(self, net, x, t0, h, num_blocks: int):
+        import diffrax
+        import numpy as np
+
+        ts = np.arange(num_blocks + 1, dtype=np.dtype(x.q.dtype))
+        sol = diffrax.diffeqsolve(
+            self._term(net, t0, h), self.solver, 0.0, float(num_blocks), None, x,
+            saveat=diffrax.SaveAt(ts=ts), stepsize_controller=self._controller(),
+            max_steps=self.max_steps, throw=False,
+        )
+        return sol.ys, sol.result == diffrax.RESULTS.successful
+
+    def solve(self, net, x0, t0, dt, num_blocks, block):
+        h = block * dt
+        B = x0.q.shape[-1]
+        if not self.per_sample:
+            ys, ok = self._solve_whole(net, x0, t0, h, num_blocks)
+            ok = jnp.broadcast_to(ok, (B,))
+        else:
+            ys, ok = self._per_sample(lambda x: self._solve_whole(net, x, t0, h, num_blocks), x0)
+            ys = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1)[..., 0, :], ys)  # (T, ..., B)
+        ts = t0 + jnp.arange(num_blocks + 1, dtype=x0.q.dtype) * h
+        return freeze_saved(ts, ys, ok)
 
     def _controller(self):
         import diffrax

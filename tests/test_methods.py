@@ -6,6 +6,7 @@ network for two-link arms; and, for the transition-matrix rollout, the sparse ro
 (the same RK4 trajectory computed another way).
 """
 
+import dataclasses
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -152,6 +153,32 @@ def test_adaptive_failure_stays_with_its_sample():
     for b in range(3):
         np.testing.assert_allclose(np.asarray(tr.q[b]), np.asarray(alone[b].q), rtol=0, atol=1e-12)
     assert np.all(np.isnan(np.asarray(tr.q[3, -1])))
+
+
+def test_one_solve_and_per_block_diffrax_agree():
+    """Diffrax over the whole horizon (dense output at the saved points, the explicit pairs'
+    default) and restarted at every saved block give the same trajectory to the tolerance, and
+    flag the same sample when it runs out of steps (NaN from its failure on, the others kept)."""
+    import diffrax
+
+    from netpbc.steppers import Diffrax
+
+    net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.0)
+    q0 = np.array([[[0.1], [0.2], [0.3]], [[0.2], [0.1], [-0.1]], [[0.3], [0.0], [0.1]], [[0.1], [0.1], [0.2]]])
+    v0 = np.zeros_like(q0)
+    v0[3, 0, 0] = 300.0
+    kw = dict(t_final=1.0, dt=0.1, save_every=1)
+    one, blocks = (Diffrax(diffrax.Tsit5(), 1e-8, 1e-8, one_solve=o) for o in (True, False))
+    assert one.whole_horizon and not blocks.whole_horizon and Diffrax(diffrax.Kvaerno5()).whole_horizon is False
+    a, b = npc.simulate(net, q0, v0, method=one, **kw), npc.simulate(net, q0, v0, method=blocks, **kw)
+    np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(a.storage), np.asarray(b.storage), rtol=1e-7, atol=1e-7)
+    few = lambda st: npc.simulate(net, q0, v0, method=dataclasses.replace(st, max_steps=65), **kw)  # noqa: E731
+    for tr in (few(one), few(blocks)):
+        status = np.asarray(tr.status)
+        assert status[3] == 1 and np.all(status[:3] == 0), status
+        assert np.all(np.isnan(np.asarray(tr.q[3, -1]))) and np.isfinite(float(tr.failure_time[3]))
+        np.testing.assert_allclose(np.asarray(tr.q[:3]), np.asarray(a.q[:3]), rtol=0, atol=1e-7)
 
 
 def test_transition_matrix_equals_sparse_on_130_samples():
