@@ -172,10 +172,17 @@ class Stepper(eqx.Module):
 
 class FixedStep(Stepper):
     """A stepper with a one-step map ``step(net, aux, t, x, dt) -> (x_new, tau)``, guarded at
-    every step (so a failure time is exact to the step)."""
+    every step (so a failure time is exact to the step). A stepper whose ``aux`` changes from step
+    to step (held values, buffers: :class:`netpbc.effects.EffectRK4`) overrides
+    :meth:`step_aux` instead."""
 
     def step(self, net: Network, aux, t, x: State, dt) -> tuple[State, jax.Array]:
         raise NotImplementedError
+
+    def step_aux(self, net: Network, aux, t, x: State, dt) -> tuple[State, jax.Array, Any]:
+        """One step that may update ``aux``: ``(x_new, tau(t, x), aux_new)``."""
+        x_new, tau = self.step(net, aux, t, x, dt)
+        return x_new, tau, aux
 
     def advance(self, net, aux, t, x, dt, block, status, tfail):
         # remat: under reverse-mode AD a block stores one state per step and each step's stages
@@ -184,19 +191,19 @@ class FixedStep(Stepper):
         # would be fused into (and recomputed by) every elementwise kernel that uses t_j.
         @jax.checkpoint
         def one(carry, _):
-            x, status, tfail, j = carry
+            x, aux, status, tfail, j = carry
             tj = t + j.astype(dt.dtype) * dt
-            x_new, tau = self.step(net, aux, tj, x, dt)
+            x_new, _, aux = self.step_aux(net, aux, tj, x, dt)
             x_new, status, tfail = guard(tj, dt, x, x_new, status, tfail)
-            return (x_new, status, tfail, j + 1), None
+            return (x_new, aux, status, tfail, j + 1), None
 
         # the first step is peeled off the loop: it also gives tau(t, x) at the block's start
-        x1, tau = self.step(net, aux, t, x, dt)
+        x1, tau, aux = self.step_aux(net, aux, t, x, dt)
         x1, status, tfail = guard(t, dt, x, x1, status, tfail)
         if block == 1:  # the sweep's per-step blocks: no inner loop
             return x1, tau, aux, status, tfail
-        carry = (x1, status, tfail, jnp.ones((), jnp.int32))
-        (x, status, tfail, _), _ = jax.lax.scan(one, carry, None, length=block - 1)
+        carry = (x1, aux, status, tfail, jnp.ones((), jnp.int32))
+        (x, aux, status, tfail, _), _ = jax.lax.scan(one, carry, None, length=block - 1)
         return x, tau, aux, status, tfail
 
 

@@ -25,7 +25,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..steppers import Stepper, guard
+from ..steppers import FixedStep
 from . import field
 from .base import Delay, MeasurementNoise, PacketLoss, SampledData, Switching, find
 
@@ -54,7 +54,7 @@ def _steps(period, dt):
     return jnp.maximum(jnp.round(period / dt), 1).astype(jnp.int32)
 
 
-class EffectRK4(Stepper):
+class EffectRK4(FixedStep):
     """Classical RK4 with the stepper-level effects of the network (module docstring); a
     :class:`Switching` schedule is read at each step's start and held over the step.
 
@@ -201,20 +201,8 @@ class EffectRK4(Stepper):
             return held[0]
         return field.vector_field(net, t, x, self._views(net, aux, t, x, dt, 0.0), None, self._gate(net, t))[1]
 
-    def advance(self, net, aux, t, x, dt, block, status, tfail):
-        # the step index rides in the carry (a slice of an index array as the scan's xs would be
-        # recomputed inside every fused elementwise kernel that uses t_j: steppers.FixedStep)
-        @jax.checkpoint
-        def one(carry, _):
-            x, aux, status, tfail, tau_keep, j = carry
-            tj = t + j.astype(dt.dtype) * dt
-            aux = self._prepare(net, aux, tj, x, dt)
-            x_new, tau = self._rk4(net, aux, tj, x, dt)
-            x_new, status, tfail = guard(tj, dt, x, x_new, status, tfail)
-            aux["k"] = aux["k"] + 1
-            tau_keep = jnp.where(j == 0, tau, tau_keep)
-            return (x_new, aux, status, tfail, tau_keep, j + 1), None
-
-        carry = (x, aux, status, tfail, jnp.zeros_like(x.q), jnp.zeros((), jnp.int32))
-        (x, aux, status, tfail, tau, _), _ = jax.lax.scan(one, carry, None, length=block)
-        return x, tau, aux, status, tfail
+    def step_aux(self, net, aux, t, x, dt):
+        aux = self._prepare(net, aux, t, x, dt)
+        x_new, tau = self._rk4(net, aux, t, x, dt)
+        aux["k"] = aux["k"] + 1
+        return x_new, tau, aux
