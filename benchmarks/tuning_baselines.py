@@ -49,7 +49,9 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
-GRADIENT = {"gradient (tune, iRprop-)": None, "gradient (tune, L-BFGS)": "lbfgs"}  # label -> tune(optimizer=)
+STARTS = 16  # tune(starts=): one fixed setting for every problem (about one design point per parameter)
+GRADIENT = {"gradient (tune, iRprop-)": {}, "gradient (tune, L-BFGS)": {"optimizer": "lbfgs"},
+            f"gradient (tune, L-BFGS, {STARTS} starts)": {"optimizer": "lbfgs", "starts": STARTS}}  # label -> tune(...)
 TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
 LAWS = ("arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync")
 
@@ -151,16 +153,24 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
           flush=True)
     runs = {}
 
-    # ---- gradient tuner: the default (iRprop-) and L-BFGS with its backtracking line search
-    n_steps = max(1, int(budget // ratio) - 1)
-    for label, opt in GRADIENT.items():
+    # ---- gradient tuner: the default (iRprop-), L-BFGS with its backtracking line search, and L-BFGS after
+    # a start design (tune(starts=S): S forward rollouts, one vmapped program, each charged one rollout)
+    for label, kw in GRADIENT.items():
+        S = kw.get("starts", 1)
+        n_steps = max(1, int((budget - (S if S > 1 else 0)) // ratio) - 1)
         t0 = time.time()
         res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
-                          optimizer=opt,
-                          bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)})
+                          bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)},
+                          **kw)
         h = res.history
         xs = np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
-        runs[label] = (xs, np.where(h.accepted, h.cost, np.inf), ratio, time.time() - t0)
+        fs = np.where(h.accepted, h.cost, np.inf)
+        if res.starts is not None:
+            sg = res.starts["gains"]
+            runs[label] = ((np.log(np.stack([flat({k: sg[k][i] for k in params}) for i in range(S)])), xs),
+                           (res.starts["cost"], fs), (1.0, ratio), time.time() - t0)
+        else:
+            runs[label] = (xs, fs, ratio, time.time() - t0)
 
     # ---- cmaes.CMA
     t0 = time.time()
@@ -240,13 +250,18 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
 
 def _curve(xs, fs, cost_per_eval, heldout):
-    """Held-out cost of the incumbent at every change of incumbent: ``(rollouts, cost)``."""
-    best, x, y = np.inf, [], []
-    for i, f in enumerate(np.asarray(fs, dtype=float)):
-        if np.isfinite(f) and f < best:
-            best = f
-            x.append((i + 1) * cost_per_eval)
-            y.append(heldout(xs[i]))
+    """Held-out cost of the incumbent at every change of incumbent: ``(rollouts, cost)``. A tuple of
+    phases (``xs``, ``fs``, ``cost_per_eval`` tuples: a start design, then the steps) is charged in turn."""
+    if not isinstance(xs, tuple):
+        xs, fs, cost_per_eval = (xs,), (fs,), (cost_per_eval,)
+    best, spent, x, y = np.inf, 0.0, [], []
+    for xs_p, fs_p, c in zip(xs, fs, cost_per_eval):
+        for i, f in enumerate(np.asarray(fs_p, dtype=float)):
+            if np.isfinite(f) and f < best:
+                best = f
+                x.append(spent + (i + 1) * c)
+                y.append(heldout(xs_p[i]))
+        spent += len(fs_p) * c
     return np.array(x), np.array(y)
 
 
@@ -283,7 +298,7 @@ def table(r, tol_column: bool) -> list[str]:
             f"cost at the file's gains {r['heldout_file_gains']:.5g})")
     cols = "| method | best held-out cost | x file's gains | its rollouts to it |"
     for g in GRADIENT:
-        short = g.split(", ")[1].rstrip(")")
+        short = g[len("gradient (tune, "):-1]
         cols += f" {short}: rollouts to it | {short}: fraction |" + (f" {short}: within 0.1% |" if tol_column else "")
     ncol = 4 + len(GRADIENT) * (3 if tol_column else 2) + 1
     lines = [head, "", cols + " wall (s) |", "|---" * ncol + "|"]

@@ -269,6 +269,45 @@ def test_forward_and_reverse_mode_gradients_agree_and_auto_picks_by_size():
         tune(net, Q0, V0, **SMALL, grad_mode="adjoint", progress=False)
 
 
+def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identically(tmp_path):
+    """tune(starts=S): the design (point 0 the network's gains, the rest inside [g0/R, g0 R] and the
+    box) costs what tuning.cost gives each point alone, the optimiser starts from the cheapest
+    (history row 0), the initial cost stays the network's, and an interrupted run resumes
+    bit-identically with its design."""
+    net = SC.network("slotine_li_sync")
+    kw = dict(SMALL, effort_weight=0.05, tau0=10.0, progress=False, refine=False, optimizer="lbfgs", starts=6,
+              start_range=5.0, steps=3)
+    ref = tune(net, Q0, V0, **kw)
+    d, b = ref.starts, ref.starts["best"]
+    assert d["cost"].shape == (6,) and b == int(np.argmin(d["cost"])) and b > 0
+    for k, g0 in ref.initial_gains.items():
+        lo, hi = ref.bounds[k]
+        assert np.array_equal(d["gains"][k][0], g0)
+        assert np.all(d["gains"][k] >= g0 / 5.0 * (1 - 1e-12)) and np.all(d["gains"][k] <= g0 * 5.0 * (1 + 1e-12))
+        assert np.all(d["gains"][k] > lo) and np.all(d["gains"][k] < hi)
+        assert np.array_equal(ref.history.gains[k][0], d["gains"][k][b])
+    for j in (0, b):
+        alone = float(cost(net.replace(**{k: v[j] for k, v in d["gains"].items()}), Q0, V0, **SMALL, effort_weight=0.05,
+                           tau0=10.0))
+        assert d["cost"][j] == pytest.approx(alone, rel=1e-12), j
+    assert ref.initial_cost == d["cost"][0] and ref.history.cost[0] == pytest.approx(d["cost"][b], rel=1e-12)
+    assert ref.final_cost <= d["cost"][b] and f"design point {b} of 6" in ref.message
+    assert set(ref.at_bound) == set(ref.gains)
+    path = tmp_path / "starts.ckpt.npz"
+
+    def interrupt_after_1(info):
+        if info["step"] == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(net, Q0, V0, checkpoint=path, checkpoint_every=1, callback=interrupt_after_1, **kw)
+    res = tune(net, Q0, V0, checkpoint=path, **kw)
+    assert res.options["resumed_from"] == 1 and res.options["starts"] == 6
+    assert np.array_equal(res.history.cost, ref.history.cost) and np.array_equal(res.starts["cost"], d["cost"])
+    with pytest.raises(ValueError, match="different problem: the options"):
+        tune(net, Q0, V0, checkpoint=path, **dict(kw, starts=5))
+
+
 def test_bounds_respected_and_nonfinite_steps_rejected_halved_recorded_and_stopped():
     net = SC.network("artificial_spring")
     opt = optax.chain(optax.scale_by_sign(), optax.scale(-0.5))  # big steps
@@ -460,6 +499,8 @@ def test_errors_are_raised_before_tracing():
         (dict(optimizer="lbfgs", minibatch=2), "optimizer='lbfgs' needs exact full-batch costs"),
         (dict(minibatch=99), "minibatch must be an integer in 1..4"),
         (dict(heldout=Q0), "heldout must be a pair"),
+        (dict(starts=0), "starts must be an integer >= 1"),
+        (dict(start_range=1.0), "start_range must be a finite number > 1"),
     ]
     for kw, msg in cases:
         opts = dict(SMALL, progress=False)

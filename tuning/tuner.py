@@ -154,6 +154,60 @@ def use_forward(grad_mode: str, gains: dict) -> bool:
     return sum(int(np.size(v)) for v in gains.values()) <= FORWARD_MAX_PARAMS
 
 
+def _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk):
+    """``J(gains) -> (cost, (effort, S0, status, J_d))``: what :func:`_value_and_grad` differentiates."""
+    def one(g, nw):
+        obj, eff, S0, status = rollout_terms(nw.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
+        return combine(obj, eff, tau0, effort_weight), (eff, S0, status)
+
+    def J(g):
+        if draws is None:
+            val, (eff, S0, status) = one(g, net)
+            return val, (eff, S0, status, val[None])
+        Jd, (eff, S0, status) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
+        return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd)
+
+    return J
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk"))
+def _design_costs(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
+                  draws=None, apply_draw=None, k_risk=None):
+    """``(S,)`` costs of ``S`` gain sets ``{name: (S, *shape)}``: one program, vmapped over the sets (no gradient)."""
+    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk)
+    return jax.vmap(lambda g: J(g)[0])(gains)
+
+
+def start_design(gains0: dict, box: dict, starts: int, start_range: float, seed: int) -> dict[str, np.ndarray]:
+    """``{gain: (S, *shape)}``: the starting gains, then ``S - 1`` points of a scrambled Sobol design.
+
+    Every scalar entry ``g0`` of every tuned gain is one coordinate of the design, drawn uniformly
+    (Sobol, ``scipy.stats.qmc``, scrambled with ``seed``) in log-gain over
+    ``[max(low, g0 / start_range), min(high, g0 * start_range)]`` (the bounds in force, ``box``),
+    kept a relative ``1e-6`` (of the log-width) off each end so every point is strictly inside the
+    box. Point 0 is ``gains0`` itself.
+    """
+    from scipy.stats import qmc
+
+    keys = list(gains0)
+    flat0 = [np.ravel(np.asarray(gains0[k], dtype=float)) for k in keys]
+    l0 = np.log(np.concatenate(flat0))
+    lo = np.concatenate([np.broadcast_to(np.asarray(box[k][0], dtype=float), np.shape(gains0[k])).ravel() for k in keys])
+    hi = np.concatenate([np.broadcast_to(np.asarray(box[k][1], dtype=float), np.shape(gains0[k])).ravel() for k in keys])
+    with np.errstate(divide="ignore"):
+        a = np.maximum(np.where(lo > 0, np.log(np.where(lo > 0, lo, 1.0)), -np.inf), l0 - math.log(start_range))
+        b = np.minimum(np.where(np.isfinite(hi), np.log(np.where(np.isfinite(hi), hi, 1.0)), np.inf), l0 + math.log(start_range))
+    X = np.empty((starts, l0.size))
+    X[0] = l0
+    if starts > 1:
+        with warnings.catch_warnings():  # "balance properties" of a Sobol sample size that is not a power of 2
+            warnings.simplefilter("ignore", UserWarning)
+            u = qmc.Sobol(l0.size, scramble=True, seed=seed).random(starts - 1)
+        X[1:] = a + np.clip(u, 1e-6, 1 - 1e-6) * (b - a)
+    cuts = np.cumsum([0] + [f.size for f in flat0])
+    return {k: np.exp(X[:, cuts[i]:cuts[i + 1]]).reshape((starts,) + np.shape(gains0[k])) for i, k in enumerate(keys)}
+
+
 @partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward"))
 def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
                     draws=None, apply_draw=None, k_risk=None, forward=False):
@@ -167,18 +221,7 @@ def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_step
     ``J_d``, all draws vmapped in this one program; the aux values then carry the draw axis first.
     """
     _TRACES["value_and_grad"] += 1
-
-    def one(g, nw):
-        obj, eff, S0, status = rollout_terms(nw.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
-        return combine(obj, eff, tau0, effort_weight), (eff, S0, status)
-
-    def J(g):
-        if draws is None:
-            val, (eff, S0, status) = one(g, net)
-            return val, (eff, S0, status, val[None])
-        Jd, (eff, S0, status) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
-        return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd)
-
+    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk)
     if forward:
         def J_and_aux(g):  # jacfwd's aux must also carry the value, which jacfwd does not return
             val, aux = J(g)
@@ -371,6 +414,9 @@ class TuneResult:
         robust: with ``draws``: ``{"risk", "alpha", "draws", "k", "train": {"initial", "final"}
             (per-draw costs), "heldout": {"draws", "initial", "final", "initial_risk", "final_risk",
             "initial_conditions"} or None}``; None without draws.
+        starts: with ``tune(starts=S > 1)``: ``{"cost": (S,), "gains": {name: (S, *shape)},
+            "best": int}``, the design's costs and gains (point 0: the starting gains) and the
+            point the optimiser started from (``history`` row 0); None otherwise.
     """
 
     network: Network
@@ -389,6 +435,7 @@ class TuneResult:
     message: str
     options: dict = field(default_factory=dict)
     robust: dict | None = None
+    starts: dict | None = None
 
     @property
     def at_bound(self) -> dict[str, np.ndarray]:
@@ -541,6 +588,7 @@ class _State(NamedTuple):
     step: int
     rows: tuple
     stop_reason: str | None
+    starts: dict | None = None  # the start design: {"cost": (S,), "gains": {k: (S, ...)}, "best": int}
 
 
 def _write_checkpoint(path: Path, st: _State, params, problem, problem_hash, options) -> None:
@@ -559,6 +607,10 @@ def _write_checkpoint(path: Path, st: _State, params, problem, problem_hash, opt
     arrays["hist/scale"] = np.array([r["scale"] for r in rows], dtype=np.float64)
     for k in params:
         arrays[f"hist/gains/{k}"] = np.stack([np.asarray(r["gains"][k]) for r in rows])
+    if st.starts is not None:
+        arrays["starts/cost"] = np.asarray(st.starts["cost"], dtype=np.float64)
+        arrays["starts/best"] = np.asarray(st.starts["best"], dtype=np.int64)
+        arrays.update({f"starts/gains/{k}": np.asarray(st.starts["gains"][k]) for k in params})
     meta = {"problem_hash": problem_hash, "problem": problem, "step": int(st.step), "stop_reason": st.stop_reason,
             "params": list(params), "opt_leaves": len(leaves), "options": options}
     _ckpt.save(path, meta, arrays)
@@ -591,6 +643,8 @@ def _resume(path: Path, problem: dict, problem_hash: str, opt_def, params) -> _S
         best_cost=best, best_step=int(best_step), scale=scale, fails=int(fails), key=arrays["key"],
         step=int(meta["step"]), rows=rows,
         stop_reason=reason if reason == "non-finite" else None,  # "completed"/"callback" may continue with more steps
+        starts=None if "starts/cost" not in arrays else {
+            "cost": arrays["starts/cost"], "best": int(arrays["starts/best"]), "gains": _ckpt.group(arrays, "starts/gains")},
     )
 
 
@@ -629,6 +683,8 @@ def tune(
     apply_draw: Callable | None = None,
     heldout_draws: Any = None,
     grad_mode: str = "auto",
+    starts: int = 1,
+    start_range: float = 20.0,
 ) -> TuneResult:
     """Tune the law's gains by gradient descent on :func:`tuning.cost`, positive and bounded at every step.
 
@@ -681,6 +737,14 @@ def tune(
         grad_mode: ``"auto"`` (default: forward mode for at most :data:`FORWARD_MAX_PARAMS`
             scalar gains, reverse mode above), ``"forward"`` or ``"reverse"`` (:func:`use_forward`);
             the same gradient to round-off.
+        starts: a global phase for multimodal costs: with ``S > 1`` the cost is first evaluated
+            (forward only, on the full batch) at ``S`` points, the starting gains and ``S - 1``
+            points of a scrambled Sobol design in the log-box (:func:`start_design`, seeded by
+            ``seed``), all in one program vmapped over the gain sets (``S`` rollouts of the
+            batch); the optimiser then starts from the cheapest. ``1`` (default): no design.
+            The design is in ``result.starts``, checkpointed and part of the problem hash.
+        start_range: the design's box: each entry ``g0`` of the starting gains in
+            ``[g0 / start_range, g0 * start_range]``, intersected with its bounds (default 20).
 
     Returns:
         A :class:`TuneResult`.
@@ -712,6 +776,11 @@ def tune(
         raise ValueError(f"optimizer must be an optax GradientTransformation (e.g. optax.adam(0.05)), got {type(optimizer).__name__}.")
     if callback is not None and not callable(callback):
         raise ValueError(f"callback must be callable, got {callback!r}.")
+    if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) or starts < 1:
+        raise ValueError(f"starts must be an integer >= 1 (1: start at the network's gains only), got {starts!r}.")
+    if isinstance(start_range, bool) or not isinstance(start_range, (int, float)) or not 1 < start_range < math.inf:
+        raise ValueError(f"start_range must be a finite number > 1 (the design spans g0 / start_range .. g0 * "
+                         f"start_range), got {start_range!r}.")
     q0, v0, zeta0 = flatten_batch(net, q0, v0, zeta0)
     B = int(q0.shape[0])
     if minibatch is not None:
@@ -783,6 +852,8 @@ def tune(
         "optimizer": (f"default({named_opt or ('adam' if minibatch is not None else 'irprop-')}, learning_rate={float(learning_rate):g})"
                       if default_opt else type(optimizer).__name__),
     }
+    if starts > 1:  # (absent for one start: the hashes of earlier checkpoints stay valid)
+        options.update(starts=int(starts), start_range=float(start_range))
     if draws is not None:
         options.update(risk=risk, alpha=float(alpha) if risk == "cvar" else None, draws=int(_robust.num_draws(draws)),
                        apply_draw=_objective_id(rob["apply_draw"]))
@@ -800,8 +871,20 @@ def tune(
         st = _resume(ckpt_path, problem, problem_hash, opt_def, params)
         resumed_from = st.step
     else:
-        J0, gg0, (_, _, st0, _) = vg(initial_gains)
-        _, dg0 = to_gains(theta0)
+        design, start_gains, theta_s, opt_state_s = None, initial_gains, theta0, opt_state0
+        if starts > 1:  # the global phase: S forward rollouts of the batch in one vmapped program
+            cand = start_design(initial_gains, box, int(starts), float(start_range), int(seed))
+            Jd = np.asarray(_design_costs({k: jnp.asarray(v, dtype) for k, v in cand.items()}, net, q0, v0, zeta0, dt_arr,
+                                          tau0_arr, w_arr, num_steps=num_steps, save_every=save_every, objective=objective,
+                                          **rob), dtype=np.float64)
+            b = int(np.argmin(np.where(np.isfinite(Jd), Jd, np.inf)))
+            design = {"cost": Jd, "gains": {k: cand[k].astype(npdt) for k in params}, "best": b}
+            if b:
+                start_gains = {k: design["gains"][k][b] for k in params}
+                theta_s = {k: _bounds.gain_to_theta(start_gains[k], *box[k]).astype(npdt) for k in params}
+                opt_state_s = optimizer.init({k: jnp.asarray(v) for k, v in theta_s.items()})
+        J0, gg0, (_, _, st0, _) = vg(start_gains)
+        _, dg0 = to_gains(theta_s)
         grad0 = {k: (np.asarray(gg0[k]) * dg0[k]).astype(npdt) for k in params}
         if not _finite(J0, grad0):
             bad = int(np.sum(np.asarray(st0) != 0))
@@ -811,10 +894,10 @@ def tune(
                 "Start from stabler gains or use a smaller dt."
             )
         row0 = {"step": 0, "cost": float(J0), "grad_norm": _norm(grad0), "accepted": True, "scale": 1.0,
-                "gains": {k: np.asarray(v, npdt) for k, v in initial_gains.items()}}
-        st = _State(theta=theta0, opt_state=opt_state0, grad=grad0, cost=float(J0), best_theta=theta0,
+                "gains": {k: np.asarray(v, npdt) for k, v in start_gains.items()}}
+        st = _State(theta=theta_s, opt_state=opt_state_s, grad=grad0, cost=float(J0), best_theta=theta_s,
                     best_cost=float(J0), best_step=0, scale=1.0, fails=0, key=_raw_key(int(seed)),
-                    step=0, rows=(row0,), stop_reason=None)
+                    step=0, rows=(row0,), stop_reason=None, starts=design)
 
     propose = _proposer(optimizer)
 
@@ -886,6 +969,8 @@ def tune(
     best_row = int(np.flatnonzero(hist.step == st.best_step)[0])
     gains_best = {k: hist.gains[k][best_row] for k in params}
     initial_cost, final_cost = float(hist.cost[0]), float(hist.cost[best_row])
+    if st.starts is not None:  # row 0 is the design's best point; the initial cost is the starting gains' (point 0)
+        initial_cost = float(st.starts["cost"][0])
     if minibatch is not None:  # the history holds minibatch costs: evaluate both on the full batch
         initial_cost, final_cost = float(vg(initial_gains)[0]), float(vg(gains_best)[0])
     tuned = net.replace(**{k: jnp.asarray(v) for k, v in gains_best.items()})
@@ -937,6 +1022,10 @@ def tune(
     parts.append(f"training cost {initial_cost:.6g} -> {final_cost:.6g} (x{final_cost / initial_cost:.3f}, best at step {st.best_step})")
     if robust is not None:
         parts[-1] += f" ({_robust.describe(risk, alpha, robust['draws'], robust['k'])})"
+    if st.starts is not None:
+        sc = np.asarray(st.starts["cost"])
+        parts.append(f"started from design point {st.starts['best']} of {sc.size} (cost {sc[st.starts['best']]:.6g}; "
+                     f"{int(np.sum(~np.isfinite(sc)))} non-finite)")
     if h_init is not None:
         parts.append(f"held-out cost {h_init:.6g} -> {h_final:.6g} (x{h_final / h_init:.3f})")
     if robust is not None and robust["heldout"] is not None:
@@ -967,5 +1056,7 @@ def tune(
         final_cost=final_cost, heldout_initial_cost=h_init, heldout_final_cost=h_final, refinement=refinement,
         refinement_ok=refinement_ok, tau0=tau0_val, bounds=box, stop_reason=stop_reason, message=message,
         options=dict(options, steps=int(steps), best_step=int(st.best_step), resumed_from=resumed_from),
-        robust=robust,
+        robust=robust, starts=None if st.starts is None else {
+            "cost": np.asarray(st.starts["cost"]), "best": int(st.starts["best"]),
+            "gains": {k: np.asarray(v) for k, v in st.starts["gains"].items()}},
     )
