@@ -49,9 +49,9 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
-STARTS = 16  # tune(starts=): one fixed setting for every problem (about one design point per parameter)
+WARMUP = (3, 20)  # tune(warmup_horizon=, warmup_steps=): (1/3 of the horizon, 20 steps), one setting for every problem
 GRADIENT = {"gradient (tune, iRprop-)": {}, "gradient (tune, L-BFGS)": {"optimizer": "lbfgs"},
-            f"gradient (tune, L-BFGS, {STARTS} starts)": {"optimizer": "lbfgs", "starts": STARTS}}  # label -> tune(...)
+            "gradient (tune, L-BFGS, warm-up)": {"optimizer": "lbfgs", "warmup_steps": WARMUP[1]}}  # label -> tune(...)
 TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
 LAWS = ("arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync")
 
@@ -135,42 +135,49 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     gains0 = {k: jnp.asarray(c.gains[k], f64) for k in params}
 
-    def vg_once():
-        bench.block(_value_and_grad(gains0, net, q0, v0, None, dt_a, tau_a, w_a, num_steps=steps, save_every=1,
+    warm_steps = steps // WARMUP[0]  # the warm-up horizon: a third of the steps
+    warm_T = round(warm_steps * shape["dt"], 12)
+
+    def vg_once(n=steps):
+        bench.block(_value_and_grad(gains0, net, q0, v0, None, dt_a, tau_a, w_a, num_steps=n, save_every=1,
                                     objective="storage", forward=use_forward("auto", gains0)))  # what tune runs
 
     x0 = np.log(g0)
     forward(x0)
     vg_once()
-    tf, tg, cf, cg = [], [], [], []
-    for _ in range(5 if quick else 10):
-        for fn, wall, cpu in ((lambda: forward(x0), tf, cf), (vg_once, tg, cg)):
+    vg_once(warm_steps)
+    tf, tg, tw, cf, cg, cw = [], [], [], [], [], []
+    for _ in range(5 if quick else 10):  # interleaved: forward, value_and_grad, value_and_grad on the warm-up horizon
+        for fn, wall, cpu in ((lambda: forward(x0), tf, cf), (vg_once, tg, cg), (lambda: vg_once(warm_steps), tw, cw)):
             _, w, cp = bench.timed(fn)
             wall.append(w)
             cpu.append(cp)
     ratio = max(min(tg) / min(tf), min(cg) / min(cf))
-    print(f"[{name}] forward {min(tf) * 1e3:.1f} ms, value_and_grad {min(tg) * 1e3:.1f} ms: a step = {ratio:.2f} rollouts",
-          flush=True)
+    ratio_w = max(min(tw) / min(tf), min(cw) / min(cf))
+    print(f"[{name}] forward {min(tf) * 1e3:.1f} ms, value_and_grad {min(tg) * 1e3:.1f} ms: a step = {ratio:.2f} rollouts; "
+          f"on {warm_T:g} s (warm-up) {min(tw) * 1e3:.1f} ms = {ratio_w:.2f} rollouts", flush=True)
     runs = {}
 
-    # ---- gradient tuner: the default (iRprop-), L-BFGS with its backtracking line search, and L-BFGS after
-    # a start design (tune(starts=S): S forward rollouts, one vmapped program, each charged one rollout)
+    # ---- gradient tuner: the default (iRprop-), L-BFGS with its backtracking line search, and L-BFGS after a
+    # warm-up on a third of the horizon (tune(warmup_steps=20): each warm-up step charged its own measured cost)
+    def hist_xs(h):
+        return np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
+
     for label, kw in GRADIENT.items():
-        S = kw.get("starts", 1)
-        n_steps = max(1, int((budget - (S if S > 1 else 0)) // ratio) - 1)
+        nw = kw.get("warmup_steps", 0)
+        spent_w = (nw + 1) * ratio_w if nw else 0.0  # the warm-up's row 0 and its steps
+        n_steps = max(1, int((budget - spent_w) // ratio) - 1)
         t0 = time.time()
         res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
                           bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)},
-                          **kw)
+                          **kw, **({"warmup_horizon": warm_T} if nw else {}))
         h = res.history
-        xs = np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
         fs = np.where(h.accepted, h.cost, np.inf)
-        if res.starts is not None:
-            sg = res.starts["gains"]
-            runs[label] = ((np.log(np.stack([flat({k: sg[k][i] for k in params}) for i in range(S)])), xs),
-                           (res.starts["cost"], fs), (1.0, ratio), time.time() - t0)
+        if nw:  # the warm-up's costs are on another horizon: its rows are charged but hold no incumbent here
+            runs[label] = ((hist_xs(res.warmup.history), hist_xs(h)), (np.full(len(res.warmup.history), np.inf), fs),
+                           (ratio_w, ratio), time.time() - t0)
         else:
-            runs[label] = (xs, fs, ratio, time.time() - t0)
+            runs[label] = (hist_xs(h), fs, ratio, time.time() - t0)
 
     # ---- cmaes.CMA
     t0 = time.time()
@@ -246,6 +253,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
             row[g] = {"rollouts": reach(0.0), "fraction": reach(0.0) / own, "fraction_tol": reach(TOL) / own_tol}
         rows.append(row)
     return {"problem": name, "per_agent": per_agent, "params": list(params), "num_params": d, "ratio": ratio,
+            "ratio_warmup": ratio_w, "warmup_T": warm_T,
             "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0])}
 
 
@@ -294,7 +302,8 @@ def table(r, tol_column: bool) -> list[str]:
     """One problem's Markdown table: per method its best held-out cost and rollouts to it, and per
     gradient tuner its rollouts to that cost and the fraction."""
     head = (f"#### {r['problem']} ({', '.join(r['params'])}: {r['num_params']} parameters; batch {r['batch']}, "
-            f"T = {r['shape']['t_final']} s, dt = {r['shape']['dt']} s; a step = {r['ratio']:.2f} rollouts; held-out "
+            f"T = {r['shape']['t_final']} s, dt = {r['shape']['dt']} s; a step = {r['ratio']:.2f} rollouts, a warm-up step "
+            f"(T = {r['warmup_T']:g} s) {r['ratio_warmup']:.2f}; held-out "
             f"cost at the file's gains {r['heldout_file_gains']:.5g})")
     cols = "| method | best held-out cost | x file's gains | its rollouts to it |"
     for g in GRADIENT:

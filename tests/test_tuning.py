@@ -308,6 +308,37 @@ def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identical
         tune(net, Q0, V0, checkpoint=path, **dict(kw, starts=5))
 
 
+def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
+    """tune(warmup_horizon=, warmup_steps=): the warm-up is a tune run on the short horizon (its row 0
+    costs tuning.cost there), the main run starts from its best gains (row 0 costs tuning.cost of
+    those on t_final), the initial cost stays the network's on t_final, and an interrupted run
+    resumes bit-identically from its two checkpoint files."""
+    net = SC.network("slotine_li_sync")
+    base = dict(SMALL, effort_weight=0.05, tau0=10.0)
+    kw = dict(base, progress=False, refine=False, optimizer="lbfgs", warmup_horizon=0.25, warmup_steps=3, steps=2)
+    ref = tune(net, Q0, V0, **kw)
+    warm = ref.warmup
+    assert warm.options["t_final"] == 0.25 and warm.num_steps == 3 and ref.options["warmup_steps"] == 3
+    assert warm.history.cost[0] == pytest.approx(float(cost(net, Q0, V0, **dict(base, t_final=0.25))), rel=1e-12)
+    assert ref.initial_cost == pytest.approx(float(cost(net, Q0, V0, **base)), rel=1e-12)
+    for k in ref.gains:
+        assert np.array_equal(ref.history.gains[k][0], warm.gains[k])
+    assert ref.history.cost[0] == pytest.approx(float(cost(warm.network, Q0, V0, **base)), rel=1e-12)
+    assert warm.final_cost < warm.initial_cost and ref.final_cost <= ref.history.cost[0]
+    path = tmp_path / "warm.ckpt.npz"
+
+    def interrupt_after_1(info):
+        if info["step"] == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(net, Q0, V0, checkpoint=path, checkpoint_every=1, callback=interrupt_after_1, **kw)
+    assert Path(str(path) + ".warmup").exists()
+    res = tune(net, Q0, V0, checkpoint=path, **kw)
+    assert res.options["resumed_from"] == 1 and np.array_equal(res.history.cost, ref.history.cost)
+    assert np.array_equal(res.warmup.history.cost, warm.history.cost)
+
+
 def test_bounds_respected_and_nonfinite_steps_rejected_halved_recorded_and_stopped():
     net = SC.network("artificial_spring")
     opt = optax.chain(optax.scale_by_sign(), optax.scale(-0.5))  # big steps
@@ -501,6 +532,10 @@ def test_errors_are_raised_before_tracing():
         (dict(heldout=Q0), "heldout must be a pair"),
         (dict(starts=0), "starts must be an integer >= 1"),
         (dict(start_range=1.0), "start_range must be a finite number > 1"),
+        (dict(warmup_steps=5), "warmup_horizon must be a horizon in"),
+        (dict(warmup_steps=5, warmup_horizon=0.5), "warmup_horizon must be a horizon in"),
+        (dict(warmup_steps=5, warmup_horizon=0.0123), "not a whole number of steps"),
+        (dict(warmup_steps=-1), "warmup_steps must be an integer >= 0"),
     ]
     for kw, msg in cases:
         opts = dict(SMALL, progress=False)

@@ -417,6 +417,9 @@ class TuneResult:
         starts: with ``tune(starts=S > 1)``: ``{"cost": (S,), "gains": {name: (S, *shape)},
             "best": int}``, the design's costs and gains (point 0: the starting gains) and the
             point the optimiser started from (``history`` row 0); None otherwise.
+        warmup: with ``tune(warmup_steps > 0)``: the warm-up run's own :class:`TuneResult` (on
+            ``warmup_horizon``; its ``starts`` hold the design); ``history`` row 0 is its best
+            gains on ``t_final``. None otherwise.
     """
 
     network: Network
@@ -436,6 +439,7 @@ class TuneResult:
     options: dict = field(default_factory=dict)
     robust: dict | None = None
     starts: dict | None = None
+    warmup: "TuneResult | None" = None
 
     @property
     def at_bound(self) -> dict[str, np.ndarray]:
@@ -685,6 +689,8 @@ def tune(
     grad_mode: str = "auto",
     starts: int = 1,
     start_range: float = 20.0,
+    warmup_horizon: float | None = None,
+    warmup_steps: int = 0,
 ) -> TuneResult:
     """Tune the law's gains by gradient descent on :func:`tuning.cost`, positive and bounded at every step.
 
@@ -745,6 +751,12 @@ def tune(
             The design is in ``result.starts``, checkpointed and part of the problem hash.
         start_range: the design's box: each entry ``g0`` of the starting gains in
             ``[g0 / start_range, g0 * start_range]``, intersected with its bounds (default 20).
+        warmup_horizon, warmup_steps: a horizon continuation: first ``warmup_steps`` steps of the
+            same tuner on the shorter horizon ``warmup_horizon`` (s, a whole number of ``dt``
+            steps below ``t_final``; rollouts cost about ``warmup_horizon / t_final`` of the
+            full ones), with the same bounds and ``tau0``, then ``steps`` steps on ``t_final``
+            from its best gains. ``starts`` applies to the warm-up. Its result is
+            ``result.warmup``; with ``checkpoint`` it has its own file (``<checkpoint>.warmup``).
 
     Returns:
         A :class:`TuneResult`.
@@ -781,6 +793,13 @@ def tune(
     if isinstance(start_range, bool) or not isinstance(start_range, (int, float)) or not 1 < start_range < math.inf:
         raise ValueError(f"start_range must be a finite number > 1 (the design spans g0 / start_range .. g0 * "
                          f"start_range), got {start_range!r}.")
+    if isinstance(warmup_steps, bool) or not isinstance(warmup_steps, (int, np.integer)) or warmup_steps < 0:
+        raise ValueError(f"warmup_steps must be an integer >= 0 (0: no warm-up), got {warmup_steps!r}.")
+    if warmup_steps:
+        if warmup_horizon is None or not (isinstance(warmup_horizon, (int, float)) and 0 < warmup_horizon < t_final):
+            raise ValueError(f"warmup_horizon must be a horizon in (0, t_final = {t_final:g}) s with warmup_steps = "
+                             f"{warmup_steps}, got {warmup_horizon!r}; e.g. warmup_horizon = t_final / 3.")
+        check_save_every(save_every, horizon_steps(warmup_horizon, dt))  # whole steps of dt, divisible by save_every
     q0, v0, zeta0 = flatten_batch(net, q0, v0, zeta0)
     B = int(q0.shape[0])
     if minibatch is not None:
@@ -841,6 +860,16 @@ def tune(
         tau0_val = float(tau0)
     tau0_arr = jnp.asarray(tau0_val, dtype)
 
+    # ------------------------------------------------------------ horizon continuation: the warm-up run
+    warm = None
+    if warmup_steps:
+        warm = tune(net, q0, v0, params, warmup_horizon, dt, objective, w, warmup_steps, optimizer, box,
+                    None if checkpoint is None else Path(str(checkpoint) + ".warmup"), progress, seed, tau0=tau0_val,
+                    zeta0=zeta0, save_every=save_every, minibatch=minibatch, max_failures=max_failures,
+                    checkpoint_every=checkpoint_every, refine=False, margin=margin, draws=draws, risk=risk, alpha=alpha,
+                    apply_draw=apply_draw, grad_mode=grad_mode, starts=starts, start_range=start_range)
+        theta0 = {k: _bounds.gain_to_theta(np.asarray(warm.gains[k]), *box[k]).astype(npdt) for k in params}
+
     # ------------------------------------------------------------ problem hash (steps, progress, heldout excluded)
     opt_state0 = optimizer.init({k: jnp.asarray(v) for k, v in theta0.items()})
     opt_leaves0, opt_def = jax.tree_util.tree_flatten(opt_state0)
@@ -854,6 +883,8 @@ def tune(
     }
     if starts > 1:  # (absent for one start: the hashes of earlier checkpoints stay valid)
         options.update(starts=int(starts), start_range=float(start_range))
+    if warm is not None:
+        options.update(warmup_horizon=float(warmup_horizon), warmup_steps=int(warmup_steps))
     if draws is not None:
         options.update(risk=risk, alpha=float(alpha) if risk == "cvar" else None, draws=int(_robust.num_draws(draws)),
                        apply_draw=_objective_id(rob["apply_draw"]))
@@ -871,8 +902,9 @@ def tune(
         st = _resume(ckpt_path, problem, problem_hash, opt_def, params)
         resumed_from = st.step
     else:
-        design, start_gains, theta_s, opt_state_s = None, initial_gains, theta0, opt_state0
-        if starts > 1:  # the global phase: S forward rollouts of the batch in one vmapped program
+        design, theta_s, opt_state_s = None, theta0, opt_state0
+        start_gains = initial_gains if warm is None else {k: np.asarray(warm.gains[k]) for k in params}
+        if starts > 1 and warm is None:  # the global phase: S forward rollouts of the batch in one vmapped program
             cand = start_design(initial_gains, box, int(starts), float(start_range), int(seed))
             Jd = np.asarray(_design_costs({k: jnp.asarray(v, dtype) for k, v in cand.items()}, net, q0, v0, zeta0, dt_arr,
                                           tau0_arr, w_arr, num_steps=num_steps, save_every=save_every, objective=objective,
@@ -971,6 +1003,8 @@ def tune(
     initial_cost, final_cost = float(hist.cost[0]), float(hist.cost[best_row])
     if st.starts is not None:  # row 0 is the design's best point; the initial cost is the starting gains' (point 0)
         initial_cost = float(st.starts["cost"][0])
+    if warm is not None and minibatch is None:  # row 0 is the warm-up's result: the network's own cost on t_final
+        initial_cost = float(vg(initial_gains)[0])
     if minibatch is not None:  # the history holds minibatch costs: evaluate both on the full batch
         initial_cost, final_cost = float(vg(initial_gains)[0]), float(vg(gains_best)[0])
     tuned = net.replace(**{k: jnp.asarray(v) for k, v in gains_best.items()})
@@ -1022,6 +1056,9 @@ def tune(
     parts.append(f"training cost {initial_cost:.6g} -> {final_cost:.6g} (x{final_cost / initial_cost:.3f}, best at step {st.best_step})")
     if robust is not None:
         parts[-1] += f" ({_robust.describe(risk, alpha, robust['draws'], robust['k'])})"
+    if warm is not None:
+        parts.append(f"after a warm-up of {warm.num_steps} steps on t_final = {float(warmup_horizon):g} s (cost there "
+                     f"{warm.initial_cost:.6g} -> {warm.final_cost:.6g})")
     if st.starts is not None:
         sc = np.asarray(st.starts["cost"])
         parts.append(f"started from design point {st.starts['best']} of {sc.size} (cost {sc[st.starts['best']]:.6g}; "
@@ -1056,7 +1093,7 @@ def tune(
         final_cost=final_cost, heldout_initial_cost=h_init, heldout_final_cost=h_final, refinement=refinement,
         refinement_ok=refinement_ok, tau0=tau0_val, bounds=box, stop_reason=stop_reason, message=message,
         options=dict(options, steps=int(steps), best_step=int(st.best_step), resumed_from=resumed_from),
-        robust=robust, starts=None if st.starts is None else {
+        robust=robust, warmup=warm, starts=None if st.starts is None else {
             "cost": np.asarray(st.starts["cost"]), "best": int(st.starts["best"]),
             "gains": {k: np.asarray(v) for k, v in st.starts["gains"].items()}},
     )
