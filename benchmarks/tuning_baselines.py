@@ -9,10 +9,15 @@ Baselines, each given the same budget of forward rollouts of the training batch 
   each candidate clipped into the box) and tells;
 * Optuna's ``TPESampler`` and ``CmaEsSampler`` (one trial per rollout, ``suggest_float(log=True)``).
 
-The gradient tuner is ``tuning.tune`` twice: with its default optimiser (iRprop-) and with
-``optimizer="lbfgs"``, both from the file's gains, upper bounds as above and no lower bound (the
+The gradient tuner is ``tuning.tune`` three times: with its default optimiser (iRprop-), with
+``optimizer="lbfgs"``, and with ``optimizer="lbfgs"`` after a warm-up (``warmup_steps=20`` on
+``warmup_horizon`` = a third of the horizon's steps: the horizon continuation, one setting for
+every problem), all from the file's gains, upper bounds as above and no lower bound (the
 parametrisation keeps gains positive). A step (one ``value_and_grad`` rollout) is charged its
-measured cost in forward rollouts (the larger of the wall and CPU ratios). Every method is
+measured cost in forward rollouts (the larger of the wall and CPU ratios), a warm-up step its own
+(``value_and_grad`` on the short horizon against the full forward rollout, timed interleaved);
+during the warm-up no incumbent exists on the full horizon (its costs are on the short one), so
+the curve starts at the main run's row 0, after every warm-up step was charged. Every method is
 scored on its incumbent's (best training point so far) cost on a held-out batch. For each
 baseline ``b`` the table gives its best held-out cost, the rollouts it needed to reach it, the
 rollouts each gradient tuner needed to reach it, and their ratio (the issue's target: at most
@@ -373,7 +378,10 @@ def main(argv=None) -> int:
                   f"at the file's value: 3 x 6 = 18 parameters (Arcak: 12). The point masses are unequal "
                   f"({', '.join(f'{m:g}' for m in UNEQUAL_MASSES)} kg), so the per-agent optima differ; the arms "
                   "are the six unequal arms of `examples/arms_ring.toml`. No tolerance: 'reached' means <= the "
-                  "baseline's best.", ""]
+                  "baseline's best. *L-BFGS, warm-up* is `tune(optimizer=\"lbfgs\", warmup_horizon=T/3, "
+                  f"warmup_steps={WARMUP[1]})`: {WARMUP[1]} steps on a third of the horizon's steps first, each "
+                  "charged its measured cost ('a warm-up step' in each heading), then L-BFGS on T from their best "
+                  "gains; the same setting on every problem.", ""]
         for r in results["per-agent"]:
             lines += table(r, tol_column=False)
         lines += ["**Verdict, per-agent gains**:", ""] + [f"* {summary(results['per-agent'], g)}" for g in GRADIENT] + [""]
