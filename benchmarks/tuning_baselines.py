@@ -11,8 +11,8 @@ Baselines, each given the same budget of forward rollouts of the training batch 
 
 The gradient tuner is ``tuning.tune`` three times: with its default optimiser (iRprop-), with
 ``optimizer="lbfgs"``, and with ``optimizer="lbfgs"`` after a warm-up (``warmup_steps=20`` on
-``warmup_horizon`` = a third of the horizon's steps: the horizon continuation, one setting for
-every problem), all from the file's gains, upper bounds as above and no lower bound (the
+``warmup_horizon`` = a quarter of the horizon's steps: the horizon continuation, one setting
+for every problem), all from the file's gains, upper bounds as above and no lower bound (the
 parametrisation keeps gains positive). A step (one ``value_and_grad`` rollout) is charged its
 measured cost in forward rollouts (the larger of the wall and CPU ratios), a warm-up step its own
 (``value_and_grad`` on the short horizon against the full forward rollout, timed interleaved);
@@ -54,7 +54,7 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
-WARMUP = (3, 20)  # tune(warmup_horizon=, warmup_steps=): (1/3 of the horizon, 20 steps), one setting for every problem
+WARMUP = (4, 20)  # tune(warmup_horizon=, warmup_steps=): (1/4 of the horizon, 20 steps), one setting for every problem
 GRADIENT = {"gradient (tune, iRprop-)": {}, "gradient (tune, L-BFGS)": {"optimizer": "lbfgs"},
             "gradient (tune, L-BFGS, warm-up)": {"optimizer": "lbfgs", "warmup_steps": WARMUP[1]}}  # label -> tune(...)
 TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
@@ -140,7 +140,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     gains0 = {k: jnp.asarray(c.gains[k], f64) for k in params}
 
-    warm_steps = steps // WARMUP[0]  # the warm-up horizon: a third of the steps
+    warm_steps = steps // WARMUP[0]  # the warm-up horizon: a quarter of the steps
     warm_T = round(warm_steps * shape["dt"], 12)
 
     def vg_once(n=steps):
@@ -164,7 +164,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     runs = {}
 
     # ---- gradient tuner: the default (iRprop-), L-BFGS with its backtracking line search, and L-BFGS after a
-    # warm-up on a third of the horizon (tune(warmup_steps=20): each warm-up step charged its own measured cost)
+    # warm-up on a quarter of the horizon (tune(warmup_steps=20): each warm-up step charged its own measured cost)
     def hist_xs(h):
         return np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
 
@@ -378,8 +378,8 @@ def main(argv=None) -> int:
                   f"at the file's value: 3 x 6 = 18 parameters (Arcak: 12). The point masses are unequal "
                   f"({', '.join(f'{m:g}' for m in UNEQUAL_MASSES)} kg), so the per-agent optima differ; the arms "
                   "are the six unequal arms of `examples/arms_ring.toml`. No tolerance: 'reached' means <= the "
-                  "baseline's best. *L-BFGS, warm-up* is `tune(optimizer=\"lbfgs\", warmup_horizon=T/3, "
-                  f"warmup_steps={WARMUP[1]})`: {WARMUP[1]} steps on a third of the horizon's steps first, each "
+                  f"baseline's best. *L-BFGS, warm-up* is `tune(optimizer=\"lbfgs\", warmup_horizon=T/{WARMUP[0]}, "
+                  f"warmup_steps={WARMUP[1]})`: {WARMUP[1]} steps on 1/{WARMUP[0]} of the horizon's steps first, each "
                   "charged its measured cost ('a warm-up step' in each heading), then L-BFGS on T from their best "
                   "gains; the same setting on every problem.", ""]
         for r in results["per-agent"]:
