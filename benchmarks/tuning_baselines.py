@@ -259,7 +259,8 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
         rows.append(row)
     return {"problem": name, "per_agent": per_agent, "params": list(params), "num_params": d, "ratio": ratio,
             "ratio_warmup": ratio_w, "warmup_T": warm_T,
-            "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0])}
+            "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0]),
+            "first_incumbent": {g: float(curves[g][0][0]) for g in GRADIENT}}
 
 
 def _curve(xs, fs, cost_per_eval, heldout):
@@ -278,16 +279,48 @@ def _curve(xs, fs, cost_per_eval, heldout):
     return np.array(x), np.array(y)
 
 
-PER_AGENT_NOTE = (
-    "Where it misses (from the 2026-12-17 19:43 run, a fixed text in the script): Arcak's per-agent cost is "
-    "multimodal. Optuna TPE and evosax find a basin with small `K` on the two heaviest agents (TPE: K = 0.69, 0.94 for "
-    "the 1.7 and 2.2 kg agents, training cost 0.144); both gradient tuners converge from the file's gains to a local "
-    "minimum with large `K` everywhere (training cost 0.175-0.177 for learning rates 0.2, 0.5 and 1, with or without "
-    "the baselines' lower bounds g0/20), so those two bests are never reached: a local method's limit, not a budget "
-    "effect. On the arm ring evosax's vmapped CMA-ES is the strongest baseline (fraction 0.27-0.28). On the per-agent "
-    "problems L-BFGS (`tune(optimizer=\"lbfgs\")`) needs fewer rollouts than the default iRprop- in 17 of the 18 "
-    "reachable pairs (its line search costs nothing extra: each trial point is one counted step); on the shared "
-    "problems neither is consistently faster.")
+WARM = "gradient (tune, L-BFGS, warm-up)"
+LOCAL = ("gradient (tune, iRprop-)", "gradient (tune, L-BFGS)")
+
+
+def per_agent_note(results) -> str:
+    """'Where it misses' for the per-agent section: a fixed text (from the runs of 2026-12-17) with
+    this run's numbers filled in."""
+    by = {r["problem"]: {row["method"]: row for row in r["rows"]} for r in results}
+    first = [r["first_incumbent"][WARM] for r in results]
+    fr = [(r["problem"], row["method"], row[WARM]["fraction"]) for r in results for row in r["rows"]
+          if row["method"] not in GRADIENT and np.isfinite(row[WARM]["fraction"])]
+    tight = max(fr, key=lambda f: f[2]) if fr else None
+    parts = ["Where it misses, and why the warm-up helps (a fixed text in the script, from the runs of 2026-12-17, "
+             "with this run's numbers):"]
+    if "arcak" in by:
+        a = by["arcak"]
+        loc = [a[m]["best_heldout"] for m in LOCAL]
+        base = {m: a[m]["best_heldout"] for m in ("Optuna TPE", "evosax CMA-ES (vmapped)")}
+        parts.append(
+            f"Arcak's per-agent cost is multimodal: from the file's gains iRprop- and L-BFGS stop at a minimum with large "
+            f"`K` everywhere (held-out {min(loc):.4g}-{max(loc):.4g}), above the bests of Optuna TPE ({base['Optuna TPE']:.4g}) "
+            f"and evosax ({base['evosax CMA-ES (vmapped)']:.4g}), which find a basin with small `K` on the heaviest agents; "
+            f"{WARMUP[1]} L-BFGS steps on a quarter of the horizon first (`tune(warmup_horizon=T/{WARMUP[0]}, "
+            f"warmup_steps={WARMUP[1]})`) lead elsewhere, to a held-out cost of {a[WARM]['best_heldout']:.4g}.")
+    if "arm_ring" in by:
+        e = by["arm_ring"].get("evosax CMA-ES (vmapped)")
+        if e is not None:
+            parts.append(
+                f"On the arm ring the optimum lies towards the box's corner (`Pi` and `Delta` falling towards their lower "
+                f"bounds), which L-BFGS from the file's gains approaches slowly (fraction against evosax "
+                f"{e['gradient (tune, L-BFGS)']['fraction']:.2f}) and the warm-up quickly ({e[WARM]['fraction']:.2f}).")
+    parts.append(
+        f"The warm-up's price: a short step costs {min(r['ratio_warmup'] for r in results):.2f}-"
+        f"{max(r['ratio_warmup'] for r in results):.2f} forward rollouts (overhead-bound: a quarter of the steps is not a "
+        f"quarter of the time), and the first incumbent on the full horizon exists only after it (at {min(first):.0f}-"
+        f"{max(first):.0f} rollouts), so the tightest pairs are those whose baseline reaches its best early"
+        + (f" (here {tight[0]} / {tight[1]}: {tight[2]:.2f})." if tight else "."))
+    parts.append(
+        "Not used: without the rollout's `jax.checkpoint` per step reverse mode is slower on this CPU (measured: "
+        "value_and_grad 4.9 instead of 4.2 forward rollouts on the arm ring, 3.8 instead of 3.0 on Arcak), and a "
+        "16-point start design (`tune(starts=16)`) is a lottery in 12-18 dimensions (docs/TUNING.md).")
+    return " ".join(parts)
 
 
 def summary(results, grad: str, key: str = "fraction") -> str:
@@ -385,7 +418,7 @@ def main(argv=None) -> int:
         for r in results["per-agent"]:
             lines += table(r, tol_column=False)
         lines += ["**Verdict, per-agent gains**:", ""] + [f"* {summary(results['per-agent'], g)}" for g in GRADIENT] + [""]
-        lines += [PER_AGENT_NOTE, ""]
+        lines += [per_agent_note(results["per-agent"]), ""]
     if "shared" in results:
         lines += [f"### Shared scalar gains (2-3 parameters; budget {budgets['shared']} rollouts per method)", "",
                   "The same problems with one scalar per gain and equal point masses (1 kg). With 2-3 parameters "
