@@ -33,7 +33,7 @@ Problems, in two sections:
 * shared scalar gains (2-3 parameters): the paper's unit point masses and the arm ring (4
   initial conditions), with an extra, looser column (reach = within 0.1%) said as such.
 
-    python benchmarks/tuning_baselines.py                    # ~8 min on 2 cores (load 4)
+    python benchmarks/tuning_baselines.py                    # 4.3 min on 2 cores (load 1.6), ~8 at load 4
     python benchmarks/tuning_baselines.py --quick --no-write # smoke run
 """
 
