@@ -9,10 +9,15 @@ Baselines, each given the same budget of forward rollouts of the training batch 
   each candidate clipped into the box) and tells;
 * Optuna's ``TPESampler`` and ``CmaEsSampler`` (one trial per rollout, ``suggest_float(log=True)``).
 
-The gradient tuner is ``tuning.tune`` twice: with its default optimiser (iRprop-) and with
-``optimizer="lbfgs"``, both from the file's gains, upper bounds as above and no lower bound (the
+The gradient tuner is ``tuning.tune`` three times: with its default optimiser (iRprop-), with
+``optimizer="lbfgs"``, and with ``optimizer="lbfgs"`` after a warm-up (``warmup_steps=20`` on
+``warmup_horizon`` = a quarter of the horizon's steps: the horizon continuation, one setting
+for every problem), all from the file's gains, upper bounds as above and no lower bound (the
 parametrisation keeps gains positive). A step (one ``value_and_grad`` rollout) is charged its
-measured cost in forward rollouts (the larger of the wall and CPU ratios). Every method is
+measured cost in forward rollouts (the larger of the wall and CPU ratios), a warm-up step its own
+(``value_and_grad`` on the short horizon against the full forward rollout, timed interleaved);
+during the warm-up no incumbent exists on the full horizon (its costs are on the short one), so
+the curve starts at the main run's row 0, after every warm-up step was charged. Every method is
 scored on its incumbent's (best training point so far) cost on a held-out batch. For each
 baseline ``b`` the table gives its best held-out cost, the rollouts it needed to reach it, the
 rollouts each gradient tuner needed to reach it, and their ratio (the issue's target: at most
@@ -28,7 +33,7 @@ Problems, in two sections:
 * shared scalar gains (2-3 parameters): the paper's unit point masses and the arm ring (4
   initial conditions), with an extra, looser column (reach = within 0.1%) said as such.
 
-    python benchmarks/tuning_baselines.py                    # ~8 min on 2 cores (load 4)
+    python benchmarks/tuning_baselines.py                    # 4.3 min on 2 cores (load 1.6), ~8 at load 4
     python benchmarks/tuning_baselines.py --quick --no-write # smoke run
 """
 
@@ -49,7 +54,9 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
-GRADIENT = {"gradient (tune, iRprop-)": None, "gradient (tune, L-BFGS)": "lbfgs"}  # label -> tune(optimizer=)
+WARMUP = (4, 20)  # tune(warmup_horizon=, warmup_steps=): (1/4 of the horizon, 20 steps), one setting for every problem
+GRADIENT = {"gradient (tune, iRprop-)": {}, "gradient (tune, L-BFGS)": {"optimizer": "lbfgs"},
+            "gradient (tune, L-BFGS, warm-up)": {"optimizer": "lbfgs", "warmup_steps": WARMUP[1]}}  # label -> tune(...)
 TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
 LAWS = ("arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync")
 
@@ -133,34 +140,49 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     gains0 = {k: jnp.asarray(c.gains[k], f64) for k in params}
 
-    def vg_once():
-        bench.block(_value_and_grad(gains0, net, q0, v0, None, dt_a, tau_a, w_a, num_steps=steps, save_every=1,
+    warm_steps = steps // WARMUP[0]  # the warm-up horizon: a quarter of the steps
+    warm_T = round(warm_steps * shape["dt"], 12)
+
+    def vg_once(n=steps):
+        bench.block(_value_and_grad(gains0, net, q0, v0, None, dt_a, tau_a, w_a, num_steps=n, save_every=1,
                                     objective="storage", forward=use_forward("auto", gains0)))  # what tune runs
 
     x0 = np.log(g0)
     forward(x0)
     vg_once()
-    tf, tg, cf, cg = [], [], [], []
-    for _ in range(5 if quick else 10):
-        for fn, wall, cpu in ((lambda: forward(x0), tf, cf), (vg_once, tg, cg)):
+    vg_once(warm_steps)
+    tf, tg, tw, cf, cg, cw = [], [], [], [], [], []
+    for _ in range(5 if quick else 10):  # interleaved: forward, value_and_grad, value_and_grad on the warm-up horizon
+        for fn, wall, cpu in ((lambda: forward(x0), tf, cf), (vg_once, tg, cg), (lambda: vg_once(warm_steps), tw, cw)):
             _, w, cp = bench.timed(fn)
             wall.append(w)
             cpu.append(cp)
     ratio = max(min(tg) / min(tf), min(cg) / min(cf))
-    print(f"[{name}] forward {min(tf) * 1e3:.1f} ms, value_and_grad {min(tg) * 1e3:.1f} ms: a step = {ratio:.2f} rollouts",
-          flush=True)
+    ratio_w = max(min(tw) / min(tf), min(cw) / min(cf))
+    print(f"[{name}] forward {min(tf) * 1e3:.1f} ms, value_and_grad {min(tg) * 1e3:.1f} ms: a step = {ratio:.2f} rollouts; "
+          f"on {warm_T:g} s (warm-up) {min(tw) * 1e3:.1f} ms = {ratio_w:.2f} rollouts", flush=True)
     runs = {}
 
-    # ---- gradient tuner: the default (iRprop-) and L-BFGS with its backtracking line search
-    n_steps = max(1, int(budget // ratio) - 1)
-    for label, opt in GRADIENT.items():
+    # ---- gradient tuner: the default (iRprop-), L-BFGS with its backtracking line search, and L-BFGS after a
+    # warm-up on a quarter of the horizon (tune(warmup_steps=20): each warm-up step charged its own measured cost)
+    def hist_xs(h):
+        return np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
+
+    for label, kw in GRADIENT.items():
+        nw = kw.get("warmup_steps", 0)
+        spent_w = (nw + 1) * ratio_w if nw else 0.0  # the warm-up's row 0 and its steps
+        n_steps = max(1, int((budget - spent_w) // ratio) - 1)
         t0 = time.time()
         res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
-                          optimizer=opt,
-                          bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)})
+                          bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)},
+                          **kw, **({"warmup_horizon": warm_T} if nw else {}))
         h = res.history
-        xs = np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
-        runs[label] = (xs, np.where(h.accepted, h.cost, np.inf), ratio, time.time() - t0)
+        fs = np.where(h.accepted, h.cost, np.inf)
+        if nw:  # the warm-up's costs are on another horizon: its rows are charged but hold no incumbent here
+            runs[label] = ((hist_xs(res.warmup.history), hist_xs(h)), (np.full(len(res.warmup.history), np.inf), fs),
+                           (ratio_w, ratio), time.time() - t0)
+        else:
+            runs[label] = (hist_xs(h), fs, ratio, time.time() - t0)
 
     # ---- cmaes.CMA
     t0 = time.time()
@@ -236,30 +258,69 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
             row[g] = {"rollouts": reach(0.0), "fraction": reach(0.0) / own, "fraction_tol": reach(TOL) / own_tol}
         rows.append(row)
     return {"problem": name, "per_agent": per_agent, "params": list(params), "num_params": d, "ratio": ratio,
-            "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0])}
+            "ratio_warmup": ratio_w, "warmup_T": warm_T,
+            "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0]),
+            "first_incumbent": {g: float(curves[g][0][0]) for g in GRADIENT}}
 
 
 def _curve(xs, fs, cost_per_eval, heldout):
-    """Held-out cost of the incumbent at every change of incumbent: ``(rollouts, cost)``."""
-    best, x, y = np.inf, [], []
-    for i, f in enumerate(np.asarray(fs, dtype=float)):
-        if np.isfinite(f) and f < best:
-            best = f
-            x.append((i + 1) * cost_per_eval)
-            y.append(heldout(xs[i]))
+    """Held-out cost of the incumbent at every change of incumbent: ``(rollouts, cost)``. A tuple of
+    phases (``xs``, ``fs``, ``cost_per_eval`` tuples: a start design, then the steps) is charged in turn."""
+    if not isinstance(xs, tuple):
+        xs, fs, cost_per_eval = (xs,), (fs,), (cost_per_eval,)
+    best, spent, x, y = np.inf, 0.0, [], []
+    for xs_p, fs_p, c in zip(xs, fs, cost_per_eval):
+        for i, f in enumerate(np.asarray(fs_p, dtype=float)):
+            if np.isfinite(f) and f < best:
+                best = f
+                x.append(spent + (i + 1) * c)
+                y.append(heldout(xs_p[i]))
+        spent += len(fs_p) * c
     return np.array(x), np.array(y)
 
 
-PER_AGENT_NOTE = (
-    "Where it misses (from the 2026-12-17 19:43 run, a fixed text in the script): Arcak's per-agent cost is "
-    "multimodal. Optuna TPE and evosax find a basin with small `K` on the two heaviest agents (TPE: K = 0.69, 0.94 for "
-    "the 1.7 and 2.2 kg agents, training cost 0.144); both gradient tuners converge from the file's gains to a local "
-    "minimum with large `K` everywhere (training cost 0.175-0.177 for learning rates 0.2, 0.5 and 1, with or without "
-    "the baselines' lower bounds g0/20), so those two bests are never reached: a local method's limit, not a budget "
-    "effect. On the arm ring evosax's vmapped CMA-ES is the strongest baseline (fraction 0.27-0.28). On the per-agent "
-    "problems L-BFGS (`tune(optimizer=\"lbfgs\")`) needs fewer rollouts than the default iRprop- in 17 of the 18 "
-    "reachable pairs (its line search costs nothing extra: each trial point is one counted step); on the shared "
-    "problems neither is consistently faster.")
+WARM = "gradient (tune, L-BFGS, warm-up)"
+LOCAL = ("gradient (tune, iRprop-)", "gradient (tune, L-BFGS)")
+
+
+def per_agent_note(results) -> str:
+    """'Where it misses' for the per-agent section: a fixed text (from the runs of 2026-12-17) with
+    this run's numbers filled in."""
+    by = {r["problem"]: {row["method"]: row for row in r["rows"]} for r in results}
+    first = [r["first_incumbent"][WARM] for r in results]
+    fr = [(r["problem"], row["method"], row[WARM]["fraction"]) for r in results for row in r["rows"]
+          if row["method"] not in GRADIENT and np.isfinite(row[WARM]["fraction"])]
+    tight = max(fr, key=lambda f: f[2]) if fr else None
+    parts = ["Where it misses, and why the warm-up helps (a fixed text in the script, from the runs of 2026-12-17, "
+             "with this run's numbers):"]
+    if "arcak" in by:
+        a = by["arcak"]
+        loc = [a[m]["best_heldout"] for m in LOCAL]
+        base = {m: a[m]["best_heldout"] for m in ("Optuna TPE", "evosax CMA-ES (vmapped)")}
+        parts.append(
+            f"Arcak's per-agent cost is multimodal: from the file's gains iRprop- and L-BFGS stop at a minimum with large "
+            f"`K` everywhere (held-out {min(loc):.4g}-{max(loc):.4g}), above the bests of Optuna TPE ({base['Optuna TPE']:.4g}) "
+            f"and evosax ({base['evosax CMA-ES (vmapped)']:.4g}), which find a basin with small `K` on the heaviest agents; "
+            f"{WARMUP[1]} L-BFGS steps on a quarter of the horizon first (`tune(warmup_horizon=T/{WARMUP[0]}, "
+            f"warmup_steps={WARMUP[1]})`) lead elsewhere, to a held-out cost of {a[WARM]['best_heldout']:.4g}.")
+    if "arm_ring" in by:
+        e = by["arm_ring"].get("evosax CMA-ES (vmapped)")
+        if e is not None:
+            parts.append(
+                f"On the arm ring the optimum lies towards the box's corner (`Pi` and `Delta` falling towards their lower "
+                f"bounds), which L-BFGS from the file's gains approaches slowly (fraction against evosax "
+                f"{e['gradient (tune, L-BFGS)']['fraction']:.2f}) and the warm-up quickly ({e[WARM]['fraction']:.2f}).")
+    parts.append(
+        f"The warm-up's price: a short step costs {min(r['ratio_warmup'] for r in results):.2f}-"
+        f"{max(r['ratio_warmup'] for r in results):.2f} forward rollouts (overhead-bound: a quarter of the steps is not a "
+        f"quarter of the time), and the first incumbent on the full horizon exists only after it (at {min(first):.0f}-"
+        f"{max(first):.0f} rollouts), so the tightest pairs are those whose baseline reaches its best early"
+        + (f" (here {tight[0]} / {tight[1]}: {tight[2]:.2f})." if tight else "."))
+    parts.append(
+        "Not used: without the rollout's `jax.checkpoint` per step reverse mode is slower on this CPU (measured: "
+        "value_and_grad 4.9 instead of 4.2 forward rollouts on the arm ring, 3.8 instead of 3.0 on Arcak), and a "
+        "16-point start design (`tune(starts=16)`) is a lottery in 12-18 dimensions (docs/TUNING.md).")
+    return " ".join(parts)
 
 
 def summary(results, grad: str, key: str = "fraction") -> str:
@@ -279,11 +340,12 @@ def table(r, tol_column: bool) -> list[str]:
     """One problem's Markdown table: per method its best held-out cost and rollouts to it, and per
     gradient tuner its rollouts to that cost and the fraction."""
     head = (f"#### {r['problem']} ({', '.join(r['params'])}: {r['num_params']} parameters; batch {r['batch']}, "
-            f"T = {r['shape']['t_final']} s, dt = {r['shape']['dt']} s; a step = {r['ratio']:.2f} rollouts; held-out "
+            f"T = {r['shape']['t_final']} s, dt = {r['shape']['dt']} s; a step = {r['ratio']:.2f} rollouts, a warm-up step "
+            f"(T = {r['warmup_T']:g} s) {r['ratio_warmup']:.2f}; held-out "
             f"cost at the file's gains {r['heldout_file_gains']:.5g})")
     cols = "| method | best held-out cost | x file's gains | its rollouts to it |"
     for g in GRADIENT:
-        short = g.split(", ")[1].rstrip(")")
+        short = g[len("gradient (tune, "):-1]
         cols += f" {short}: rollouts to it | {short}: fraction |" + (f" {short}: within 0.1% |" if tol_column else "")
     ncol = 4 + len(GRADIENT) * (3 if tol_column else 2) + 1
     lines = [head, "", cols + " wall (s) |", "|---" * ncol + "|"]
@@ -349,11 +411,14 @@ def main(argv=None) -> int:
                   f"at the file's value: 3 x 6 = 18 parameters (Arcak: 12). The point masses are unequal "
                   f"({', '.join(f'{m:g}' for m in UNEQUAL_MASSES)} kg), so the per-agent optima differ; the arms "
                   "are the six unequal arms of `examples/arms_ring.toml`. No tolerance: 'reached' means <= the "
-                  "baseline's best.", ""]
+                  f"baseline's best. *L-BFGS, warm-up* is `tune(optimizer=\"lbfgs\", warmup_horizon=T/{WARMUP[0]}, "
+                  f"warmup_steps={WARMUP[1]})`: {WARMUP[1]} steps on 1/{WARMUP[0]} of the horizon's steps first, each "
+                  "charged its measured cost ('a warm-up step' in each heading), then L-BFGS on T from their best "
+                  "gains; the same setting on every problem.", ""]
         for r in results["per-agent"]:
             lines += table(r, tol_column=False)
         lines += ["**Verdict, per-agent gains**:", ""] + [f"* {summary(results['per-agent'], g)}" for g in GRADIENT] + [""]
-        lines += [PER_AGENT_NOTE, ""]
+        lines += [per_agent_note(results["per-agent"]), ""]
     if "shared" in results:
         lines += [f"### Shared scalar gains (2-3 parameters; budget {budgets['shared']} rollouts per method)", "",
                   "The same problems with one scalar per gain and equal point masses (1 kg). With 2-3 parameters "
