@@ -64,9 +64,12 @@ LAWS = ("arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync")
 UNEQUAL_MASSES = (0.5, 0.8, 1.0, 1.3, 1.7, 2.2)  # kg, the per-agent point-mass problems (heterogeneous agents)
 
 
-def problem(name: str, quick: bool, per_agent: bool = False):
+def problem(name: str, quick: bool, per_agent: bool = False, draw: int = 0):
     """``(net, shape, (q0, v0), (qh, vh))``. ``per_agent``: every gain one entry per agent / per edge
-    (``(N,)`` or ``(E,)``, all starting at the file's value) and, for point masses, unequal masses."""
+    (``(N,)`` or ``(E,)``, all starting at the file's value) and, for point masses, unequal masses.
+    ``draw > 0``: a fresh instance (a check that a setting chosen on draw 0 is not fitted to it):
+    masses drawn uniformly in [0.5, 2.2] kg (point masses) or each arm's masses and inertias scaled
+    by a factor in [0.7, 1.4] (the arm ring), and other training and held-out initial states."""
     import jax.numpy as jnp
 
     from netpbc.models import PointMass
@@ -84,12 +87,20 @@ def problem(name: str, quick: bool, per_agent: bool = False):
         shape = dict(t_final=1.0, dt=5e-3)
         batch = 8 if quick else 16
         if per_agent:
-            net = net.replace(model=PointMass(mass=jnp.asarray(UNEQUAL_MASSES), dim=1))
+            masses = UNEQUAL_MASSES if not draw else np.random.default_rng(draw).uniform(0.5, 2.2, 6)
+            net = net.replace(model=PointMass(mass=jnp.asarray(masses), dim=1))
+    if draw and name == "arm_ring":
+        import equinox as eqx
+
+        m, keys = net.model, ("m1", "m2", "I1", "I2")
+        f = jnp.asarray(np.random.default_rng(draw).uniform(0.7, 1.4, net.graph.num_agents))
+        scaled = eqx.tree_at(lambda mm: [getattr(mm, k) for k in keys], m, [jnp.asarray(getattr(m, k)) * f for k in keys])
+        net = net.replace(model=scaled)
     if per_agent:
         c, N, E = net.controller, net.graph.num_agents, net.graph.num_edges
         net = net.replace(**{k: jnp.full((N if k in c.node_gains else E,), float(c.gains[k])) for k in c.tunable_gains})
-    q0, v0 = sc.initial_state(num=batch, seed=0)
-    qh, vh = sc.initial_state(num=batch, seed=1000)
+    q0, v0 = sc.initial_state(num=batch, seed=100 * draw)
+    qh, vh = sc.initial_state(num=batch, seed=1000 + 100 * draw)
     return net, shape, (q0, v0), (qh, vh)
 
 
@@ -103,7 +114,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     from tuning.objectives import _forward, flatten_batch, horizon_steps
     from tuning.tuner import _value_and_grad, use_forward
 
-    net, shape, (q0, v0), (qh, vh) = problem(name, quick, per_agent)
+    net, shape, (q0, v0), (qh, vh) = problem(name, quick, per_agent, draw=seed)
     c = net.controller
     params = tuple(c.tunable_gains)
     shapes = {k: np.shape(c.gains[k]) for k in params}
@@ -383,6 +394,8 @@ def main(argv=None) -> int:
     ap.add_argument("--shared-budget", type=int, default=150, help="rollouts per method, shared-gain problems (default 150)")
     ap.add_argument("--problems", default=",".join(LAWS + ("arm_ring",)))
     ap.add_argument("--sections", default="per-agent,shared", help="comma list of 'per-agent' and 'shared'")
+    ap.add_argument("--draw", type=int, default=0, help="> 0: a fresh problem instance (masses, initial states, "
+                    "baseline seeds; see problem()), written to its own RESULTS.md block")
     bench.add_output_args(ap, "smoke run: budget 40, batch 8, two problems")
     args = ap.parse_args(argv)
     bench.enable_x64()
@@ -393,7 +406,8 @@ def main(argv=None) -> int:
     if quick:
         names = names[:1] + ["arm_ring"]
     t_start = time.time()
-    results = {sec: [run_problem(n, budgets[sec], quick, per_agent=sec == "per-agent") for n in names] for sec in sections}
+    results = {sec: [run_problem(n, budgets[sec], quick, per_agent=sec == "per-agent", seed=args.draw) for n in names]
+               for sec in sections}
     horizons = {n: gradient_vs_horizon(n, (0.5, 1.0, 2.0, 4.0) if n != "arm_ring" else (0.1, 0.3, 1.0))
                 for n in (["artificial_spring", "arm_ring"] if not quick else ["arm_ring"])}
     lines = ["## Gain tuning: gradient vs evosax, Optuna and cmaes (issue 14)", "",
@@ -438,9 +452,10 @@ def main(argv=None) -> int:
             lines.append(f"| {n} | {e['T']:g} | {e['J']:.5g} | {e['grad_norm']:.4g} |")
     md = "\n".join(lines)
     print(md)
-    if not args.no_write:
-        bench.write_section(NAME, md)
-        bench.save_json(NAME, {"results": results, "horizons": horizons, "machine": bench.machine_dict()})
+    if not args.no_write and (not quick or args.write):
+        name = NAME if not args.draw else f"{NAME}_draw{args.draw}"
+        bench.write_section(name, md)
+        bench.save_json(name, {"results": results, "horizons": horizons, "machine": bench.machine_dict()})
         print(f"wrote {bench.RESULTS}")
     return 0
 

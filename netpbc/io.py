@@ -230,20 +230,46 @@ def save(path: str | Path, trajectories, certificates: Mapping | None = None, sc
     return _write_npz(Path(path), header, arrays)
 
 
-def save_tuning(path: str | Path, result, scenario=None, law: str | None = None) -> Path:
-    """Write a :class:`tuning.TuneResult` to ``path`` (``.npz``): gains, initial gains, bounds and
-    history as arrays; costs, options and messages in the header; the tuned network as the
-    scenario's law (``law``) with the tuned gains (plain numbers, no pickle)."""
-    arrays = {"tuning/history/step": result.history.step, "tuning/history/cost": result.history.cost,
-              "tuning/history/grad_norm": result.history.grad_norm, "tuning/history/accepted": result.history.accepted,
-              "tuning/history/scale": result.history.scale}
-    for k, v in result.history.gains.items():
-        arrays[f"tuning/history/gains/{k}"] = v
+def _tuning_arrays(result, pre: str = "tuning/") -> dict[str, np.ndarray]:
+    """The arrays of a :class:`tuning.TuneResult` under ``pre`` (its warm-up's under ``pre + "warmup/"``)."""
+    h = result.history
+    arrays = {f"{pre}history/step": h.step, f"{pre}history/cost": h.cost, f"{pre}history/grad_norm": h.grad_norm,
+              f"{pre}history/accepted": h.accepted, f"{pre}history/scale": h.scale}
+    for k, v in h.gains.items():
+        arrays[f"{pre}history/gains/{k}"] = v
     for k in result.gains:
-        arrays[f"tuning/gains/{k}"] = np.asarray(result.gains[k])
-        arrays[f"tuning/initial_gains/{k}"] = np.asarray(result.initial_gains[k])
-        arrays[f"tuning/bounds_low/{k}"] = np.asarray(result.bounds[k][0])
-        arrays[f"tuning/bounds_high/{k}"] = np.asarray(result.bounds[k][1])
+        arrays[f"{pre}gains/{k}"] = np.asarray(result.gains[k])
+        arrays[f"{pre}initial_gains/{k}"] = np.asarray(result.initial_gains[k])
+        arrays[f"{pre}bounds_low/{k}"] = np.asarray(result.bounds[k][0])
+        arrays[f"{pre}bounds_high/{k}"] = np.asarray(result.bounds[k][1])
+    starts = getattr(result, "starts", None)
+    if starts is not None:
+        arrays[f"{pre}starts/cost"] = np.asarray(starts["cost"])
+        arrays[f"{pre}starts/best"] = np.asarray(starts["best"])
+        for k, v in starts["gains"].items():
+            arrays[f"{pre}starts/gains/{k}"] = np.asarray(v)
+    if getattr(result, "warmup", None) is not None:
+        arrays.update(_tuning_arrays(result.warmup, pre + "warmup/"))
+    return arrays
+
+
+def _tuning_meta(result, law) -> dict:
+    meta = {"initial_cost": result.initial_cost, "final_cost": result.final_cost,
+            "heldout_initial_cost": result.heldout_initial_cost, "heldout_final_cost": result.heldout_final_cost,
+            "refinement": result.refinement, "refinement_ok": result.refinement_ok, "tau0": result.tau0,
+            "stop_reason": result.stop_reason, "message": result.message, "options": result.options,
+            "gain_names": list(result.gains), "law": law, "robust": getattr(result, "robust", None)}
+    if getattr(result, "warmup", None) is not None:
+        meta["warmup"] = _tuning_meta(result.warmup, law)
+    return meta
+
+
+def save_tuning(path: str | Path, result, scenario=None, law: str | None = None) -> Path:
+    """Write a :class:`tuning.TuneResult` to ``path`` (``.npz``): gains, initial gains, bounds,
+    history and the start design as arrays; costs, options and messages in the header; the
+    warm-up's result (``result.warmup``) the same way under ``tuning/warmup/``; the tuned network
+    as the scenario's law (``law``) with the tuned gains (plain numbers, no pickle)."""
+    arrays = _tuning_arrays(result)
     from .scenario import Scenario
 
     sc = scenario if isinstance(scenario, Scenario) or scenario is None else None
@@ -254,13 +280,8 @@ def save_tuning(path: str | Path, result, scenario=None, law: str | None = None)
     if law is None and sc is not None:
         found = [k for k, c in sc.laws.items() if type(c) is type(result.network.controller)]
         law = found[0] if found else None
-    meta = {"initial_cost": result.initial_cost, "final_cost": result.final_cost,
-            "heldout_initial_cost": result.heldout_initial_cost, "heldout_final_cost": result.heldout_final_cost,
-            "refinement": result.refinement, "refinement_ok": result.refinement_ok, "tau0": result.tau0,
-            "stop_reason": result.stop_reason, "message": result.message, "options": result.options,
-            "gain_names": list(result.gains), "law": law, "robust": getattr(result, "robust", None)}
     header = {"kind": "tuning", "scenario": scenario_header(sc), "laws": {law or "tuned": law_header(result.network)},
-              "tuning": meta, "units": units(result.network.model)}
+              "tuning": _tuning_meta(result, law), "units": units(result.network.model)}
     return _write_npz(Path(path), header, arrays)
 
 
@@ -385,26 +406,34 @@ class Saved:
     def tuning(self, net=None):
         """The :class:`tuning.TuneResult` of a tuning file; its network is :meth:`network` (or
         ``net`` with the tuned gains)."""
-        from tuning.tuner import History, TuneResult
-
         if self.kind != "tuning":
             raise ValueError(f"{self.path} is a {self.kind} result, not a tuning result.")
-        meta, a = self.header["tuning"], self.arrays
-        names = meta["gain_names"]
-        gains = {k: a[f"tuning/gains/{k}"] for k in names}
-        net = self.network() if net is None else net.replace(**gains)
-        hist = History(a["tuning/history/step"], a["tuning/history/cost"], a["tuning/history/grad_norm"],
-                       a["tuning/history/accepted"], a["tuning/history/scale"],
-                       {k: a[f"tuning/history/gains/{k}"] for k in names})
-        return TuneResult(
-            network=net, gains=gains, initial_gains={k: a[f"tuning/initial_gains/{k}"] for k in names}, history=hist,
-            initial_cost=meta["initial_cost"], final_cost=meta["final_cost"],
-            heldout_initial_cost=meta["heldout_initial_cost"], heldout_final_cost=meta["heldout_final_cost"],
-            refinement=meta["refinement"], refinement_ok=meta["refinement_ok"], tau0=meta["tau0"],
-            bounds={k: (a[f"tuning/bounds_low/{k}"], a[f"tuning/bounds_high/{k}"]) for k in names},
-            stop_reason=meta["stop_reason"], message=meta["message"], options=meta["options"],
-            robust=meta.get("robust"),
-        )
+        net = self.network() if net is None else net
+        return _tuning_from(self.header["tuning"], self.arrays, "tuning/", net)
+
+
+def _tuning_from(meta: dict, a: dict, pre: str, net):
+    """The :class:`tuning.TuneResult` stored under ``pre`` (:func:`_tuning_arrays`), ``net`` given the tuned gains."""
+    from tuning.tuner import History, TuneResult
+
+    names = meta["gain_names"]
+    gains = {k: a[f"{pre}gains/{k}"] for k in names}
+    hist = History(a[f"{pre}history/step"], a[f"{pre}history/cost"], a[f"{pre}history/grad_norm"],
+                   a[f"{pre}history/accepted"], a[f"{pre}history/scale"], {k: a[f"{pre}history/gains/{k}"] for k in names})
+    starts = None
+    if f"{pre}starts/cost" in a:
+        starts = {"cost": a[f"{pre}starts/cost"], "best": int(a[f"{pre}starts/best"]),
+                  "gains": {k: a[f"{pre}starts/gains/{k}"] for k in names}}
+    warmup = _tuning_from(meta["warmup"], a, pre + "warmup/", net) if "warmup" in meta else None
+    return TuneResult(
+        network=net.replace(**gains), gains=gains, initial_gains={k: a[f"{pre}initial_gains/{k}"] for k in names},
+        history=hist, initial_cost=meta["initial_cost"], final_cost=meta["final_cost"],
+        heldout_initial_cost=meta["heldout_initial_cost"], heldout_final_cost=meta["heldout_final_cost"],
+        refinement=meta["refinement"], refinement_ok=meta["refinement_ok"], tau0=meta["tau0"],
+        bounds={k: (a[f"{pre}bounds_low/{k}"], a[f"{pre}bounds_high/{k}"]) for k in names},
+        stop_reason=meta["stop_reason"], message=meta["message"], options=meta["options"],
+        robust=meta.get("robust"), starts=starts, warmup=warmup,
+    )
 
 
 def _read_npz(path: Path) -> tuple[dict, dict[str, np.ndarray]]:

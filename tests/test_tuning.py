@@ -143,7 +143,7 @@ def test_paper_example_backstepping_via_cli(tmp_path, capsys):
     from netpbc.cli import main
 
     argv = ["tune", str(PAPER), "--law", "backstepping_sync", "--steps", "20", "--out", str(tmp_path),
-            "--quiet", "--t-final", str(PAPER_SHAPE["t_final"]), "--dt", str(PAPER_SHAPE["dt"])]
+            "--quiet", "--t-final", str(PAPER_SHAPE["t_final"]), "--dt", str(PAPER_SHAPE["dt"]), "--optimizer", "lbfgs"]
     assert main(argv) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     print("\nbackstepping_sync:", line)
@@ -156,6 +156,12 @@ def test_paper_example_backstepping_via_cli(tmp_path, capsys):
     assert float(tuned.laws["artificial_spring"].Pi) == 3.5  # the other laws are untouched
     assert (tmp_path / "tuning.png").exists()
     assert main(["tune", str(PAPER), "--law", "nope", "--out", str(tmp_path), "--quiet"]) == 2
+    assert main(["tune", str(PAPER), "--warmup-steps", "3", "--out", str(tmp_path), "--quiet"]) == 2
+    assert "needs warmup_horizon" in capsys.readouterr().err
+    opts = tuning.run.options(SC, optimizer="lbfgs", starts=4, warmup_horizon=0.1, warmup_steps=2)
+    assert (opts["optimizer"], opts["starts"], opts["warmup_horizon"], opts["warmup_steps"]) == ("lbfgs", 4, 0.1, 2)
+    with pytest.raises(ScenarioError, match="--optimizer = 'adam'"):
+        tuning.run.options(SC, optimizer="adam")
     check_gradients_and_shrinking(SC.network("backstepping_sync"), QP, VP, PAPER_SHAPE, seed=3)
 
 
@@ -304,6 +310,9 @@ def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identical
     res = tune(net, Q0, V0, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 1 and res.options["starts"] == 6
     assert np.array_equal(res.history.cost, ref.history.cost) and np.array_equal(res.starts["cost"], d["cost"])
+    back = load(res.save(tmp_path / "starts.npz", scenario=SC.path), net=net)  # the design saved with the result
+    assert np.array_equal(back.starts["cost"], d["cost"]) and back.starts["best"] == b and back.warmup is None
+    assert all(np.array_equal(back.starts["gains"][k], d["gains"][k]) for k in d["gains"])
     with pytest.raises(ValueError, match="different problem: the options"):
         tune(net, Q0, V0, checkpoint=path, **dict(kw, starts=5))
 
@@ -337,6 +346,10 @@ def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
     res = tune(net, Q0, V0, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 1 and np.array_equal(res.history.cost, ref.history.cost)
     assert np.array_equal(res.warmup.history.cost, warm.history.cost)
+    back = load(ref.save(tmp_path / "warm.npz", scenario=SC.path), net=net)  # the warm-up saved with its run
+    assert np.array_equal(back.warmup.history.cost, warm.history.cost) and back.warmup.options["t_final"] == 0.25
+    for k in warm.gains:
+        assert np.array_equal(back.warmup.gains[k], warm.gains[k])
 
 
 def test_bounds_respected_and_nonfinite_steps_rejected_halved_recorded_and_stopped():

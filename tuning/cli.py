@@ -33,6 +33,10 @@ def register(subparsers, add_common) -> None:
     p.add_argument("--batch", type=positive_int, default=None, help="training initial conditions (default 64)")
     p.add_argument("--heldout", type=positive_int, default=None, help="held-out initial conditions (default 64)")
     p.add_argument("--lr", type=positive_float, default=None, help="initial step of the default optimiser (iRprop-), in log-gain (default 0.2)")
+    p.add_argument("--optimizer", choices=("irprop", "lbfgs"), default=None, help="optimiser (default irprop; lbfgs: fewer rollouts on many gains)")
+    p.add_argument("--starts", type=positive_int, default=None, help="evaluate a start design of this many gain sets first (default 1: none)")
+    p.add_argument("--warmup-horizon", type=positive_float, default=None, help="with --warmup-steps: tune on this shorter horizon first (s)")
+    p.add_argument("--warmup-steps", type=positive_int, default=None, help="steps of the short-horizon warm-up (default 0: none)")
     add_common(p)
     p.set_defaults(func=_tune)
 
@@ -48,6 +52,7 @@ def _tune(args: argparse.Namespace) -> str:
         sc, out=args.out, quiet=args.quiet, pdf=args.pdf, law=args.law, params=params, steps=args.steps,
         checkpoint=args.checkpoint, objective=args.objective, effort_weight=args.effort_weight, t_final=args.t_final,
         dt=args.dt, batch=args.batch, heldout=args.heldout, learning_rate=args.lr, seed=args.seed,
+        optimizer=args.optimizer, starts=args.starts, warmup_horizon=args.warmup_horizon, warmup_steps=args.warmup_steps,
     )
     if not args.quiet:
         print(res["result"].message)

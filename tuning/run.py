@@ -17,6 +17,10 @@ A scenario may carry defaults for ``netpbc tune`` (every key optional; command-l
     heldout_seed = 1000             # default: seed + 1000
     save_every = 1
     checkpoint = "tuning.ckpt.npz"  # relative to the output directory
+    optimizer = "irprop"            # or "lbfgs" (tuning.tuner.OPTIMIZERS)
+    starts = 1                      # > 1: a start design first (tune(starts=...))
+    warmup_horizon = 0.5            # with warmup_steps > 0: tune on this shorter horizon first (s)
+    warmup_steps = 0
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from netpbc.scenario import NUM, Scenario, ScenarioError, register_section
 TUNING_KEYS = {
     "law": str, "params": list, "steps": int, "t_final": NUM, "dt": NUM, "objective": str,
     "effort_weight": NUM, "learning_rate": NUM, "batch": int, "heldout": int, "seed": int,
-    "heldout_seed": int, "save_every": int, "checkpoint": str,
+    "heldout_seed": int, "save_every": int, "checkpoint": str, "optimizer": str, "starts": int,
+    "warmup_horizon": NUM, "warmup_steps": int,
 }
 register_section("tuning", TUNING_KEYS)
 
@@ -53,6 +58,15 @@ def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
     if "seed" not in opts:
         opts["seed"] = int(sc.initial.get("seed", 0))
     opts.setdefault("heldout_seed", int(opts["seed"]) + 1000)
+    from .tuner import OPTIMIZERS
+
+    opts.setdefault("optimizer", "irprop")
+    if opts["optimizer"] not in OPTIMIZERS:
+        src = "--optimizer" if "optimizer" in overrides and overrides["optimizer"] is not None else "[tuning].optimizer"
+        raise ScenarioError(f"{sc.path}: {src} = {opts['optimizer']!r}: use one of {OPTIMIZERS}")
+    if int(opts.get("warmup_steps", 0)) > 0 and opts.get("warmup_horizon") is None:
+        raise ScenarioError(f"{sc.path}: warmup_steps = {opts['warmup_steps']} needs warmup_horizon (s), e.g. "
+                            f"a quarter of t_final = {float(opts['t_final']) / 4:g}")
     for key in ("batch", "heldout", "steps"):
         if int(opts[key]) < 1:
             src = f"--{key}" if key in overrides else f"[tuning].{key}"
@@ -102,7 +116,9 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
         net, q0, v0, params=params, t_final=float(opts["t_final"]), dt=float(opts["dt"]), objective=opts["objective"],
         effort_weight=float(opts["effort_weight"]), steps=int(opts["steps"]), learning_rate=float(opts["learning_rate"]),
         checkpoint=ckpt, progress=(not quiet) if progress is None else progress, seed=int(opts["seed"]),
-        heldout=(qh, vh), save_every=int(opts["save_every"]),
+        heldout=(qh, vh), save_every=int(opts["save_every"]), optimizer=opts["optimizer"],
+        starts=int(opts.get("starts", 1)), warmup_steps=int(opts.get("warmup_steps", 0)),
+        warmup_horizon=None if opts.get("warmup_horizon") is None else float(opts["warmup_horizon"]),
     )
     # held-out trajectories at dt/4: the rollout of tune's dt/4 check (same shapes, no new compilation)
     sim = dict(t_final=float(opts["t_final"]), dt=float(opts["dt"]) / 4, objective=opts["objective"],
