@@ -21,7 +21,9 @@ the curve starts at the main run's row 0, after every warm-up step was charged. 
 scored on its incumbent's (best training point so far) cost on a held-out batch. For each
 baseline ``b`` the table gives its best held-out cost, the rollouts it needed to reach it, the
 rollouts each gradient tuner needed to reach it, and their ratio (the issue's target: at most
-1/5, strict: "reach" means <=, no tolerance). Then the norm of the cost's gradient (w.r.t. the
+1/5, strict: "reach" means <=, no tolerance); the verdict also says it against each baseline's
+rollouts spent (its budget), since the strict reading is hardest against a baseline that stalls
+early. Then the norm of the cost's gradient (w.r.t. the
 log-gains, at the file's gains) against the horizon, which stays bounded for the normalised cost.
 
 Problems, in two sections:
@@ -29,12 +31,14 @@ Problems, in two sections:
 * per-agent gains (the main one): every gain one entry per agent / per edge (18 parameters;
   Arcak 12) on heterogeneous agents: six point masses of unequal mass (``UNEQUAL_MASSES``) on the
   paper's ring under the four laws, and the six unequal two-link arms of
-  ``examples/arms_ring.toml`` under Cor. 1 (16 training initial conditions);
-* shared scalar gains (2-3 parameters): the paper's unit point masses and the arm ring (4
-  initial conditions), with an extra, looser column (reach = within 0.1%) said as such.
+  ``examples/arms_ring.toml`` under Cor. 1 (``--batch`` = 64 training and 64 held-out initial
+  conditions, ``netpbc tune``'s default; with 16 the incumbents of every method overfit);
+* shared scalar gains (2-3 parameters): the paper's unit point masses (``--batch``) and the arm
+  ring (4 initial conditions), with an extra, looser column (reach = within 0.1%) said as such.
 
-    python benchmarks/tuning_baselines.py                    # 4.3 min on 2 cores (load 1.6), ~8 at load 4
-    python benchmarks/tuning_baselines.py --quick --no-write # smoke run
+    python benchmarks/tuning_baselines.py                    # about 8 min on 2 cores
+    python benchmarks/tuning_baselines.py --draw 1 --sections per-agent  # a fresh instance, its own block
+    python benchmarks/tuning_baselines.py --quick            # smoke run (writes nothing without --write)
 """
 
 from __future__ import annotations
@@ -64,7 +68,10 @@ LAWS = ("arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync")
 UNEQUAL_MASSES = (0.5, 0.8, 1.0, 1.3, 1.7, 2.2)  # kg, the per-agent point-mass problems (heterogeneous agents)
 
 
-def problem(name: str, quick: bool, per_agent: bool = False, draw: int = 0):
+BATCH = 64  # training (and held-out) initial conditions: netpbc tune's default [tuning].batch
+
+
+def problem(name: str, quick: bool, per_agent: bool = False, draw: int = 0, batch: int = BATCH):
     """``(net, shape, (q0, v0), (qh, vh))``. ``per_agent``: every gain one entry per agent / per edge
     (``(N,)`` or ``(E,)``, all starting at the file's value) and, for point masses, unequal masses.
     ``draw > 0``: a fresh instance (a check that a setting chosen on draw 0 is not fitted to it):
@@ -80,12 +87,12 @@ def problem(name: str, quick: bool, per_agent: bool = False, draw: int = 0):
         sc = load(root / "arms_ring.toml")
         net = sc.network("slotine_li_sync")
         shape = dict(t_final=0.3, dt=1e-3)
-        batch = 16 if per_agent and not quick else 4  # 18 parameters overfit 4 samples (held-out 2x training)
+        batch = 4 if quick or not per_agent else batch  # 18 parameters overfit 4 samples (held-out 2x training)
     else:
         sc = load(root / "paper_section5.toml")
         net = sc.network(name)
         shape = dict(t_final=1.0, dt=5e-3)
-        batch = 8 if quick else 16
+        batch = 8 if quick else batch
         if per_agent:
             masses = UNEQUAL_MASSES if not draw else np.random.default_rng(draw).uniform(0.5, 2.2, 6)
             net = net.replace(model=PointMass(mass=jnp.asarray(masses), dim=1))
@@ -104,7 +111,7 @@ def problem(name: str, quick: bool, per_agent: bool = False, draw: int = 0):
     return net, shape, (q0, v0), (qh, vh)
 
 
-def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, seed: int = 0) -> dict:
+def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, seed: int = 0, batch: int = BATCH) -> dict:
     import jax
     import jax.numpy as jnp
     import optuna
@@ -114,7 +121,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     from tuning.objectives import _forward, flatten_batch, horizon_steps
     from tuning.tuner import _value_and_grad, use_forward
 
-    net, shape, (q0, v0), (qh, vh) = problem(name, quick, per_agent, draw=seed)
+    net, shape, (q0, v0), (qh, vh) = problem(name, quick, per_agent, draw=seed, batch=batch)
     c = net.controller
     params = tuple(c.tunable_gains)
     shapes = {k: np.shape(c.gains[k]) for k in params}
@@ -266,7 +273,8 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
                 hit = gy <= best * (1 + rtol)
                 return float(gx[np.argmax(hit)]) if np.any(hit) else float("nan")
 
-            row[g] = {"rollouts": reach(0.0), "fraction": reach(0.0) / own, "fraction_tol": reach(TOL) / own_tol}
+            row[g] = {"rollouts": reach(0.0), "fraction": reach(0.0) / own, "fraction_tol": reach(TOL) / own_tol,
+                      "fraction_budget": reach(0.0) / budget}
         rows.append(row)
     return {"problem": name, "per_agent": per_agent, "params": list(params), "num_params": d, "ratio": ratio,
             "ratio_warmup": ratio_w, "warmup_T": warm_T,
@@ -308,12 +316,14 @@ def per_agent_note(results) -> str:
         a = by["arcak"]
         loc = [a[m]["best_heldout"] for m in LOCAL]
         base = {m: a[m]["best_heldout"] for m in ("Optuna TPE", "evosax CMA-ES (vmapped)")}
+        above = min(loc) > min(base.values())
         parts.append(
-            f"Arcak's per-agent cost is multimodal: from the file's gains iRprop- and L-BFGS stop at a minimum with large "
-            f"`K` everywhere (held-out {min(loc):.4g}-{max(loc):.4g}), above the bests of Optuna TPE ({base['Optuna TPE']:.4g}) "
-            f"and evosax ({base['evosax CMA-ES (vmapped)']:.4g}), which find a basin with small `K` on the heaviest agents; "
-            f"{WARMUP[1]} L-BFGS steps on a quarter of the horizon first (`tune(warmup_horizon=T/{WARMUP[0]}, "
-            f"warmup_steps={WARMUP[1]})`) lead elsewhere, to a held-out cost of {a[WARM]['best_heldout']:.4g}.")
+            f"Arcak's per-agent cost is multimodal (on the draw of 2026-12-17): from the file's gains iRprop- and L-BFGS "
+            f"stop at a minimum with large `K` everywhere; here their held-out cost is {min(loc):.4g}-{max(loc):.4g}, "
+            f"{'above' if above else 'not above'} the bests of Optuna TPE ({base['Optuna TPE']:.4g}) and evosax "
+            f"({base['evosax CMA-ES (vmapped)']:.4g}); {WARMUP[1]} L-BFGS steps on a quarter of the horizon first "
+            f"(`tune(warmup_horizon=T/{WARMUP[0]}, warmup_steps={WARMUP[1]})`) lead elsewhere, to a held-out cost of "
+            f"{a[WARM]['best_heldout']:.4g}.")
     if "arm_ring" in by:
         e = by["arm_ring"].get("evosax CMA-ES (vmapped)")
         if e is not None:
@@ -342,7 +352,9 @@ def summary(results, grad: str, key: str = "fraction") -> str:
     finite = [f[2] for f in fr if np.isfinite(f[2])]
     rng = f"{min(finite):.2f} to {max(finite):.2f}" if finite else "-"
     missed = [f for f in fr if np.isfinite(f[2]) and f[2] > 0.2]
-    return (f"{grad}: target (<= 1/5 of each baseline's rollouts) met in **{len(met)} of {len(fr)}** (problem, baseline) "
+    what = {"fraction": "<= 1/5 of each baseline's rollouts to its best", "fraction_tol": "within 0.1%, <= 1/5 of its rollouts",
+            "fraction_budget": "<= 1/5 of each baseline's rollouts spent, its budget"}[key]
+    return (f"{grad}: target ({what}) met in **{len(met)} of {len(fr)}** (problem, baseline) "
             f"pairs; fractions {rng}; missed: {', '.join(f'{p} / {m} ({x:.2f})' for p, m, x in missed) or 'none'}; "
             f"never reached within the budget: {', '.join(f'{p} / {m}' for p, m, _ in never) or 'none'}.")
 
@@ -394,6 +406,7 @@ def main(argv=None) -> int:
     ap.add_argument("--shared-budget", type=int, default=150, help="rollouts per method, shared-gain problems (default 150)")
     ap.add_argument("--problems", default=",".join(LAWS + ("arm_ring",)))
     ap.add_argument("--sections", default="per-agent,shared", help="comma list of 'per-agent' and 'shared'")
+    ap.add_argument("--batch", type=int, default=BATCH, help=f"training and held-out initial conditions (default {BATCH})")
     ap.add_argument("--draw", type=int, default=0, help="> 0: a fresh problem instance (masses, initial states, "
                     "baseline seeds; see problem()), written to its own RESULTS.md block")
     bench.add_output_args(ap, "smoke run: budget 40, batch 8, two problems")
@@ -406,7 +419,7 @@ def main(argv=None) -> int:
     if quick:
         names = names[:1] + ["arm_ring"]
     t_start = time.time()
-    results = {sec: [run_problem(n, budgets[sec], quick, per_agent=sec == "per-agent", seed=args.draw) for n in names]
+    results = {sec: [run_problem(n, budgets[sec], quick, per_agent=sec == "per-agent", seed=args.draw, batch=args.batch) for n in names]
                for sec in sections}
     horizons = {n: gradient_vs_horizon(n, (0.5, 1.0, 2.0, 4.0) if n != "arm_ring" else (0.1, 0.3, 1.0))
                 for n in (["artificial_spring", "arm_ring"] if not quick else ["arm_ring"])}
@@ -431,7 +444,12 @@ def main(argv=None) -> int:
                   "gains; the same setting on every problem.", ""]
         for r in results["per-agent"]:
             lines += table(r, tol_column=False)
-        lines += ["**Verdict, per-agent gains**:", ""] + [f"* {summary(results['per-agent'], g)}" for g in GRADIENT] + [""]
+        lines += ["**Verdict, per-agent gains** (strict: against the rollouts each baseline took to reach its best):", ""]
+        lines += [f"* {summary(results['per-agent'], g)}" for g in GRADIENT] + [""]
+        lines += ["Against the rollouts each baseline spent (its budget): the tuner must reach the baseline's best "
+                  f"within {budgets['per-agent'] // 5} rollouts. The strict reading above makes a baseline that stalls "
+                  "early the hardest to beat (its best at its 5th rollout would have to be reached in 1).", ""]
+        lines += [f"* {summary(results['per-agent'], g, 'fraction_budget')}" for g in GRADIENT] + [""]
         lines += [per_agent_note(results["per-agent"]), ""]
     if "shared" in results:
         lines += [f"### Shared scalar gains (2-3 parameters; budget {budgets['shared']} rollouts per method)", "",
