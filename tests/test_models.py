@@ -164,6 +164,14 @@ def test_computed_torque_dynamics_is_torque_then_forward_dynamics():
     np.testing.assert_allclose(np.asarray(tau), tau_ref, rtol=1e-14)
     np.testing.assert_allclose(np.asarray(a), (tau_ref - 0.7 * v - 1.3 * 9.81 * 0.8 * np.sin(q)) / m, rtol=1e-13)
 
+    # PointMass's own closed form (no m I matrix, no solve): tau = m a_r + f, a = a_r + f / m
+    pm = npc.models.PointMass(mass=2.5, dim=3)
+    q, v, ar, w, f = (rng.uniform(-1, 1, 3) for _ in range(5))
+    tau, a = pm.computed_torque_dynamics(q, v, ar, w, f)
+    np.testing.assert_allclose(np.asarray(tau), 2.5 * ar + f, rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(pm.forward_dynamics(q, v, tau)), rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(a), ar + f / 2.5, rtol=1e-14, atol=1e-15)
+
 
 def test_pendulum_and_point_mass_closed_forms():
     """Pendulum ``M = m l^2``, ``C = 0``, ``g = m g l sin q`` (q = 0 hangs down); PointMass ``m I``."""
