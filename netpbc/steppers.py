@@ -303,8 +303,8 @@ class Diffrax(Stepper):
 
     ``one_solve=True``: one ``diffrax.diffeqsolve`` over the whole horizon, the block-start
     states saved by the solver's dense output (``SaveAt(ts=...)``), so the steps are set by the
-    tolerance alone and never cut to land on a saved point (about 10% fewer steps on the arms of
-    ``benchmarks/pure_core.py``); ``max_steps`` bounds the steps of the rollout. The default
+    tolerance alone and never cut to land on a saved point (5% fewer steps on the arms of
+    ``benchmarks/pure_core.py``: 201 against 212); ``max_steps`` bounds the steps of the rollout. The default
     (None) is True for explicit Runge-Kutta pairs (``Tsit5``, ``Dopri5``, ``Dopri8``: each has an
     interpolant of its own order) and False for implicit solvers, whose third-order Hermite
     interpolant would not meet the tolerance between steps as large as a stiff solve takes.

@@ -49,6 +49,16 @@ def paper(**kw):
 # other Prop. 1 tests, which reuse the same compiled rollouts, follow the first.
 
 # ---------------------------------------------------------------------- helpers: gradient checks
+def _interrupted_run(net, q0, v0, step, **kw):
+    """``tune(..., callback=...)`` stopped by Ctrl-C once step ``step`` is done (its checkpoint is left behind)."""
+    def interrupt(info):
+        if info["step"] == step:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(net, q0, v0, callback=interrupt, **kw)
+
+
 def _random_log_gains(net, rng, k=10):
     base = {name: np.log(np.asarray(v, dtype=float)) for name, v in net.controller.gains.items()}
     return [{name: b + rng.uniform(-0.7, 0.7, np.shape(b)) for name, b in base.items()} for _ in range(k)]
@@ -150,6 +160,7 @@ def test_paper_example_backstepping_via_cli(tmp_path, capsys):
     assert "certificate holds (64/64)" in line and "dt/4 check passed" in line
     res = load(tmp_path / "tuning.npz")
     assert set(res.gains) == {"Pi", "Delta", "K"} and res.heldout_ratio < 0.8
+    assert res.options["optimizer"].startswith("default(lbfgs")  # --optimizer reached tune
     tuned = load_scenario(tmp_path / "paper_section5_tuned.toml")
     for k, v in res.gains.items():
         assert float(getattr(tuned.laws["backstepping_sync"], k)) == pytest.approx(float(v), rel=1e-12)
@@ -238,12 +249,7 @@ def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
         assert np.all(ref.history.gains[k] > lo) and np.all(ref.history.gains[k] <= hi)
     path = tmp_path / "lbfgs.ckpt.npz"
 
-    def interrupt_after_5(info):
-        if info["step"] == 5:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        tune(net, QP, VP, checkpoint=path, checkpoint_every=2, callback=interrupt_after_5, **kw)
+    _interrupted_run(net, QP, VP, 5, checkpoint=path, checkpoint_every=2, **kw)
     res = tune(net, QP, VP, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 5
     assert np.array_equal(res.history.cost, ref.history.cost)
@@ -301,12 +307,7 @@ def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identical
     assert set(ref.at_bound) == set(ref.gains)
     path = tmp_path / "starts.ckpt.npz"
 
-    def interrupt_after_1(info):
-        if info["step"] == 1:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        tune(net, Q0, V0, checkpoint=path, checkpoint_every=1, callback=interrupt_after_1, **kw)
+    _interrupted_run(net, Q0, V0, 1, checkpoint=path, checkpoint_every=1, **kw)
     res = tune(net, Q0, V0, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 1 and res.options["starts"] == 6
     assert np.array_equal(res.history.cost, ref.history.cost) and np.array_equal(res.starts["cost"], d["cost"])
@@ -336,12 +337,7 @@ def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
     assert warm.final_cost < warm.initial_cost and ref.final_cost <= ref.history.cost[0]
     path = tmp_path / "warm.ckpt.npz"
 
-    def interrupt_after_1(info):
-        if info["step"] == 1:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        tune(net, Q0, V0, checkpoint=path, checkpoint_every=1, callback=interrupt_after_1, **kw)
+    _interrupted_run(net, Q0, V0, 1, checkpoint=path, checkpoint_every=1, **kw)
     assert Path(str(path) + ".warmup").exists()
     res = tune(net, Q0, V0, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 1 and np.array_equal(res.history.cost, ref.history.cost)
@@ -418,12 +414,7 @@ def test_checkpoint_resume_is_bit_identical_and_other_problems_are_refused(tmp_p
 
     path = tmp_path / "run.ckpt.npz"
 
-    def interrupt_after_7(info):
-        if info["step"] == 7:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        tune(net, QP, VP, checkpoint=path, checkpoint_every=5, callback=interrupt_after_7, **kw)
+    _interrupted_run(net, QP, VP, 7, checkpoint=path, checkpoint_every=5, **kw)
     assert path.exists() and not Path(str(path) + ".tmp").exists()
     assert "state saved to" in capsys.readouterr().err
     with np.load(path) as z:

@@ -41,7 +41,8 @@ TUNING_KEYS = {
 register_section("tuning", TUNING_KEYS)
 
 DEFAULTS = {"steps": 100, "t_final": 2.0, "dt": 2e-3, "objective": "storage", "effort_weight": 1e-3,
-            "learning_rate": 0.2, "batch": 64, "heldout": 64, "save_every": 1}
+            "learning_rate": 0.2, "batch": 64, "heldout": 64, "save_every": 1, "optimizer": "irprop", "starts": 1,
+            "warmup_horizon": None, "warmup_steps": 0}
 
 
 def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
@@ -60,11 +61,10 @@ def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
     opts.setdefault("heldout_seed", int(opts["seed"]) + 1000)
     from .tuner import OPTIMIZERS
 
-    opts.setdefault("optimizer", "irprop")
     if opts["optimizer"] not in OPTIMIZERS:
         src = "--optimizer" if "optimizer" in overrides and overrides["optimizer"] is not None else "[tuning].optimizer"
         raise ScenarioError(f"{sc.path}: {src} = {opts['optimizer']!r}: use one of {OPTIMIZERS}")
-    if int(opts.get("warmup_steps", 0)) > 0 and opts.get("warmup_horizon") is None:
+    if int(opts["warmup_steps"]) > 0 and opts["warmup_horizon"] is None:
         raise ScenarioError(f"{sc.path}: warmup_steps = {opts['warmup_steps']} needs warmup_horizon (s), e.g. "
                             f"a quarter of t_final = {float(opts['t_final']) / 4:g}")
     for key in ("batch", "heldout", "steps"):
@@ -117,8 +117,8 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
         effort_weight=float(opts["effort_weight"]), steps=int(opts["steps"]), learning_rate=float(opts["learning_rate"]),
         checkpoint=ckpt, progress=(not quiet) if progress is None else progress, seed=int(opts["seed"]),
         heldout=(qh, vh), save_every=int(opts["save_every"]), optimizer=opts["optimizer"],
-        starts=int(opts.get("starts", 1)), warmup_steps=int(opts.get("warmup_steps", 0)),
-        warmup_horizon=None if opts.get("warmup_horizon") is None else float(opts["warmup_horizon"]),
+        starts=int(opts["starts"]), warmup_steps=int(opts["warmup_steps"]),
+        warmup_horizon=None if opts["warmup_horizon"] is None else float(opts["warmup_horizon"]),
     )
     # held-out trajectories at dt/4: the rollout of tune's dt/4 check (same shapes, no new compilation)
     sim = dict(t_final=float(opts["t_final"]), dt=float(opts["dt"]) / 4, objective=opts["objective"],
