@@ -9,7 +9,8 @@ executor (threads over devices, unchanged).
 Each measurement runs in a fresh process (``--impl``): ``old`` imports the tree of commit
 ``--old`` (default a5d71fd, extracted with ``git archive`` into a temporary directory) and calls
 ``simulate`` with its default ``workers`` (all cores); ``new`` is this checkout's ``simulate``
-(one device); ``new-sharded`` is ``simulate_sharded`` over ``--devices`` CPU devices;
+(one device); ``new-sharded`` is ``simulate_sharded`` over ``--devices`` CPU devices; ``new-per-device`` (tsit5
+only) the same with ``shard="per_device"``, one shared-step solve per device;
 ``new-threads`` is ``simulate_threaded`` (the pure ``simulate`` in threads, one device);
 ``new-procs`` is :class:`netpbc.parallel.ProcessPool` with ``--devices`` worker processes (started
 before the clock). Old and new alternate ``--repeats`` times, every implementation once per round
@@ -47,11 +48,11 @@ ROOT = Path(__file__).resolve().parent.parent
 CASES = ("pm", "pm-sparse", "arms", "arms-tsit5", "sweep")
 
 
-IMPLS = ("old", "new", "new-sharded", "new-threads", "new-procs")
+IMPLS = ("old", "new", "new-sharded", "new-per-device", "new-threads", "new-procs")
 
 
 def worker(case: str, impl: str, devices: int) -> dict:
-    if impl == "new-sharded":
+    if impl in ("new-sharded", "new-per-device"):
         import netpbc.parallel as par
 
         par.use_cpu_devices(devices)
@@ -86,6 +87,11 @@ def worker(case: str, impl: str, devices: int) -> dict:
         import netpbc.parallel as par
 
         call = lambda: par.simulate_sharded(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", **kw).q  # noqa: E731
+    elif impl == "new-per-device":
+        import netpbc.parallel as par
+
+        call = lambda: par.simulate_sharded(net, q0, v0, tf, 1e-3, save_every=every, check_dt="off", shard="per_device",  # noqa: E731
+                                            **kw).q
     elif impl == "new-threads":
         import netpbc.parallel as par
 
@@ -128,7 +134,9 @@ def main(argv=None):
     for case in args.cases.split(","):
         for _ in range(args.repeats):
             for impl in IMPLS:
-                if case == "sweep" and impl in ("new-sharded", "new-threads", "new-procs"):
+                if case == "sweep" and impl in ("new-sharded", "new-per-device", "new-threads", "new-procs"):
+                    continue
+                if impl == "new-per-device" and case != "arms-tsit5":  # the same program as new-sharded
                     continue
                 env = dict(os.environ, EQX_ON_ERROR="nan", PYTHONPATH=str(old if impl == "old" else ROOT))
                 out = subprocess.run([sys.executable, __file__, "--worker", case, impl, "--devices", str(args.devices)],
@@ -153,6 +161,7 @@ def main(argv=None):
             ratios = [r["traj_per_s"] / o["traj_per_s"] for r, o in zip(rs, base or [])]
             label = {"old": f"old `simulate` ({args.old}, threads inside, default workers)", "new": "new `simulate` (pure, one device)",
                      "new-sharded": "new `parallel.simulate_sharded`",
+                     "new-per-device": "new `parallel.simulate_sharded(shard=\"per_device\")` (one shared-step solve per device)",
                      "new-threads": "new `parallel.simulate_threaded` (explicit thread executor)",
                      "new-procs": "new `parallel.ProcessPool` (worker processes)"}[impl]
             if case == "sweep":

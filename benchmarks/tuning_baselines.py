@@ -39,6 +39,8 @@ Problems, in two sections:
     python benchmarks/tuning_baselines.py                    # about 8 min on 2 cores
     python benchmarks/tuning_baselines.py --draw 1 --sections per-agent  # a fresh instance, its own block
     python benchmarks/tuning_baselines.py --quick            # smoke run (writes nothing without --write)
+    python benchmarks/tuning_baselines.py --sections per-agent --reuse-baselines --warmup 8,12
+        # another warm-up setting scored against the stored baselines of draw 0 (prints only)
 """
 
 from __future__ import annotations
@@ -111,7 +113,11 @@ def problem(name: str, quick: bool, per_agent: bool = False, draw: int = 0, batc
     return net, shape, (q0, v0), (qh, vh)
 
 
-def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, seed: int = 0, batch: int = BATCH) -> dict:
+def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, seed: int = 0, batch: int = BATCH,
+                stored: dict | None = None) -> dict:
+    """One problem: every method's run and the rows of its table. ``stored``: this problem's result
+    from an earlier run of the same draw, batch and budget (``--reuse-baselines``): the baselines are
+    not run again, their stored bests are what the gradient tuners must reach."""
     import jax
     import jax.numpy as jnp
     import optuna
@@ -202,6 +208,11 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
         else:
             runs[label] = (hist_xs(h), fs, ratio, time.time() - t0)
 
+    if stored is not None:
+        return _rows(name, per_agent, params, d, ratio, ratio_w, warm_T, heldout(x0), budget, shape, int(q0.shape[0]),
+                     {m: _curve(xs, fs, cost, heldout) for m, (xs, fs, cost, _) in runs.items()}, runs,
+                     [r for r in stored["rows"] if r["method"] not in GRADIENT])
+
     # ---- cmaes.CMA
     t0 = time.time()
     xs, fs = bench.cmaes_search(forward, x0, lo, hi, budget, sigma=0.5, seed=seed)
@@ -258,14 +269,24 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
         runs[label] = (np.array(xs), fs, 1.0, time.time() - t0)
 
     curves = {m: _curve(xs, fs, cost, heldout) for m, (xs, fs, cost, _) in runs.items()}
-    h_init = heldout(x0)
+    return _rows(name, per_agent, params, d, ratio, ratio_w, warm_T, heldout(x0), budget, shape, int(q0.shape[0]),
+                 curves, runs)
+
+
+def _rows(name, per_agent, params, d, ratio, ratio_w, warm_T, h_init, budget, shape, batch, curves, runs, reused=()):
+    """The problem's result: a row per method (its best held-out cost, its rollouts to it, and each
+    gradient tuner's rollouts to reach it); ``reused`` rows (stored baselines) keep their bests."""
     rows = []
+    summaries = []
     for m, (x, y) in curves.items():
         best = float(y.min())  # the incumbent's held-out cost is not monotone: its best over the run
-        own = float(x[np.argmax(y <= best)])
-        own_tol = float(x[np.argmax(y <= best * (1 + TOL))])
+        summaries.append((m, best, float(x[np.argmax(y <= best)]), float(x[np.argmax(y <= best * (1 + TOL))]), runs[m][3]))
+    for r in reused:
+        summaries.append((r["method"], r["best_heldout"], r["rollouts_to_best"], r.get("rollouts_to_best_tol", float("nan")),
+                          r["wall_s"]))
+    for m, best, own, own_tol, wall in summaries:
         row = {"method": m, "best_heldout": best, "ratio_to_file_gains": best / h_init, "rollouts_to_best": own,
-               "wall_s": runs[m][3]}
+               "rollouts_to_best_tol": own_tol, "wall_s": wall, "reused": m not in curves}
         for g in GRADIENT:
             gx, gy = curves[g]
 
@@ -277,8 +298,8 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
                       "fraction_budget": reach(0.0) / budget}
         rows.append(row)
     return {"problem": name, "per_agent": per_agent, "params": list(params), "num_params": d, "ratio": ratio,
-            "ratio_warmup": ratio_w, "warmup_T": warm_T,
-            "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": int(q0.shape[0]),
+            "ratio_warmup": ratio_w, "warmup_T": warm_T, "warmup": list(WARMUP),
+            "heldout_file_gains": h_init, "rows": rows, "budget": budget, "shape": shape, "batch": batch,
             "first_incumbent": {g: float(curves[g][0][0]) for g in GRADIENT}}
 
 
@@ -409,8 +430,31 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=BATCH, help=f"training and held-out initial conditions (default {BATCH})")
     ap.add_argument("--draw", type=int, default=0, help="> 0: a fresh problem instance (masses, initial states, "
                     "baseline seeds; see problem()), written to its own RESULTS.md block")
+    ap.add_argument("--warmup", default=f"{WARMUP[0]},{WARMUP[1]}", metavar="D,S",
+                    help=f"the warm-up tuner's setting: S steps on 1/D of the horizon (default {WARMUP[0]},{WARMUP[1]})")
+    ap.add_argument("--reuse-baselines", action="store_true",
+                    help="do not run the baselines again: score the gradient tuners against the bests stored by the "
+                         "last full run of the same draw, batch and budget (benchmarks/_results/<block>.json); "
+                         "prints, writes nothing (a study of tuner settings)")
     bench.add_output_args(ap, "smoke run: budget 40, batch 8, two problems")
     args = ap.parse_args(argv)
+    global WARMUP
+    try:
+        WARMUP = tuple(int(v) for v in args.warmup.split(","))
+        assert len(WARMUP) == 2 and WARMUP[0] >= 2 and WARMUP[1] >= 1
+    except (ValueError, AssertionError):
+        ap.error(f"--warmup must be D,S with integers D >= 2, S >= 1, got {args.warmup!r}")
+    GRADIENT[WARM]["warmup_steps"] = WARMUP[1]
+    block = NAME if not args.draw else f"{NAME}_draw{args.draw}"
+    stored = {}
+    if args.reuse_baselines:
+        old = bench.load_json(block)
+        if old is None:
+            ap.error(f"--reuse-baselines: no stored run of draw {args.draw} (benchmarks/_results/{block}.json); run once without it")
+        for sec, rs in old["results"].items():
+            for r in rs:
+                stored[(sec, r["problem"])] = r
+        args.no_write = True
     bench.enable_x64()
     quick = args.quick
     budgets = {"per-agent": 40 if quick else args.budget, "shared": 40 if quick else args.shared_budget}
@@ -419,10 +463,21 @@ def main(argv=None) -> int:
     if quick:
         names = names[:1] + ["arm_ring"]
     t_start = time.time()
-    results = {sec: [run_problem(n, budgets[sec], quick, per_agent=sec == "per-agent", seed=args.draw, batch=args.batch) for n in names]
+    def stored_for(sec, n):
+        if not args.reuse_baselines:
+            return None
+        r = stored.get((sec, n))
+        if r is None or r["budget"] != budgets[sec] or r["batch"] != (args.batch if n != "arm_ring" or sec == "per-agent" else 4):
+            raise SystemExit(f"--reuse-baselines: the stored run of draw {args.draw} has no {sec} {n} at budget "
+                             f"{budgets[sec]} and batch {args.batch}; run once without it")
+        return r
+
+    results = {sec: [run_problem(n, budgets[sec], quick, per_agent=sec == "per-agent", seed=args.draw, batch=args.batch,
+                                 stored=stored_for(sec, n)) for n in names]
                for sec in sections}
-    horizons = {n: gradient_vs_horizon(n, (0.5, 1.0, 2.0, 4.0) if n != "arm_ring" else (0.1, 0.3, 1.0))
-                for n in (["artificial_spring", "arm_ring"] if not quick else ["arm_ring"])}
+    horizons = {} if args.reuse_baselines else {
+        n: gradient_vs_horizon(n, (0.5, 1.0, 2.0, 4.0) if n != "arm_ring" else (0.1, 0.3, 1.0))
+        for n in (["artificial_spring", "arm_ring"] if not quick else ["arm_ring"])}
     lines = ["## Gain tuning: gradient vs evosax, Optuna and cmaes (issue 14)", "",
              f"`python benchmarks/tuning_baselines.py` on {bench.machine()}; the script took "
              f"{time.time() - t_start:.0f} s. Cost: the storage objective + 1e-3 effort; box: log-gains in "
@@ -471,9 +526,8 @@ def main(argv=None) -> int:
     md = "\n".join(lines)
     print(md)
     if not args.no_write and (not quick or args.write):
-        name = NAME if not args.draw else f"{NAME}_draw{args.draw}"
-        bench.write_section(name, md)
-        bench.save_json(name, {"results": results, "horizons": horizons, "machine": bench.machine_dict()})
+        bench.write_section(block, md)
+        bench.save_json(block, {"results": results, "horizons": horizons, "machine": bench.machine_dict()})
         print(f"wrote {bench.RESULTS}")
     return 0
 

@@ -15,7 +15,9 @@ batch over CPU devices:
    the unsharded one). A shared-step adaptive solve
    (``Diffrax(per_sample=False)``) needs the devices to agree on every step (an all-reduce
    per step, slower than one device on a small machine): it is sharded only with ``shard=True``
-   (:func:`simulate_sharded`), with the unsharded numbers.
+   (:func:`simulate_sharded`), with the unsharded numbers, or with ``shard="per_device"``: one
+   shared-step solve per device on its share (no communication; numbers equal to the
+   unsharded ones to the tolerance, as with :func:`simulate_threaded`).
 
 On a process with one CPU device, :func:`simulate_threaded` is the other explicit layer: threads
 that each run the pure ``simulate`` on a share of the batch (what ``simulate`` did inside itself
@@ -118,20 +120,28 @@ def shard_batch(x: Any, devices=None) -> tuple[jax.Array, int]:
     return jax.device_put(x, sharding), B
 
 
-def simulate_sharded(net, q0, v0, *args, **kwargs):
+def simulate_sharded(net, q0, v0, *args, shard: bool | str = True, **kwargs):
     """:func:`netpbc.simulate` with its batch sharded over the process's CPU devices (what
     ``simulate`` does by default, ``shard=None``, whenever the process has several); refuses to
     run on a single device so a benchmark or a script cannot silently use one core.
 
+    ``shard``: True (a shared-step adaptive solve partitioned by XLA, the unsharded numbers) or
+    ``"per_device"`` (one shared-step solve per device on its share: no communication, the
+    numbers equal to the unsharded ones to the tolerance); fixed-step and per-sample steppers
+    run each device's share alone either way.
+
     Raises:
         RuntimeError: the process has one device (call :func:`use_cpu_devices` first).
+        ValueError: ``shard`` is neither True nor ``"per_device"``.
     """
     from .simulation import simulate
 
+    if shard is not True and shard != "per_device":
+        raise ValueError(f"shard must be True or 'per_device' for simulate_sharded, got {shard!r}.")
     if jax.local_device_count() < 2:
         raise RuntimeError("simulate_sharded: this process has one device; call netpbc.parallel.use_cpu_devices(n) "
                            "before JAX starts, or set XLA_FLAGS=--xla_force_host_platform_device_count=n.")
-    return simulate(net, q0, v0, *args, shard=True, **kwargs)
+    return simulate(net, q0, v0, *args, shard=shard, **kwargs)
 
 
 def simulate_threaded(net, q0, v0, *args, workers: int | None = None, **kwargs):
@@ -166,7 +176,8 @@ def simulate_threaded(net, q0, v0, *args, workers: int | None = None, **kwargs):
         q, v, z = shares[0]
         return simulate(net, q, v, *args, zeta0=z, **kwargs)
     with cf.ThreadPoolExecutor(len(shares)) as ex:
-        futs = [ex.submit(simulate, net, q, v, *args, zeta0=z, **kwargs) for q, v, z in shares]
+        # every core busy: simulate's default sub_batch runs each share in cache-sized sub-batches
+        futs = [ex.submit(simulate, net, q, v, *args, zeta0=z, _cores_busy=True, **kwargs) for q, v, z in shares]
         outs = [{k: getattr(f.result(), k) for k in FIELDS} for f in futs]
     return _join(outs, B)
 
@@ -313,18 +324,18 @@ def _replicated(tree):
     return jax.tree_util.tree_map(lambda _: PartitionSpec(), tree)
 
 
-def _per_device_impl(stepper, net, x0, t0, dt, num_steps, save_every, mesh):
+def _per_device_impl(stepper, net, x0, t0, dt, num_steps, save_every, mesh, sub_batch=0):
     """:func:`netpbc.rollout.trajectory` with each device of ``mesh`` running its own share of
     the batch (``shard_map`` inside one jitted program, the network replicated: no
-    communication between devices)."""
+    communication between devices), in sub-batches of ``sub_batch`` samples (0: at once)."""
     from .rollout import trajectory
 
     def body(net, x):
-        return trajectory(stepper, net, x, t0, dt, num_steps, save_every)
+        return trajectory(stepper, net, x, t0, dt, num_steps, save_every, sub_batch)
 
     out_shape = jax.eval_shape(body, net, x0)
     return jax.shard_map(body, mesh=mesh, in_specs=(_replicated(net), jax.tree_util.tree_map(_last, x0)),
                          out_specs=jax.tree_util.tree_map(_last, out_shape), check_vma=False)(net, x0)
 
 
-per_device_trajectory = jax.jit(_per_device_impl, static_argnames=("num_steps", "save_every", "mesh"))
+per_device_trajectory = jax.jit(_per_device_impl, static_argnames=("num_steps", "save_every", "mesh", "sub_batch"))

@@ -105,11 +105,42 @@ def _save(net: Network, acc, k, t, x, tau, status):
     return acc, (x, tau, net.storage(t, x), status)
 
 
-@partial(jax.jit, static_argnames=("num_steps", "save_every"))
-def trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int, save_every: int):
+def sub_batched(fn, x, size: int):
+    """``fn(x)`` computed on consecutive sub-batches of ``size`` samples, one after the other
+    (``lax.map``), and joined: ``x`` and every output leaf have the batch axis last; a last
+    partial sub-batch is padded with copies of sample 0 and cut off again. The same numbers as
+    ``fn(x)`` for a per-sample ``fn`` (every sample's rollout alone); the working set is that of
+    ``size`` samples, which keeps a light model's rollout in cache (``benchmarks/pure_core.py``).
+    ``size`` is static; ``size >= B``: ``fn(x)`` itself."""
+    B = jax.tree_util.tree_leaves(x)[0].shape[-1]
+    if not size or size >= B:
+        return fn(x)
+    nc = -(-B // size)
+    pad = nc * size - B
+
+    def split(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1)
+        return jnp.moveaxis(a.reshape(a.shape[:-1] + (nc, size)), -2, 0)
+
+    def join(a):
+        a = jnp.moveaxis(a, 0, -2)
+        return a.reshape(a.shape[:-2] + (nc * size,))[..., :B]
+
+    return jax.tree_util.tree_map(join, jax.lax.map(fn, jax.tree_util.tree_map(split, x)))
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "sub_batch"))
+def trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int, save_every: int, sub_batch: int = 0):
     """``simulate``'s rollout: ``(xs, taus (T, N, n, B), S (T, B), status (B,), tfail (B,))``
-    at the ``T = num_steps / save_every + 1`` saved points, NaN after a sample's failure."""
+    at the ``T = num_steps / save_every + 1`` saved points, NaN after a sample's failure.
+    ``sub_batch > 0`` (static): the batch in sub-batches of that many samples (:func:`sub_batched`;
+    only for a stepper that acts on each sample alone)."""
     _TRACES["rollout"] += 1
+    return sub_batched(lambda x: _trajectory(stepper, net, x, t0, dt, num_steps, save_every), x0, sub_batch)
+
+
+def _trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int, save_every: int):
     xT, tT, status, tfail, _, (xs, taus, Ss, sts), auxT = drive(
         stepper, net, x0, t0, dt, num_steps // save_every, save_every, partial(_save, net), with_aux=True)
     tauT = stepper.final_torque(net, auxT, tT, xT, dt)

@@ -30,6 +30,9 @@ import numpy as np
 from ._checks import as_float, check_finite, is_concrete, warn_float32_once
 from .network import Network, State
 
+SUB_BATCH = 256  #: samples per sub-batch when every core is busy (``simulate(sub_batch=None)``)
+
+
 class Status(enum.IntEnum):
     """Per-sample outcome of a rollout."""
 
@@ -203,9 +206,11 @@ def simulate(
     max_steps: int = 100_000,
     linear: bool | None = None,
     stepper: Stepper | None = None,
-    shard: bool | None = None,
+    shard: bool | str | None = None,
     check_memory: str = "raise",
     key: Any = None,
+    sub_batch: int | None = None,
+    _cores_busy: bool = False,
 ) -> Trajectory:
     """Simulate the closed loop from a batch of initial conditions in one jitted call.
 
@@ -259,8 +264,12 @@ def simulate(
         shard: None (default): shard a concrete batch of at least two samples per device over
             the process's CPU devices when it has several (:mod:`netpbc.parallel`; the same
             numbers as unsharded), except a shared-step adaptive solve, whose step-size
-            control would need the devices to agree at every step; True: that one too; False:
-            never.
+            control would need the devices to agree at every step; True: that one too (XLA
+            partitions the one solve: an all-reduce per step, the unsharded numbers); ``"per_device"``:
+            that one as one shared-step solve per device on its share (no communication, every core
+            busy; a sample's steps are then set by the samples of its device, as they are by the
+            batch's in a one-device call: the numbers agree with the unsharded ones to the
+            tolerance, not to round-off); False: never.
         check_memory: ``"raise"`` (default), ``"warn"`` or ``"off"``: what to do when the run's
             memory estimate (:mod:`netpbc.memory`: state, RK4 stages, edge arrays, the saved
             trajectory, for the whole batch) exceeds the memory available now.
@@ -268,6 +277,16 @@ def simulate(
             (:class:`~netpbc.effects.MeasurementNoise`, :class:`~netpbc.effects.PacketLoss`):
             split into one stream per sample, so the same key gives the same rollout and samples
             are independent. Required when the network has one; traced.
+        sub_batch: run the batch in sub-batches of this many samples, one after the other inside
+            the one program (:func:`netpbc.rollout.sub_batched`, ``lax.map``): the same numbers
+            (to round-off in the implicit methods' linear solves),
+            the working set of ``sub_batch`` samples. None (default): :data:`SUB_BATCH` samples
+            when every core is busy (the batch sharded over several CPU devices, or a share of
+            :func:`netpbc.parallel.simulate_threaded`), where a smaller working set keeps a
+            light model's rollout in cache (point masses: about 1.2x, ``benchmarks/pure_core.py``),
+            else the whole batch (one device may then spread a large step over its threads);
+            0: the whole batch. Only for steppers that act on each sample alone (not a
+            shared-step adaptive solve, not stepper-level effects). Static.
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
@@ -298,6 +317,12 @@ def simulate(
     stepper.check(net)
     if check_dt not in ("raise", "warn", "off"):
         raise ValueError(f"check_dt must be 'raise', 'warn' or 'off', got {check_dt!r}.")
+    if sub_batch is not None and (isinstance(sub_batch, bool) or not isinstance(sub_batch, (int, np.integer))
+                                  or sub_batch < 0):
+        raise ValueError(f"sub_batch must be None or an integer >= 0 (samples per sub-batch; 0: all at once), "
+                         f"got {sub_batch!r}.")
+    if not (shard is None or isinstance(shard, bool) or shard == "per_device"):
+        raise ValueError(f"shard must be None, True, False or 'per_device', got {shard!r}.")
     if check_memory not in ("raise", "warn", "off"):
         raise ValueError(f"check_memory must be 'raise', 'warn' or 'off', got {check_memory!r}.")
     if num_steps is None:
@@ -354,18 +379,27 @@ def simulate(
     from .parallel import shard_state
 
     shared_step = isinstance(stepper, Diffrax) and not stepper.per_sample
-    x0, B, mesh = shard_state(x0, (shard is True) if shared_step else shard)
+    x0, B, mesh = shard_state(x0, (shard in (True, "per_device")) if shared_step else shard is not False)
     # a shared-step adaptive solve in which a sample failed is solved again sample by sample:
     # decided on the host for a concrete call (compiles the per-sample solve only when needed),
     # by lax.cond inside the program when traced (jit, grad, vmap): the same numbers either way
     concrete = is_concrete((net, x0, dt_arr))
+    per_device = mesh is not None and (not shared_step or shard == "per_device")
+    independent = not shared_step and not isinstance(stepper, EffectRK4)  # each sample's rollout alone
+    if sub_batch is None:
+        sub_batch = SUB_BATCH if independent and (_cores_busy or per_device) else 0
+    elif sub_batch and not independent:
+        raise ValueError(f"sub_batch = {sub_batch}: {stepper.name} does not act on each sample alone (a shared step "
+                         "size, or the effects' per-sample buffers); drop sub_batch (or use per_sample=True).")
+    sub_batch = int(sub_batch)
     run = trajectory_with_fallback if shared_step and not concrete else trajectory
-    go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
-    if mesh is not None and not shared_step:  # every device runs its share (netpbc.parallel)
+    go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every),  # noqa: E731
+                                  **({"sub_batch": sub_batch} if run is trajectory else {}))
+    if per_device:  # every device runs its share (netpbc.parallel)
         from .parallel import per_device_trajectory
 
         go = lambda x, s=stepper: per_device_trajectory(s, net, x, jnp.asarray(t0, dtype), dt_arr,  # noqa: E731
-                                                        int(num_steps), int(save_every), mesh)
+                                                        int(num_steps), int(save_every), mesh, sub_batch)
     out = go(x0)  # a shared-step solve on sharded input: XLA partitions it (all-reduce per step)
     if shared_step and concrete and not bool(np.all(np.asarray(out[3]) == 0)):
         out = go(x0, dataclasses.replace(stepper, per_sample=True))

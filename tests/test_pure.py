@@ -205,6 +205,37 @@ def test_threaded_executor_equals_one_call():
         par.simulate_threaded(noisy, q0, v0, t_final=0.2, dt=1e-2, workers=2, key=jax.random.key(0))
 
 
+def test_sub_batches_give_the_one_call_numbers():
+    """simulate(sub_batch=): the batch in sub-batches inside the one program (lax.map; the last one
+    padded) gives the plain call's numbers, under grad too; simulate_threaded's default runs each
+    share of more than SUB_BATCH samples in sub-batches, with the plain call's trajectory; a
+    shared-step solve and a bad value are refused by name."""
+    import netpbc.parallel as par
+    from netpbc.simulation import SUB_BATCH
+
+    net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.1)
+    q0 = np.random.default_rng(0).uniform(-1, 1, (7, 3, 1))
+    kw = dict(t_final=0.2, dt=1e-2, save_every=5)
+    a = npc.simulate(net, q0, 0 * q0, sub_batch=0, **kw)
+    b = npc.simulate(net, q0, 0 * q0, sub_batch=3, **kw)  # 3 + 3 + (1 + 2 copies of sample 0)
+    for name in ("q", "v", "tau", "storage", "status", "failure_time"):
+        np.testing.assert_array_equal(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), err_msg=name)
+
+    def cost(K, sub):
+        return npc.simulate(net.replace(K=K), q0, 0 * q0, sub_batch=sub, **kw).storage[:, -1].sum()
+
+    np.testing.assert_allclose(float(jax.grad(cost)(12.0, 3)), float(jax.grad(cost)(12.0, 0)), rtol=1e-13)
+    pm = npc.Network(npc.Graph.ring(4), npc.models.PointMass(dim=1), npc.controllers.ArtificialSpring(), 0.2)
+    qb = np.random.default_rng(1).uniform(-1, 1, (2 * SUB_BATCH + 10, 4, 1))  # shares of SUB_BATCH + 5
+    c = npc.simulate(pm, qb, 0 * qb, linear=False, **kw)
+    d = par.simulate_threaded(pm, qb, 0 * qb, linear=False, workers=2, **kw)
+    np.testing.assert_array_equal(np.asarray(d.q), np.asarray(c.q))
+    with pytest.raises(ValueError, match="does not act on each sample alone"):
+        npc.simulate(net, q0, 0 * q0, method="tsit5", sub_batch=3, **kw)
+    with pytest.raises(ValueError, match="sub_batch must be None or an integer"):
+        npc.simulate(net, q0, 0 * q0, sub_batch=-1, **kw)
+
+
 def test_process_pool_equals_one_call():
     """netpbc.parallel.ProcessPool: an odd batch of an edge-state law over 2 worker processes
     (fresh Pythons, single-threaded XLA, the parent's float64) gives the plain call's trajectory
@@ -236,7 +267,8 @@ def test_process_pool_equals_one_call():
 
 def test_sharded_over_cpu_devices_equals_one_device():
     """netpbc.parallel: in a process given two CPU devices (use_cpu_devices before JAX starts),
-    simulate_sharded of an odd batch equals the plain call sample by sample."""
+    simulate_sharded of an odd batch equals the plain call sample by sample; with
+    ``shard="per_device"`` a shared-step tsit5 solve runs one solve per device."""
     code = textwrap.dedent("""
         import sys
         import netpbc.parallel as par
@@ -252,6 +284,18 @@ def test_sharded_over_cpu_devices_equals_one_device():
         b = par.simulate_sharded(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
         assert b.q.shape == a.q.shape, (a.q.shape, b.q.shape)
         print(float(np.abs(np.asarray(a.q) - np.asarray(b.q)).max()))
+        # a shared-step solve, one per device: within the tolerance of the one-device solve, and
+        # device 0's share (samples 0-3 of 7, padded to 8) is exactly the solve of those samples alone
+        tol = dict(method="tsit5", rtol=1e-9, atol=1e-9, t_final=0.2, dt=1e-2, save_every=5)
+        c = par.simulate_sharded(net, q0, 0 * q0, shard="per_device", **tol)
+        d = npc.simulate(net, q0, 0 * q0, shard=False, **tol)
+        e = npc.simulate(net, q0[:4], 0 * q0[:4], shard=False, **tol)
+        print(float(np.abs(np.asarray(c.q) - np.asarray(d.q)).max()), float(np.abs(np.asarray(c.q)[:4] - np.asarray(e.q)).max()))
+        for bad in ("yes", 2):
+            try:
+                npc.simulate(net, q0, 0 * q0, shard=bad, **tol)
+            except ValueError as err:
+                print("bad shard:", "'per_device'" in str(err))
         try:
             par.use_cpu_devices(3)
         except RuntimeError as err:
@@ -263,4 +307,7 @@ def test_sharded_over_cpu_devices_equals_one_device():
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.strip().splitlines()
     assert float(lines[0]) <= 1e-14
-    assert lines[1] == "refused: True"
+    to_one_device, share_alone = map(float, lines[1].split())
+    assert 0 < to_one_device <= 1e-7 and share_alone <= 1e-14, lines[1]
+    assert lines[2:4] == ["bad shard: True"] * 2
+    assert lines[4] == "refused: True"

@@ -71,9 +71,11 @@ class PointMass(Model):
         return (tau + self.passive(q, v)) / self.m
 
     def computed_torque_dynamics(self, q, v, a_r, w, f):
-        """``tau = m a_r + f``, ``a = a_r + (f_passive + f) / m`` (``C = 0``, ``g = 0``): the base
-        class's form without the ``m I`` matrix and its solve."""
-        return self.m * a_r + f, a_r + (self.passive(q, v) + f) / self.m
+        """``tau = m a_r + f``, ``a = (tau + f_passive) / m`` (``C = 0``, ``g = 0``): the base
+        class's form without the ``m I`` matrix and its solve. ``a`` is computed from ``tau``
+        (one divide, no second pass over ``a_r`` and ``f``): the fewest operations per RK4 stage."""
+        tau = self.m * a_r + f
+        return tau, (tau + self.passive(q, v)) / self.m
 
     def mass_upper_bound(self):
         """``m`` (exact: ``M`` is constant)."""
