@@ -11,7 +11,7 @@ Baselines, each given the same budget of forward rollouts of the training batch 
 
 The gradient tuner is ``tuning.tune`` three times: with its default optimiser (iRprop-), with
 ``optimizer="lbfgs"``, and with ``optimizer="lbfgs"`` after a warm-up (``warmup_steps=20`` on
-``warmup_horizon`` = a quarter of the horizon's steps: the horizon continuation, one setting
+``warmup_horizon`` = a quarter of the horizon's steps, ``--warmup``: the horizon continuation, one setting
 for every problem), all from the file's gains, upper bounds as above and no lower bound (the
 parametrisation keeps gains positive). A step (one ``value_and_grad`` rollout) is charged its
 measured cost in forward rollouts (the larger of the wall and CPU ratios), a warm-up step its own
@@ -164,7 +164,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     gains0 = {k: jnp.asarray(c.gains[k], f64) for k in params}
 
-    warm_steps = steps // WARMUP[0]  # the warm-up horizon: a quarter of the steps
+    warm_steps = steps // WARMUP[0]  # the warm-up horizon: 1/WARMUP[0] of the steps
     warm_T = round(warm_steps * shape["dt"], 12)
 
     def vg_once(n=steps):
@@ -188,7 +188,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     runs = {}
 
     # ---- gradient tuner: the default (iRprop-), L-BFGS with its backtracking line search, and L-BFGS after a
-    # warm-up on a quarter of the horizon (tune(warmup_steps=20): each warm-up step charged its own measured cost)
+    # warm-up on 1/WARMUP[0] of the horizon (tune(warmup_steps=WARMUP[1]): each warm-up step charged its own measured cost)
     def hist_xs(h):
         return np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
 
@@ -342,7 +342,7 @@ def per_agent_note(results) -> str:
             f"Arcak's per-agent cost is multimodal (on the draw of 2026-12-17): from the file's gains iRprop- and L-BFGS "
             f"stop at a minimum with large `K` everywhere; here their held-out cost is {min(loc):.4g}-{max(loc):.4g}, "
             f"{'above' if above else 'not above'} the bests of Optuna TPE ({base['Optuna TPE']:.4g}) and evosax "
-            f"({base['evosax CMA-ES (vmapped)']:.4g}); {WARMUP[1]} L-BFGS steps on a quarter of the horizon first "
+            f"({base['evosax CMA-ES (vmapped)']:.4g}); {WARMUP[1]} L-BFGS steps on 1/{WARMUP[0]} of the horizon first "
             f"(`tune(warmup_horizon=T/{WARMUP[0]}, warmup_steps={WARMUP[1]})`) lead elsewhere, to a held-out cost of "
             f"{a[WARM]['best_heldout']:.4g}.")
     if "arm_ring" in by:
@@ -354,8 +354,8 @@ def per_agent_note(results) -> str:
                 f"{e['gradient (tune, L-BFGS)']['fraction']:.2f}) and the warm-up quickly ({e[WARM]['fraction']:.2f}).")
     parts.append(
         f"The warm-up's price: a short step costs {min(r['ratio_warmup'] for r in results):.2f}-"
-        f"{max(r['ratio_warmup'] for r in results):.2f} forward rollouts (overhead-bound: a quarter of the steps is not a "
-        f"quarter of the time), and the first incumbent on the full horizon exists only after it (at {min(first):.0f}-"
+        f"{max(r['ratio_warmup'] for r in results):.2f} forward rollouts (overhead-bound: 1/{WARMUP[0]} of the steps is not "
+        f"1/{WARMUP[0]} of the time), and the first incumbent on the full horizon exists only after it (at {min(first):.0f}-"
         f"{max(first):.0f} rollouts), so the tightest pairs are those whose baseline reaches its best early"
         + (f" (here {tight[0]} / {tight[1]}: {tight[2]:.2f})." if tight else "."))
     parts.append(
@@ -422,6 +422,7 @@ def gradient_vs_horizon(name: str, horizons) -> list[dict]:
 
 
 def main(argv=None) -> int:
+    global WARMUP
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--budget", type=int, default=300, help="rollouts per method, per-agent problems (default 300)")
     ap.add_argument("--shared-budget", type=int, default=150, help="rollouts per method, shared-gain problems (default 150)")
@@ -438,7 +439,6 @@ def main(argv=None) -> int:
                          "prints, writes nothing (a study of tuner settings)")
     bench.add_output_args(ap, "smoke run: budget 40, batch 8, two problems")
     args = ap.parse_args(argv)
-    global WARMUP
     try:
         WARMUP = tuple(int(v) for v in args.warmup.split(","))
         assert len(WARMUP) == 2 and WARMUP[0] >= 2 and WARMUP[1] >= 1

@@ -120,7 +120,10 @@ def _batch_first(x: jax.Array, batch: tuple[int, ...]) -> jax.Array:
     return x.reshape(batch + x.shape[1:])
 
 
-def _prepare_state(net: Network, q0, v0, zeta0):
+def _prepare_state(net: Network, q0, v0, zeta0, init_edge_state: bool = True):
+    """Validate ``q0, v0 (..., N, n)`` (and ``zeta0 (..., E, n)``) and return the batch-last
+    :class:`State` and the batch shape; ``init_edge_state=False`` leaves ``zeta`` None when no
+    ``zeta0`` is given (the sweep's chunk starts the law's edge state inside its program)."""
     N, n, E = net.num_agents, net.dim, net.num_edges
     if q0 is None:
         raise ValueError(f"q0 is None; pass the initial positions, an array of shape (N, n) = ({N}, {n}) or (B, N, n).")
@@ -139,7 +142,7 @@ def _prepare_state(net: Network, q0, v0, zeta0):
         q0, v0 = jnp.broadcast_to(q0, shape), jnp.broadcast_to(v0, shape)
     q, batch = _batch_last(q0, (N, n))
     v, _ = _batch_last(v0, (N, n))
-    if not net.controller.has_edge_state:
+    if not net.controller.has_edge_state or (zeta0 is None and not init_edge_state):
         if zeta0 is not None:
             raise ValueError(f"zeta0 was given but {type(net.controller).__name__} has no edge state; drop zeta0.")
         return State(q, v, None), batch

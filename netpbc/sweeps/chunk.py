@@ -148,9 +148,8 @@ def _run_piece(problem: _Problem, values: dict[str, np.ndarray], width: int) -> 
     net = _to_jax(problem.net)
     q0 = padded["q0"]
     v0 = padded.get("v0", np.zeros_like(q0))
-    x0, _ = _prepare_state(net, q0, v0, padded.get("zeta0"))
-    if "zeta0" not in padded:
-        x0 = State(x0.q, x0.v, None)  # the law's own start, computed per sample in the rollout
+    # without zeta0 the law's own edge state is computed per sample inside the rollout
+    x0, _ = _prepare_state(net, q0, v0, padded.get("zeta0"), init_edge_state=False)
     net_keys = {k: kv for k, kv in problem.kinds.items() if kv[0] not in ("initial", "stream")}
     batched, group = None, width
     if net_keys:
