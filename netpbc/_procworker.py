@@ -29,7 +29,8 @@ def simulate_share(net, q0, v0, args, kwargs) -> dict:
 
     from .simulation import simulate
 
-    traj = simulate(net, q0, v0, *args, **kwargs)
+    # a worker is one core of several busy ones: simulate's default sub-batches keep its working set in cache
+    traj = simulate(net, q0, v0, *args, _cores_busy=True, **kwargs)
     return {k: (None if getattr(traj, k) is None else np.asarray(getattr(traj, k))) for k in FIELDS}
 
 

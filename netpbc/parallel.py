@@ -232,7 +232,8 @@ class ProcessPool:
     executor around the pure function.
 
     Each worker is a fresh Python (``spawn``) with its own JAX: one CPU device, XLA on one thread
-    (``single_thread``), the parent's ``jax_enable_x64``. A worker compiles a rollout the first
+    (``single_thread``), the parent's ``jax_enable_x64``, each share run in sub-batches (``simulate``'s
+    default when every core is busy, ``sub_batch=None``). A worker compiles a rollout the first
     time it sees its shapes and keeps it, so repeated calls (a parameter study, a training loop
     of many batches) pay no compilation; the numbers are those of one ``simulate`` call
     (fixed-step and per-sample steppers act on each sample alone). The network, the law and the

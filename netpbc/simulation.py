@@ -284,8 +284,9 @@ def simulate(
             the one program (:func:`netpbc.rollout.sub_batched`, ``lax.map``): the same numbers
             (to round-off in the implicit methods' linear solves),
             the working set of ``sub_batch`` samples. None (default): :data:`SUB_BATCH` samples
-            when every core is busy (the batch sharded over several CPU devices, or a share of
-            :func:`netpbc.parallel.simulate_threaded`), where a smaller working set keeps a
+            when every core is busy (the batch sharded over several CPU devices, a share of
+            :func:`netpbc.parallel.simulate_threaded`, or of a :class:`netpbc.parallel.ProcessPool`
+            worker), where a smaller working set keeps a
             light model's rollout in cache (point masses: about 1.2x, ``benchmarks/pure_core.py``),
             else the whole batch (one device may then spread a large step over its threads);
             0: the whole batch. Only for steppers that act on each sample alone (not a
