@@ -31,7 +31,6 @@ pool), so the cores scale best, at the price of one compilation per worker. The 
 from __future__ import annotations
 
 import os
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -92,32 +91,12 @@ def shard_state(x0, shard: bool | None = None):
     d = len(devices)
     if d < 2 or B < 2 * d:
         return x0, B, None
+    from .rollout import pad_batch
+
     pad = (-B) % d
-    if pad:
-        x0 = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1), x0)
+    x0 = jax.tree_util.tree_map(lambda a: pad_batch(a, pad), x0)
     mesh = Mesh(np.array(devices), ("batch",))
     return jax.tree_util.tree_map(lambda a: jax.device_put(a, NamedSharding(mesh, _last(a))), x0), B, mesh
-
-
-def batch_sharding(devices=None):
-    """A ``NamedSharding`` that splits axis 0 over ``devices`` (default: all local devices)."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    devices = list(jax.local_devices() if devices is None else devices)
-    return NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-
-
-def shard_batch(x: Any, devices=None) -> tuple[jax.Array, int]:
-    """``x: (B, ...)`` padded to a multiple of the device count (copies of sample 0) and placed
-    sharded over the devices; returns ``(x_sharded, B)``."""
-    sharding = batch_sharding(devices)
-    d = sharding.mesh.devices.size
-    x = jnp.asarray(x)
-    B = x.shape[0]
-    pad = (-B) % d
-    if pad:
-        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)], axis=0)
-    return jax.device_put(x, sharding), B
 
 
 def simulate_sharded(net, q0, v0, *args, shard: bool | str = True, **kwargs):

@@ -105,6 +105,14 @@ def _save(net: Network, acc, k, t, x, tau, status):
     return acc, (x, tau, net.storage(t, x), status)
 
 
+def pad_batch(a: jax.Array, pad: int) -> jax.Array:
+    """``a (..., B)`` with ``pad`` copies of its sample 0 appended along the last (batch) axis, so
+    that a batch splits into equal shares or sub-batches (the copies are cut off afterwards)."""
+    if not pad:
+        return a
+    return jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1)
+
+
 def sub_batched(fn, x, size: int):
     """``fn(x)`` computed on consecutive sub-batches of ``size`` samples, one after the other
     (``lax.map``), and joined: ``x`` and every output leaf have the batch axis last; a last
@@ -119,8 +127,7 @@ def sub_batched(fn, x, size: int):
     pad = nc * size - B
 
     def split(a):
-        if pad:
-            a = jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1)
+        a = pad_batch(a, pad)
         return jnp.moveaxis(a.reshape(a.shape[:-1] + (nc, size)), -2, 0)
 
     def join(a):

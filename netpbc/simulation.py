@@ -17,6 +17,7 @@ operation acts per sample), and its saved values after the failure are NaN.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 import enum
 import math
 import warnings
@@ -396,9 +397,8 @@ def simulate(
         raise ValueError(f"sub_batch = {sub_batch}: {stepper.name} does not act on each sample alone (a shared step "
                          "size, or the effects' per-sample buffers); drop sub_batch (or use per_sample=True).")
     sub_batch = int(sub_batch)
-    run = trajectory_with_fallback if shared_step and not concrete else trajectory
-    go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every),  # noqa: E731
-                                  **({"sub_batch": sub_batch} if run is trajectory else {}))
+    run = trajectory_with_fallback if shared_step and not concrete else partial(trajectory, sub_batch=sub_batch)
+    go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
     if per_device:  # every device runs its share (netpbc.parallel)
         from .parallel import per_device_trajectory
 
