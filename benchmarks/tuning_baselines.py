@@ -60,7 +60,7 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
-WARMUP = (4, 20)  # tune(warmup_horizon=, warmup_steps=): (1/4 of the horizon, 20 steps), one setting for every problem
+WARMUP = (4, 20, 0)  # tune(warmup_horizon=, warmup_steps=, warmup_batch=): (1/4 of the horizon, 20 steps, 0: the whole batch), one setting for every problem
 GRADIENT = {"gradient (tune, iRprop-)": {}, "gradient (tune, L-BFGS)": {"optimizer": "lbfgs"},
             "gradient (tune, L-BFGS, warm-up)": {"optimizer": "lbfgs", "warmup_steps": WARMUP[1]}}  # label -> tune(...)
 TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
@@ -75,7 +75,9 @@ BATCH = 64  # training (and held-out) initial conditions: netpbc tune's default 
 
 def problem(name: str, quick: bool, per_agent: bool = False, draw: int = 0, batch: int = BATCH):
     """``(net, shape, (q0, v0), (qh, vh))``. ``per_agent``: every gain one entry per agent / per edge
-    (``(N,)`` or ``(E,)``, all starting at the file's value) and, for point masses, unequal masses.
+    (``(N,)`` or ``(E,)``, all starting at the file's value; :func:`run_problem` caps a start at 0.9 of
+    its step-size bound where a draw's lighter arms bring that below it) and, for point masses,
+    unequal masses.
     ``draw > 0``: a fresh instance (a check that a setting chosen on draw 0 is not fitted to it):
     masses drawn uniformly in [0.5, 2.2] kg (point masses) or each arm's masses and inertias scaled
     by a factor in [0.7, 1.4] (the arm ring), and other training and held-out initial states."""
@@ -143,6 +145,11 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     f64 = jnp.float64
     dt_a, tau_a, w_a = jnp.asarray(shape["dt"], f64), jnp.asarray(tau0, f64), jnp.asarray(1e-3, f64)
     upper = tuning.default_upper(net, shape["dt"], np.asarray(q0))
+    cap = np.concatenate([np.full(n, float(np.min(upper[k]))) for k, n in zip(params, sizes)])
+    if np.any(flat(c.gains) >= 0.999 * cap):  # a draw whose step-size bound is below a file's gain (lighter
+        g_in = np.minimum(flat(c.gains), 0.9 * cap)  # arms: a smaller K cap): every method starts at 0.9 of it
+        net = net.replace(**{k: jnp.asarray(g_in[cuts[i]:cuts[i + 1]].reshape(shapes[k])) for i, k in enumerate(params)})
+        c = net.controller
     g0 = flat(c.gains)
     lo = np.log(g0 / 20)
     hi = np.log(np.minimum(20 * g0, np.concatenate([np.full(n, 0.999 * float(np.min(upper[k]))) for k, n in zip(params, sizes)])))
@@ -167,17 +174,19 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     warm_steps = steps // WARMUP[0]  # the warm-up horizon: 1/WARMUP[0] of the steps
     warm_T = round(warm_steps * shape["dt"], 12)
 
-    def vg_once(n=steps):
-        bench.block(_value_and_grad(gains0, net, q0, v0, None, dt_a, tau_a, w_a, num_steps=n, save_every=1,
+    wb = WARMUP[2] or int(q0.shape[0])  # the warm-up's batch (tune draws a subset of this size; any costs the same)
+
+    def vg_once(n=steps, b=int(q0.shape[0])):
+        bench.block(_value_and_grad(gains0, net, q0[:b], v0[:b], None, dt_a, tau_a, w_a, num_steps=n, save_every=1,
                                     objective="storage", forward=use_forward("auto", gains0)))  # what tune runs
 
     x0 = np.log(g0)
     forward(x0)
     vg_once()
-    vg_once(warm_steps)
+    vg_once(warm_steps, wb)
     tf, tg, tw, cf, cg, cw = [], [], [], [], [], []
     for _ in range(5 if quick else 10):  # interleaved: forward, value_and_grad, value_and_grad on the warm-up horizon
-        for fn, wall, cpu in ((lambda: forward(x0), tf, cf), (vg_once, tg, cg), (lambda: vg_once(warm_steps), tw, cw)):
+        for fn, wall, cpu in ((lambda: forward(x0), tf, cf), (vg_once, tg, cg), (lambda: vg_once(warm_steps, wb), tw, cw)):
             _, w, cp = bench.timed(fn)
             wall.append(w)
             cpu.append(cp)
@@ -199,7 +208,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
         t0 = time.time()
         res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
                           bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)},
-                          **kw, **({"warmup_horizon": warm_T} if nw else {}))
+                          **kw, **({"warmup_horizon": warm_T, "warmup_batch": WARMUP[2] or None} if nw else {}))
         h = res.history
         fs = np.where(h.accepted, h.cost, np.inf)
         if nw:  # the warm-up's costs are on another horizon: its rows are charged but hold no incumbent here
@@ -320,48 +329,35 @@ def _curve(xs, fs, cost_per_eval, heldout):
 
 
 WARM = "gradient (tune, L-BFGS, warm-up)"
-LOCAL = ("gradient (tune, iRprop-)", "gradient (tune, L-BFGS)")
 
 
 def per_agent_note(results) -> str:
-    """'Where it misses' for the per-agent section: a fixed text (from the runs of 2026-12-17) with
+    """'The cost, and why the gradient tuners lead' for the per-agent section: a fixed text (from the runs of 2026-12-18) with
     this run's numbers filled in."""
-    by = {r["problem"]: {row["method"]: row for row in r["rows"]} for r in results}
-    first = [r["first_incumbent"][WARM] for r in results]
-    fr = [(r["problem"], row["method"], row[WARM]["fraction"]) for r in results for row in r["rows"]
-          if row["method"] not in GRADIENT and np.isfinite(row[WARM]["fraction"])]
-    tight = max(fr, key=lambda f: f[2]) if fr else None
-    parts = ["Where it misses, and why the warm-up helps (a fixed text in the script, from the runs of 2026-12-17, "
-             "with this run's numbers):"]
-    if "arcak" in by:
-        a = by["arcak"]
-        loc = [a[m]["best_heldout"] for m in LOCAL]
-        base = {m: a[m]["best_heldout"] for m in ("Optuna TPE", "evosax CMA-ES (vmapped)")}
-        above = min(loc) > min(base.values())
+    parts = ["The cost, and why the gradient tuners lead (a fixed text in the script, from the runs of 2026-12-18, with this run's numbers):"]
+    best = []
+    for r in results:
+        g = min(row["best_heldout"] for row in r["rows"] if row["method"] in GRADIENT)
+        b = min(row["best_heldout"] for row in r["rows"] if row["method"] not in GRADIENT)
+        best.append(f"{r['problem']} {g / b:.3f}")
+    parts.append(
+        "the cost is well posed: `objective=\"storage\"` weighs the storage with the law's reference gains "
+        "(docs/TUNING.md, \"Whose metric\"), so its per-agent optimum is interior or on the step-size bound of `K`. "
+        "In the tuned gains' own metric (`\"storage_own\"`, the cost of the runs before 2026-12-18 03:00) the cost fell as "
+        "some agents' `Pi` and `Delta` shrank towards zero: the baselines reached that corner of their box by "
+        "clipping, the gradient tuners in log steps of about 0.7 per step, and the target was missed in 1-2 pairs "
+        "per draw. Here the gradient tuners' best held-out cost over the baselines' best is "
+        + ", ".join(best) + ".")
+    if any(r["first_incumbent"].get(WARM) for r in results):
+        first = [r["first_incumbent"][WARM] for r in results]
         parts.append(
-            f"Arcak's per-agent cost is multimodal (on the draw of 2026-12-17): from the file's gains iRprop- and L-BFGS "
-            f"stop at a minimum with large `K` everywhere; here their held-out cost is {min(loc):.4g}-{max(loc):.4g}, "
-            f"{'above' if above else 'not above'} the bests of Optuna TPE ({base['Optuna TPE']:.4g}) and evosax "
-            f"({base['evosax CMA-ES (vmapped)']:.4g}); {WARMUP[1]} L-BFGS steps on 1/{WARMUP[0]} of the horizon first "
-            f"(`tune(warmup_horizon=T/{WARMUP[0]}, warmup_steps={WARMUP[1]})`) lead elsewhere, to a held-out cost of "
-            f"{a[WARM]['best_heldout']:.4g}.")
-    if "arm_ring" in by:
-        e = by["arm_ring"].get("evosax CMA-ES (vmapped)")
-        if e is not None:
-            parts.append(
-                f"On the arm ring the optimum lies towards the box's corner (`Pi` and `Delta` falling towards their lower "
-                f"bounds), which L-BFGS from the file's gains approaches slowly (fraction against evosax "
-                f"{e['gradient (tune, L-BFGS)']['fraction']:.2f}) and the warm-up quickly ({e[WARM]['fraction']:.2f}).")
+            f"The warm-up (`tune(warmup_horizon=T/{WARMUP[0]}, warmup_steps={WARMUP[1]})`), which was there to reach "
+            f"that corner sooner, is kept as the third configuration; its first incumbent on the full horizon comes at "
+            f"{min(first):.0f}-{max(first):.0f} rollouts (compare the plain tuners' fractions above).")
     parts.append(
-        f"The warm-up's price: a short step costs {min(r['ratio_warmup'] for r in results):.2f}-"
-        f"{max(r['ratio_warmup'] for r in results):.2f} forward rollouts (overhead-bound: 1/{WARMUP[0]} of the steps is not "
-        f"1/{WARMUP[0]} of the time), and the first incumbent on the full horizon exists only after it (at {min(first):.0f}-"
-        f"{max(first):.0f} rollouts), so the tightest pairs are those whose baseline reaches its best early"
-        + (f" (here {tight[0]} / {tight[1]}: {tight[2]:.2f})." if tight else "."))
-    parts.append(
-        "Not used: without the rollout's `jax.checkpoint` per step reverse mode is slower on this CPU (measured: "
-        "value_and_grad 4.9 instead of 4.2 forward rollouts on the arm ring, 3.8 instead of 3.0 on Arcak), and a "
-        "16-point start design (`tune(starts=16)`) is a lottery in 12-18 dimensions (docs/TUNING.md).")
+        "Not used: without the rollout's `jax.checkpoint` per step reverse mode is slower on this CPU (measured "
+        "2026-12-17: value_and_grad 4.9 instead of 4.2 forward rollouts on the arm ring, 3.8 instead of 3.0 on "
+        "Arcak), and a 16-point start design (`tune(starts=16)`) is a lottery in 12-18 dimensions (docs/TUNING.md).")
     return " ".join(parts)
 
 
@@ -375,8 +371,13 @@ def summary(results, grad: str, key: str = "fraction") -> str:
     missed = [f for f in fr if np.isfinite(f[2]) and f[2] > 0.2]
     what = {"fraction": "<= 1/5 of each baseline's rollouts to its best", "fraction_tol": "within 0.1%, <= 1/5 of its rollouts",
             "fraction_budget": "<= 1/5 of each baseline's rollouts spent, its budget"}[key]
+    stuck = {(r["problem"], row["method"]) for r in results for row in r["rows"]
+             if row["method"] not in GRADIENT and row["rollouts_to_best"] <= 1}  # never improved on the common start
+    stuck_missed = [f"{p} / {m}" for p, m, _ in missed if (p, m) in stuck]
+    note = (f" ({', '.join(stuck_missed)}: a baseline that never improved on the common start, whose best is its "
+            "first rollout, the file's gains)" if stuck_missed and key == "fraction" else "")
     return (f"{grad}: target ({what}) met in **{len(met)} of {len(fr)}** (problem, baseline) "
-            f"pairs; fractions {rng}; missed: {', '.join(f'{p} / {m} ({x:.2f})' for p, m, x in missed) or 'none'}; "
+            f"pairs; fractions {rng}; missed: {', '.join(f'{p} / {m} ({x:.2f})' for p, m, x in missed) or 'none'}{note}; "
             f"never reached within the budget: {', '.join(f'{p} / {m}' for p, m, _ in never) or 'none'}.")
 
 
@@ -431,8 +432,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=BATCH, help=f"training and held-out initial conditions (default {BATCH})")
     ap.add_argument("--draw", type=int, default=0, help="> 0: a fresh problem instance (masses, initial states, "
                     "baseline seeds; see problem()), written to its own RESULTS.md block")
-    ap.add_argument("--warmup", default=f"{WARMUP[0]},{WARMUP[1]}", metavar="D,S",
-                    help=f"the warm-up tuner's setting: S steps on 1/D of the horizon (default {WARMUP[0]},{WARMUP[1]})")
+    ap.add_argument("--warmup", default=",".join(map(str, WARMUP)), metavar="D,S[,B]",
+                    help=f"the warm-up tuner's setting: S steps on 1/D of the horizon, on B of the training initial "
+                         f"conditions (0 or absent: all; default {','.join(map(str, WARMUP))})")
     ap.add_argument("--reuse-baselines", action="store_true",
                     help="do not run the baselines again: score the gradient tuners against the bests stored by the "
                          "last full run of the same draw, batch and budget (benchmarks/_results/<block>.json); "
@@ -441,7 +443,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         WARMUP = tuple(int(v) for v in args.warmup.split(","))
-        assert len(WARMUP) == 2 and WARMUP[0] >= 2 and WARMUP[1] >= 1
+        WARMUP += (0,) * (3 - len(WARMUP))
+        assert len(WARMUP) == 3 and WARMUP[0] >= 2 and WARMUP[1] >= 1 and WARMUP[2] >= 0
     except (ValueError, AssertionError):
         ap.error(f"--warmup must be D,S with integers D >= 2, S >= 1, got {args.warmup!r}")
     GRADIENT[WARM]["warmup_steps"] = WARMUP[1]
@@ -480,7 +483,7 @@ def main(argv=None) -> int:
         for n in (["artificial_spring", "arm_ring"] if not quick else ["arm_ring"])}
     lines = ["## Gain tuning: gradient vs evosax, Optuna and cmaes (issue 14)", "",
              f"`python benchmarks/tuning_baselines.py` on {bench.machine()}; the script took "
-             f"{time.time() - t_start:.0f} s. Cost: the storage objective + 1e-3 effort; box: log-gains in "
+             f"{time.time() - t_start:.0f} s. Cost: the storage objective (`objective=\"storage\"`: the storage weighed by the law's reference gains) + 1e-3 effort; box: log-gains in "
              "[g0/20, min(20 g0, default upper bound)]; every method starts at the file's gains, gets the same budget "
              "of forward rollouts of the training batch, and is scored on its incumbent's (best training point so "
              "far) held-out cost. A tuner step (one `value_and_grad`) is charged its measured cost in forward "
@@ -509,8 +512,8 @@ def main(argv=None) -> int:
     if "shared" in results:
         lines += [f"### Shared scalar gains (2-3 parameters; budget {budgets['shared']} rollouts per method)", "",
                   "The same problems with one scalar per gain and equal point masses (1 kg). With 2-3 parameters "
-                  "the black-box tuners are efficient and most bests agree to 3-4 digits ('x file's gains'), so "
-                  "'reaching' a best is decided by the last 0.1%. The extra column *fraction within 0.1%* is a "
+                  "the black-box tuners are efficient and the bests agree to within a few percent ('x file's gains'), so "
+                  "'reaching' a best is decided by the last percent, where the held-out noise of the incumbents lies. The extra column *fraction within 0.1%* is a "
                   "**looser, tolerance-based** criterion (reached = within 0.1% of the baseline's best, for both "
                   "counts), given for these shared problems only.", ""]
         for r in results["shared"]:

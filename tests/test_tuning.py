@@ -131,7 +131,7 @@ def test_paper_example_artificial_spring_improves_on_heldout_and_certifies(tmp_p
     h = 0.05
     for k in ("Pi", "K"):
         lo, hi = (float(b) for b in res.bounds[k])
-        assert 2 * lo < float(res.gains[k]) < hi / 1.5, (k, res.gains[k], lo, hi)  # far from the box
+        assert 2 * lo < float(res.gains[k]) < hi / 1.1, (k, res.gains[k], lo, hi)  # inside the box, not on it
         assert abs(float(g[k])) < 0.05 * abs(float(g0[k])), (k, g[k], g0[k])  # stationary (20 steps)
         Jp, Jm = (tuning.cost_and_grad(res.network.replace(**{k: res.gains[k] * math.exp(s * h)}), QP, VP,
                                        params=("Pi", "K"), tau0=res.tau0, **PAPER_SHAPE)[0] for s in (1, -1))
@@ -169,8 +169,9 @@ def test_paper_example_backstepping_via_cli(tmp_path, capsys):
     assert main(["tune", str(PAPER), "--law", "nope", "--out", str(tmp_path), "--quiet"]) == 2
     assert main(["tune", str(PAPER), "--warmup-steps", "3", "--out", str(tmp_path), "--quiet"]) == 2
     assert "needs warmup_horizon" in capsys.readouterr().err
-    opts = tuning.run.options(SC, optimizer="lbfgs", starts=4, warmup_horizon=0.1, warmup_steps=2)
-    assert (opts["optimizer"], opts["starts"], opts["warmup_horizon"], opts["warmup_steps"]) == ("lbfgs", 4, 0.1, 2)
+    opts = tuning.run.options(SC, optimizer="lbfgs", starts=4, warmup_horizon=0.1, warmup_steps=2, warmup_batch=8)
+    assert (opts["optimizer"], opts["starts"], opts["warmup_horizon"], opts["warmup_steps"], opts["warmup_batch"]) == (
+        "lbfgs", 4, 0.1, 2, 8)
     with pytest.raises(ScenarioError, match="--optimizer = 'adam'"):
         tuning.run.options(SC, optimizer="adam")
     check_gradients_and_shrinking(SC.network("backstepping_sync"), QP, VP, PAPER_SHAPE, seed=3)
@@ -238,12 +239,14 @@ def test_lbfgs_minimises_a_quadratic_exactly_one_evaluation_per_step():
 
 def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
     """tune(optimizer="lbfgs") on the paper run's problem: the cost drops (below iRprop-'s after the
-    same 8 steps), every iterate inside its box, and an interrupted run resumes bit-identically."""
+    same 8 steps to 0.5%: both near the interior minimum), every iterate inside its box, and an
+    interrupted run resumes bit-identically."""
     net = SC.network("artificial_spring")
     kw = paper(steps=8, refine=False, optimizer="lbfgs")
     ref = tune(net, QP, VP, **kw)
     rprop = tune(net, QP, VP, **dict(kw, optimizer=None))
-    assert ref.final_cost < ref.initial_cost and ref.final_cost < rprop.final_cost, (ref.final_cost, rprop.final_cost)
+    assert ref.final_cost < 0.7 * ref.initial_cost, (ref.initial_cost, ref.final_cost)
+    assert abs(ref.final_cost - rprop.final_cost) < 5e-3 * rprop.final_cost, (ref.final_cost, rprop.final_cost)
     assert ref.options["optimizer"] == "default(lbfgs, learning_rate=0.2)"
     for k, (lo, hi) in ref.bounds.items():
         assert np.all(ref.history.gains[k] > lo) and np.all(ref.history.gains[k] <= hi)
@@ -322,7 +325,7 @@ def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
     """tune(warmup_horizon=, warmup_steps=): the warm-up is a tune run on the short horizon (its row 0
     costs tuning.cost there), the main run starts from its best gains (row 0 costs tuning.cost of
     those on t_final), the initial cost stays the network's on t_final, and an interrupted run
-    resumes bit-identically from its two checkpoint files."""
+    resumes bit-identically from its two checkpoint files; warmup_batch runs the warm-up on a subset."""
     net = SC.network("slotine_li_sync")
     base = dict(SMALL, effort_weight=0.05, tau0=10.0)
     kw = dict(base, progress=False, refine=False, optimizer="lbfgs", warmup_horizon=0.25, warmup_steps=3, steps=2)
@@ -335,6 +338,15 @@ def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
         assert np.array_equal(ref.history.gains[k][0], warm.gains[k])
     assert ref.history.cost[0] == pytest.approx(float(cost(warm.network, Q0, V0, **base)), rel=1e-12)
     assert warm.final_cost < warm.initial_cost and ref.final_cost <= ref.history.cost[0]
+    # warmup_batch: the warm-up on a seeded subset of the training batch, the main run on all of it
+    sub = tune(net, Q0, V0, **dict(kw, warmup_batch=2, steps=1))
+    pick = np.sort(np.random.default_rng(0).choice(len(Q0), 2, replace=False))
+    assert sub.warmup.history.cost[0] == pytest.approx(float(cost(net, Q0[pick], V0[pick], **dict(base, t_final=0.25))), rel=1e-12)
+    assert sub.options["warmup_batch"] == 2 and sub.initial_cost == pytest.approx(ref.initial_cost, rel=1e-12)
+    for bad, what in (({"warmup_batch": 5}, "warmup_batch must be an integer in 1..4"),
+                      ({"warmup_batch": 2, "warmup_steps": 0}, "warmup_batch = 2 needs warmup_steps > 0")):
+        with pytest.raises(ValueError, match=what):
+            tune(net, Q0, V0, **dict(kw, **bad))
     path = tmp_path / "warm.ckpt.npz"
 
     _interrupted_run(net, Q0, V0, 1, checkpoint=path, checkpoint_every=1, **kw)

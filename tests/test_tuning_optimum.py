@@ -17,6 +17,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -189,8 +190,13 @@ def test_tuning_figure(tuned, tmp_path):
     assert decay.get_yscale() == "log" and decay.get_ylabel() == "$S(t)/S(0)$"
     lines = [ln for ln in decay.get_lines() if ln.get_label().endswith("(median, range)")]
     assert len(lines) == 2
-    S = np.asarray(after.storage)
+    # the decay the storage objective integrates: S weighed by the reference gains (tuning.objectives.metric_network)
+    ref = tuning.objectives.reference_network(res.network)
+    batch_last = lambda a, i: None if a is None else jnp.moveaxis(jnp.asarray(a)[:, i], 0, -1)  # noqa: E731
+    S = np.stack([np.asarray(ref.controller.storage(ref, after.t[i], batch_last(after.q, i), batch_last(after.v, i),
+                                                    batch_last(after.zeta, i))) for i in range(len(after.t))], 1)
     np.testing.assert_allclose(lines[1].get_ydata(), np.median(S / S[:, :1], 0), rtol=1e-12)
+    assert not np.allclose(S, np.asarray(after.storage))  # (not the tuned gains' own S)
     assert titles["torques (held-out samples)"].get_ylabel().endswith("[N]")
     gains_ax = titles["gains against their bounds"]
     assert [t.get_text() for t in gains_ax.get_xticklabels()] == list(res.gains)
@@ -284,3 +290,26 @@ def test_mjcf_arm_ring_gradient():
     v0 = np.array([[[0.2, 0.0], [-0.1, 0.3], [0.0, -0.2]]])
     J, g = _fd_log_gains(net, q0, v0, dict(t_final=0.05, dt=1e-3, effort_weight=0.05, tau0=10.0))
     assert all(abs(float(v)) > 1e-6 * J for v in g.values())
+
+
+def test_per_agent_gains_do_not_collapse_in_the_reference_metric():
+    """Per-agent gains (a Pi, K, Delta per agent, unequal masses): in the tuned gains' own metric
+    (``objective="storage_own"``) the cost is minimised by shrinking some agents' Pi and Delta towards
+    zero, which removes their position error from ``V`` (``V(0)`` is then their velocity error); the
+    default ``"storage"`` weighs ``V`` by the reference gains, so no gain collapses and every agent
+    tracks the held-out initial conditions over 5T at least as well as under the file's gains."""
+    base = network("slotine_li_sync").replace(model=PointMass(mass=jnp.asarray([0.5, 0.8, 1.0, 1.3, 1.7, 2.2]), dim=1))
+    net = base.replace(**{k: np.full(6, float(base.controller.gains[k])) for k in ("Pi", "K", "Delta")})
+    kw = dict(SHAPE, steps=20, optimizer="lbfgs", progress=False, refine=False, heldout=(QH, VH))
+    shrink = {}
+    for objective in ("storage", "storage_own"):
+        res = tuning.tune(net, Q0, V0, objective=objective, **kw)
+        shrink[objective] = min(float(np.min(res.gains[k] / res.initial_gains[k])) for k in res.gains)
+        if objective == "storage":
+            traj0, traj1 = (npc.simulate(n, QH, VH, dt=SHAPE["dt"], t_final=5 * SHAPE["t_final"], check_dt="off")
+                            for n in (net, res.network))
+            err = [np.trapezoid(((np.asarray(tr.q) - QD) ** 2).sum(-1), np.asarray(tr.t), axis=1).mean(0) for tr in (traj0, traj1)]
+            print(f"\nper-agent Cor. 1 ({res!r}): mean int |q - q_d|^2 per agent over 5T {err[0]} -> {err[1]}")
+            assert np.all(err[1] <= err[0]), err
+    print(f"smallest gain ratio tuned/initial: {shrink}")
+    assert shrink["storage"] > np.exp(-1.0) and shrink["storage_own"] < np.exp(-3.0), shrink

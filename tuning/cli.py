@@ -26,7 +26,8 @@ def register(subparsers, add_common) -> None:
     p.add_argument("--params", default=None, help="comma-separated gains to tune, e.g. Pi,K,K_zeta (default: all of the law's)")
     p.add_argument("--steps", type=positive_int, default=None, help="optimiser steps (default 100)")
     p.add_argument("--checkpoint", default=None, metavar="PATH", help="checkpoint file: resumed when it exists (relative to --out)")
-    p.add_argument("--objective", choices=("storage", "tracking"), default=None, help="cost (default storage)")
+    p.add_argument("--objective", choices=("storage", "tracking", "storage_own"), default=None,
+                   help="cost (default storage: S/S(0) weighed by the reference gains; storage_own: by the tuned ones)")
     p.add_argument("--effort-weight", type=nonnegative_float, default=None, help="weight of the normalised torque effort (default 1e-3)")
     p.add_argument("--t-final", type=positive_float, default=None, help="horizon of the tuning rollouts in s (default 2.0)")
     p.add_argument("--dt", type=positive_float, default=None, help="RK4 step of the tuning rollouts in s (default 2e-3)")
@@ -37,6 +38,7 @@ def register(subparsers, add_common) -> None:
     p.add_argument("--starts", type=positive_int, default=None, help="evaluate a start design of this many gain sets first (default 1: none)")
     p.add_argument("--warmup-horizon", type=positive_float, default=None, help="with --warmup-steps: tune on this shorter horizon first (s)")
     p.add_argument("--warmup-steps", type=positive_int, default=None, help="steps of the short-horizon warm-up (default 0: none)")
+    p.add_argument("--warmup-batch", type=positive_int, default=None, help="with --warmup-steps: the warm-up on this many of the training initial conditions (default: all)")
     add_common(p)
     p.set_defaults(func=_tune)
 
@@ -53,6 +55,7 @@ def _tune(args: argparse.Namespace) -> str:
         checkpoint=args.checkpoint, objective=args.objective, effort_weight=args.effort_weight, t_final=args.t_final,
         dt=args.dt, batch=args.batch, heldout=args.heldout, learning_rate=args.lr, seed=args.seed,
         optimizer=args.optimizer, starts=args.starts, warmup_horizon=args.warmup_horizon, warmup_steps=args.warmup_steps,
+        warmup_batch=args.warmup_batch,
     )
     if not args.quiet:
         print(res["result"].message)

@@ -6,8 +6,14 @@ With the horizon ``T = t_final``, saved times ``t_0 = 0 < t_1 < ... < t_m = T`` 
     J = mean_b [ J_obj,b ]  +  effort_weight * mean_b [ (1/T) int_0^T |tau_b(t)|^2 dt ] / tau0^2
 
 ``"storage"``   ``J_obj = (1/T) int_0^T S(t) / S(0) dt``: the decay of the law's tuning storage
-                (:meth:`Controller.tuning_storage`: ``S`` itself, Cor. 1's cascade storage) in its own metric (docs/THEORY.md, "What the paper leaves open", the degenerate storage cost:
-                ``int S dt`` alone is minimised by shrinking the gains; ``S/S(0)`` is not).
+                (:meth:`Controller.tuning_storage`: ``S`` itself, Cor. 1's cascade storage) along the
+                tuned network's trajectory, **weighed by the law's reference gains**
+                (:func:`metric_network`; docs/THEORY.md, "What the paper leaves open": ``int S dt``
+                alone is minimised by shrinking the gains, ``S/S(0)`` in the tuned gains' own metric
+                by shrinking some agents' ``Pi``, which removes their position error from ``S``).
+``"storage_own"`` the same in the tuned gains' own metric, to compare: that metric moves with the
+                gains, and with per-agent gains the cost falls as some agents' ``Pi`` and ``Delta``
+                shrink towards zero (tests/test_tuning_optimum.py).
 ``"tracking"``  ``J_obj = (1/T) int_0^T |q~(t)|^2 + |q~'(t)|^2 dt``, ``q~ = q - 1 (x) q_d``,
                 ``q~' = v - 1 (x) q_d'`` (sums over agents and dofs).
 callable        ``objective(trajectory)`` returns a scalar or one value per sample ``(B,)``;
@@ -47,7 +53,9 @@ from netpbc._checks import is_concrete
 from netpbc.network import Network
 from netpbc.simulation import Trajectory, num_steps_for, simulate
 
-OBJECTIVES = ("storage", "tracking")
+OBJECTIVES = ("storage", "tracking", "storage_own")
+#: the storage objectives and the gains whose metric each one measures the storage in
+STORAGE_METRIC = {"storage": "reference", "storage_own": "own"}
 
 
 # ---------------------------------------------------------------------- argument checks
@@ -56,7 +64,7 @@ def check_objective(objective: Any) -> Any:
     if callable(objective) or objective in OBJECTIVES:
         return objective
     raise ValueError(
-        f"objective = {objective!r} is not available; use 'storage', 'tracking' or a callable "
+        f"objective = {objective!r} is not available; use 'storage', 'tracking', 'storage_own' or a callable "
         "(trajectory) -> scalar."
     )
 
@@ -140,12 +148,25 @@ def trapezoid_mean(f: jax.Array, h, T) -> jax.Array:
     return h * (f.sum(-1) - 0.5 * (f[..., 0] + f[..., -1])) / T
 
 
-def tuning_storage(net: Network, traj: Trajectory) -> jax.Array:
+def metric_network(net: Network, metric: str = "reference") -> Network:
+    """The network whose gains weigh the tuning storage: ``"reference"``, the law's reference gains
+    (:func:`reference_network`, the same for every gain set being compared), or ``"own"``, ``net``."""
+    if metric == "reference":
+        return reference_network(net)
+    if metric == "own":
+        return net
+    raise ValueError(f"metric must be 'reference' or 'own', got {metric!r}.")
+
+
+def tuning_storage(net: Network, traj: Trajectory, metric: str = "reference") -> jax.Array:
     """``(B, T)``: the law's :meth:`~netpbc.controllers.base.Controller.tuning_storage` along a batched
-    trajectory (the saved ``traj.storage`` when the law's tuning storage is its storage ``S``)."""
-    c = net.controller
-    if not c.has_own_tuning_storage():
+    trajectory of ``net``, weighed by the gains of :func:`metric_network` (``metric="own"``: ``net``'s,
+    the saved ``traj.storage`` when the law's tuning storage is its storage ``S``)."""
+    mnet = metric_network(net, metric)
+    c = mnet.controller
+    if metric == "own" and not c.has_own_tuning_storage():
         return traj.storage
+    net = mnet
     z = None if traj.zeta is None else jnp.moveaxis(traj.zeta, 0, -1)  # (T, E, n, B)
 
     def at(t, q, v, zeta):
@@ -166,8 +187,8 @@ def terms_from_trajectory(net: Network, traj: Trajectory, objective: Any):
     T = t[-1] - t[0]
     B = traj.status.shape[0]
     effort = trapezoid_mean((traj.tau**2).sum((-2, -1)), h, T)
-    if objective == "storage":
-        S = tuning_storage(net, traj)
+    if objective in STORAGE_METRIC:
+        S = tuning_storage(net, traj, STORAGE_METRIC[objective])
         obj = trapezoid_mean(S / S[..., :1], h, T)
     elif objective == "tracking":
         qd, dqd, _ = jax.vmap(lambda s: net.reference.derivatives(s, net.dim))(t)  # (T, n)
@@ -191,7 +212,8 @@ def rollout_terms(net: Network, q0, v0, zeta0, dt, num_steps: int, save_every: i
     """
     traj = simulate(net, q0, v0, dt=dt, zeta0=zeta0, num_steps=num_steps, save_every=save_every, check_dt="off")
     obj, effort = terms_from_trajectory(net, traj, objective)
-    return obj, effort, tuning_storage(net, traj)[:, 0], traj.status
+    S0 = tuning_storage(net, traj, STORAGE_METRIC.get(objective, "own"))[:, 0]
+    return obj, effort, S0, traj.status
 
 
 def combine(obj, effort, tau0, effort_weight):
@@ -375,7 +397,8 @@ def cost(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1e-3,
     """The cost :func:`tuning.tune` minimises, for one network and a batch of initial conditions.
 
     ``J = mean_b J_obj,b + effort_weight * mean_b (1/T) int |tau_b|^2 dt / tau0^2`` with
-    ``J_obj = (1/T) int S/S(0) dt`` (``"storage"``), ``(1/T) int |q~|^2 + |q~'|^2 dt``
+    ``J_obj = (1/T) int S/S(0) dt`` (``"storage"``: ``S`` weighed by the reference gains;
+    ``"storage_own"``: by ``net``'s own), ``(1/T) int |q~|^2 + |q~'|^2 dt``
     (``"tracking"``) or ``objective(trajectory)`` (a callable); trapezoid rule over the saved
     points; see :mod:`tuning.objectives` for every term and for ``tau0``.
 
@@ -388,7 +411,7 @@ def cost(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1e-3,
         q0, v0: initial conditions ``(B, N, n)`` (any leading batch axes; the cost is the batch mean).
         t_final: horizon ``T`` (s), a whole number of steps of ``dt``.
         dt: RK4 step (s).
-        objective: ``"storage"`` (default), ``"tracking"`` or a JAX-traceable callable
+        objective: ``"storage"`` (default), ``"tracking"``, ``"storage_own"`` or a JAX-traceable callable
             ``(Trajectory) -> scalar or (B,)`` (fields batch-first, ``(B, T, ...)``; a static argument:
             pass the same function object to reuse the compilation).
         effort_weight: weight of the normalised torque effort (``>= 0``).
@@ -408,24 +431,26 @@ def cost(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1e-3,
                     save_every=save_every, check_dt=check_dt).cost
 
 
-@jax.jit
-def _initial_storage(net: Network, q0, v0, zeta0):
-    """The tuning storage at ``t = 0`` per sample ``(B,)`` (the rollout's initial edge state included)."""
+@partial(jax.jit, static_argnames=("metric",))
+def _initial_storage(net: Network, q0, v0, zeta0, metric: str = "reference"):
+    """The tuning storage at ``t = 0`` per sample ``(B,)`` (the rollout's initial edge state included),
+    weighed by :func:`metric_network`'s gains."""
     from netpbc.simulation import _prepare_state
 
     x0, _ = _prepare_state(net, q0, v0, zeta0)
-    return net.controller.tuning_storage(net, jnp.zeros((), q0.dtype), x0.q, x0.v, x0.zeta)
+    mnet = metric_network(net, metric)
+    return mnet.controller.tuning_storage(mnet, jnp.zeros((), q0.dtype), x0.q, x0.v, x0.zeta)
 
 
 def check_initial_storage(net: Network, objective: Any, q0, v0, zeta0) -> None:
     """Before any rollout: refuse a storage objective when a sample starts at ``S(0) = 0`` (concrete data)."""
-    if objective == "storage" and is_concrete((net, q0, v0, zeta0)):
-        check_start(objective, _initial_storage(net, q0, v0, zeta0))
+    if objective in STORAGE_METRIC and is_concrete((net, q0, v0, zeta0)):
+        check_start(objective, _initial_storage(net, q0, v0, zeta0, STORAGE_METRIC[objective]))
 
 
 def check_start(objective: Any, S0) -> None:
     """Refuse a storage objective with a sample that starts at the equilibrium (``S(0) = 0``)."""
-    if objective != "storage":
+    if objective not in STORAGE_METRIC:
         return
     S0 = np.asarray(S0)
     zero = np.flatnonzero(np.isfinite(S0) & (S0 <= 0))

@@ -8,11 +8,12 @@ import numpy as np
 from netpbc.plotting import _plt, law_title, plot_agent_positions
 
 
-def _decay(net, traj) -> np.ndarray:
-    """``S(t)/S(0)`` per sample ``(B, T)`` of the law's tuning storage (what the storage objective integrates)."""
+def _decay(net, traj, metric: str = "reference") -> np.ndarray:
+    """``S(t)/S(0)`` per sample ``(B, T)`` of the law's tuning storage in ``metric``'s gains (what the
+    storage objective integrates: :func:`tuning.objectives.tuning_storage`)."""
     from .objectives import tuning_storage
 
-    S = np.asarray(tuning_storage(net, traj), dtype=float).reshape(-1, np.shape(traj.t)[0])
+    S = np.asarray(tuning_storage(net, traj, metric), dtype=float).reshape(-1, np.shape(traj.t)[0])
     with np.errstate(divide="ignore", invalid="ignore"):
         return S / S[:, :1]
 
@@ -99,12 +100,15 @@ def plot_tuning(result, before=None, after=None, dof: int = 0, units: str = "rad
     ax.legend(fontsize=8)
     plot_gains_vs_bounds(axes[0, 1], result)
     if trajs:
+        from .objectives import STORAGE_METRIC
+
+        metric = STORAGE_METRIC.get(result.options.get("objective"), "reference")  # the cost's own (a callable's: reference)
         net0 = initial_network if initial_network is not None else result.network.replace(
             **{k: np.asarray(v) for k, v in result.initial_gains.items()})
         ax = axes[0, 2]
         t = np.asarray(before.t)
         for label, nw, tr, c in (("initial gains", net0, before, "C0"), ("tuned gains", result.network, after, "C2")):
-            r = _decay(nw, tr)
+            r = _decay(nw, tr, metric)
             med = np.nanmedian(r, 0)
             ax.fill_between(t, np.nanmin(r, 0), np.nanmax(r, 0), color=c, alpha=0.2, lw=0)
             ax.semilogy(t, med, color=c, lw=1.5, label=f"{label} (median, range)")

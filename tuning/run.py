@@ -8,7 +8,7 @@ A scenario may carry defaults for ``netpbc tune`` (every key optional; command-l
     steps = 100
     t_final = 2.0                   # horizon of the tuning rollouts (s)
     dt = 2e-3                       # their RK4 step (s)
-    objective = "storage"           # or "tracking"
+    objective = "storage"           # or "tracking", "storage_own"
     effort_weight = 1e-3
     learning_rate = 0.2
     batch = 64                      # training initial conditions, sampled like [initial]
@@ -21,6 +21,7 @@ A scenario may carry defaults for ``netpbc tune`` (every key optional; command-l
     starts = 1                      # > 1: a start design first (tune(starts=...))
     warmup_horizon = 0.5            # with warmup_steps > 0: tune on this shorter horizon first (s)
     warmup_steps = 0
+    warmup_batch = 16               # optional: the warm-up on this many of the training initial conditions
 """
 
 from __future__ import annotations
@@ -36,13 +37,13 @@ TUNING_KEYS = {
     "law": str, "params": list, "steps": int, "t_final": NUM, "dt": NUM, "objective": str,
     "effort_weight": NUM, "learning_rate": NUM, "batch": int, "heldout": int, "seed": int,
     "heldout_seed": int, "save_every": int, "checkpoint": str, "optimizer": str, "starts": int,
-    "warmup_horizon": NUM, "warmup_steps": int,
+    "warmup_horizon": NUM, "warmup_steps": int, "warmup_batch": int,
 }
 register_section("tuning", TUNING_KEYS)
 
 DEFAULTS = {"steps": 100, "t_final": 2.0, "dt": 2e-3, "objective": "storage", "effort_weight": 1e-3,
             "learning_rate": 0.2, "batch": 64, "heldout": 64, "save_every": 1, "optimizer": "irprop", "starts": 1,
-            "warmup_horizon": None, "warmup_steps": 0}
+            "warmup_horizon": None, "warmup_steps": 0, "warmup_batch": None}
 
 
 def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
@@ -118,6 +119,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
         checkpoint=ckpt, progress=(not quiet) if progress is None else progress, seed=int(opts["seed"]),
         heldout=(qh, vh), save_every=int(opts["save_every"]), optimizer=opts["optimizer"],
         starts=int(opts["starts"]), warmup_steps=int(opts["warmup_steps"]),
+        warmup_batch=None if opts["warmup_batch"] is None else int(opts["warmup_batch"]),
         warmup_horizon=None if opts["warmup_horizon"] is None else float(opts["warmup_horizon"]),
     )
     # held-out trajectories at dt/4: the rollout of tune's dt/4 check (same shapes, no new compilation)

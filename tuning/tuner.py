@@ -691,6 +691,7 @@ def tune(
     start_range: float = 20.0,
     warmup_horizon: float | None = None,
     warmup_steps: int = 0,
+    warmup_batch: int | None = None,
 ) -> TuneResult:
     """Tune the law's gains by gradient descent on :func:`tuning.cost`, positive and bounded at every step.
 
@@ -757,6 +758,10 @@ def tune(
             full ones), with the same bounds and ``tau0``, then ``steps`` steps on ``t_final``
             from its best gains. ``starts`` applies to the warm-up. Its result is
             ``result.warmup``; with ``checkpoint`` it has its own file (``<checkpoint>.warmup``).
+        warmup_batch: with ``warmup_steps``: the warm-up runs on this many of the training initial
+            conditions (a subset drawn without replacement, seeded by ``seed``; ``None``, the
+            default: all ``B``); its rollouts then cost about ``warmup_batch / B`` of the full
+            batch's too. The main run always uses the whole batch.
 
     Returns:
         A :class:`TuneResult`.
@@ -802,6 +807,13 @@ def tune(
         check_save_every(save_every, horizon_steps(warmup_horizon, dt))  # whole steps of dt, divisible by save_every
     q0, v0, zeta0 = flatten_batch(net, q0, v0, zeta0)
     B = int(q0.shape[0])
+    if warmup_batch is not None:
+        if not warmup_steps:
+            raise ValueError(f"warmup_batch = {warmup_batch!r} needs warmup_steps > 0 (it sizes the warm-up's batch); "
+                             f"drop it or set warmup_steps and warmup_horizon.")
+        if isinstance(warmup_batch, bool) or not isinstance(warmup_batch, (int, np.integer)) or not 1 <= warmup_batch <= B:
+            raise ValueError(f"warmup_batch must be an integer in 1..{B} (the batch size) or None (all), got {warmup_batch!r}.")
+        warmup_batch = None if warmup_batch == B else int(warmup_batch)
     if minibatch is not None:
         if isinstance(minibatch, bool) or not isinstance(minibatch, (int, np.integer)) or not 1 <= minibatch <= B:
             raise ValueError(f"minibatch must be an integer in 1..{B} (the batch size) or None, got {minibatch!r}.")
@@ -863,9 +875,15 @@ def tune(
     # ------------------------------------------------------------ horizon continuation: the warm-up run
     warm = None
     if warmup_steps:
-        warm = tune(net, q0, v0, params, warmup_horizon, dt, objective, w, warmup_steps, optimizer, box,
+        wq0, wv0, wz0 = q0, v0, zeta0
+        if warmup_batch is not None:  # a seeded subset of the training batch, in its order
+            pick = np.sort(np.random.default_rng(seed).choice(B, warmup_batch, replace=False))
+            wq0, wv0 = q0[pick], v0[pick]
+            wz0 = None if zeta0 is None else jax.tree_util.tree_map(lambda z: z[pick], zeta0)
+        warm = tune(net, wq0, wv0, params, warmup_horizon, dt, objective, w, warmup_steps, optimizer, box,
                     None if checkpoint is None else Path(str(checkpoint) + ".warmup"), progress, seed, tau0=tau0_val,
-                    zeta0=zeta0, save_every=save_every, minibatch=minibatch, max_failures=max_failures,
+                    zeta0=wz0, save_every=save_every, minibatch=None if minibatch is None else min(minibatch, len(wq0)),
+                    max_failures=max_failures,
                     checkpoint_every=checkpoint_every, refine=False, margin=margin, draws=draws, risk=risk, alpha=alpha,
                     apply_draw=apply_draw, grad_mode=grad_mode, starts=starts, start_range=start_range)
         theta0 = {k: _bounds.gain_to_theta(np.asarray(warm.gains[k]), *box[k]).astype(npdt) for k in params}
@@ -885,6 +903,8 @@ def tune(
         options.update(starts=int(starts), start_range=float(start_range))
     if warm is not None:
         options.update(warmup_horizon=float(warmup_horizon), warmup_steps=int(warmup_steps))
+        if warmup_batch is not None:  # (absent for the whole batch: earlier checkpoints' hashes stay valid)
+            options.update(warmup_batch=int(warmup_batch))
     if draws is not None:
         options.update(risk=risk, alpha=float(alpha) if risk == "cvar" else None, draws=int(_robust.num_draws(draws)),
                        apply_draw=_objective_id(rob["apply_draw"]))
