@@ -566,6 +566,12 @@ def test_errors_are_raised_before_tracing():
         cost(net, q, v, **SMALL, tau0=1.0)
     with pytest.raises(ValueError, match="sample 1 of q0/v0 starts at the equilibrium"):
         tune(net, q, v, **SMALL)
+
+    class NoReference(type(net.controller)):  # a law without reference gains: no reference metric
+        reference_gains = {}
+
+    with pytest.raises(ValueError, match=r"NoReference.reference_gains gives no value for .*objective='storage_own'"):
+        cost(net.replace(controller=NoReference()), Q0, V0, **SMALL, tau0=1.0)
     assert tuning.trace_count() == before  # errors are raised before the compiled rollout is traced
 
 

@@ -152,6 +152,14 @@ def metric_network(net: Network, metric: str = "reference") -> Network:
     """The network whose gains weigh the tuning storage: ``"reference"``, the law's reference gains
     (:func:`reference_network`, the same for every gain set being compared), or ``"own"``, ``net``."""
     if metric == "reference":
+        c = net.controller
+        missing = [k for k in c.tunable_gains if k not in dict(c.reference_gains)]
+        if missing:
+            raise ValueError(
+                f"{type(c).__name__}.reference_gains gives no value for {missing}, and objective='storage' weighs the "
+                "storage with the law's reference gains; set the class attribute, or use objective='storage_own' "
+                "(the tuned gains' own metric) or 'tracking'."
+            )
         return reference_network(net)
     if metric == "own":
         return net
