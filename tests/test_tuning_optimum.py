@@ -303,8 +303,16 @@ def test_per_agent_gains_do_not_collapse_in_the_reference_metric():
     kw = dict(SHAPE, steps=20, optimizer="lbfgs", progress=False, refine=False, heldout=(QH, VH))
     shrink = {}
     for objective in ("storage", "storage_own"):
-        res = tuning.tune(net, Q0, V0, objective=objective, **kw)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", tuning.BoundWarning)
+            res = tuning.tune(net, Q0, V0, objective=objective, **kw)
         shrink[objective] = min(float(np.min(res.gains[k] / res.initial_gains[k])) for k in res.gains)
+        # a gain without a lower bound that vanished (< 1e-3 of its start) is reported on its lower bound, 0
+        vanished = {k: res.gains[k] < 1e-3 * res.initial_gains[k] for k in res.gains}
+        for k in res.gains:
+            assert np.array_equal(res.at_bound[k] == "lower", vanished[k]), (objective, k, res.at_bound[k])
+        warned = any(issubclass(w.category, tuning.BoundWarning) and "no minimiser along them" in str(w.message) for w in caught)
+        assert warned == (objective == "storage_own") == any(v.any() for v in vanished.values()), (objective, res.message)
         if objective == "storage":
             traj0, traj1 = (npc.simulate(n, QH, VH, dt=SHAPE["dt"], t_final=5 * SHAPE["t_final"], check_dt="off")
                             for n in (net, res.network))

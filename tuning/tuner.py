@@ -70,13 +70,18 @@ class BoundWarning(UserWarning):
 
 OPTIMIZERS = ("irprop", "lbfgs")  #: the optimisers ``tune(optimizer=...)`` takes by name (``None``: "irprop")
 BOUND_RTOL = 1e-3  #: a gain within this relative distance of a bound counts as on it (``TuneResult.at_bound``)
+#: a gain without a lower bound that ends below this fraction of its start counts as on its lower bound, 0
+VANISH_RATIO = 1e-3
 
 
-def bound_flags(gains: dict, box: dict, rtol: float = BOUND_RTOL) -> dict[str, np.ndarray]:
+def bound_flags(gains: dict, box: dict, rtol: float = BOUND_RTOL, initial: dict | None = None) -> dict[str, np.ndarray]:
     """``{gain: array of "lower" / "upper" / ""}`` (the gain's shape): which entries lie on their bound.
 
     An entry is on a bound when ``|log g - log bound| <= rtol`` (the parametrisation of
     :mod:`tuning.bounds` reaches a bound only asymptotically, so "on" means within ``rtol``).
+    With ``initial`` (the starting gains), an entry without a lower bound (``low = 0``: positivity
+    only) that ended below :data:`VANISH_RATIO` times its start is on its lower bound, 0: the cost
+    fell as the gain vanished.
     """
     out = {}
     for k, g in gains.items():
@@ -84,6 +89,9 @@ def bound_flags(gains: dict, box: dict, rtol: float = BOUND_RTOL) -> dict[str, n
         lo, hi = (np.broadcast_to(np.asarray(b, dtype=float), g.shape) for b in box[k])
         with np.errstate(divide="ignore", invalid="ignore"):
             at_lo = (lo > 0) & np.isfinite(lo) & (np.abs(np.log(g) - np.log(lo)) <= rtol)
+            if initial is not None:
+                g0 = np.broadcast_to(np.asarray(initial[k], dtype=float), g.shape)
+                at_lo = at_lo | ((lo <= 0) & (g < VANISH_RATIO * g0))
             at_hi = np.isfinite(hi) & (np.abs(np.log(g) - np.log(hi)) <= rtol)
         flags = np.full(g.shape, "", dtype="<U5")
         flags[at_lo] = "lower"
@@ -447,7 +455,7 @@ class TuneResult:
 
         A gain on its upper bound sits where the step-size rule (or ``bounds=``) put the wall, not
         at a minimum of the cost: the cost still decreases there (docs/TUNING.md, "On a bound")."""
-        return bound_flags(self.gains, self.bounds)
+        return bound_flags(self.gains, self.bounds, initial=self.initial_gains)
 
     @property
     def ratio(self) -> float:
@@ -1092,10 +1100,16 @@ def tune(
     if stop_reason == "non-finite":
         parts.append(f"stopped: {max_failures} consecutive steps gave a non-finite cost or gradient (step size now "
                      f"x{st.scale:g}); the best gains so far are returned. Tighten bounds or lower the learning rate")
-    on_bound = describe_bounds(bound_flags(gains_best, box))
+    flags_best = bound_flags(gains_best, box, initial=initial_gains)
+    on_bound = describe_bounds(flags_best)
     if on_bound:
         parts.append(f"on a bound: {on_bound} (the cost still decreases there: the box, not the cost, set "
                      "these gains; see result.at_bound)")
+    vanished = [k for k in params if np.any((flags_best[k] == "lower") & (np.broadcast_to(box[k][0], np.shape(flags_best[k])) <= 0))]
+    if vanished:
+        parts.append(f"{vanished} fell below {VANISH_RATIO:g} of the start with no lower bound: the cost decreases as they "
+                     "vanish, so it has no minimiser along them (a degenerate objective, e.g. one whose metric the gains "
+                     "weigh: objective='storage_own'); give them a lower bound (bounds=) or change the objective")
     if refinement is not None:
         worst = max(r["rel_diff"] for r in refinement.values())
         if refinement_ok:
@@ -1108,6 +1122,8 @@ def tune(
         warnings.warn(message, IntegrationAccuracyWarning, stacklevel=2)
     if stop_reason == "non-finite":
         warnings.warn(message, RuntimeWarning, stacklevel=2)
+    if vanished:
+        warnings.warn(message, BoundWarning, stacklevel=2)
     return TuneResult(
         network=tuned, gains=gains_best, initial_gains=initial_gains, history=hist, initial_cost=initial_cost,
         final_cost=final_cost, heldout_initial_cost=h_init, heldout_final_cost=h_final, refinement=refinement,
