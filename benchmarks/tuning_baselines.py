@@ -446,7 +446,7 @@ def main(argv=None) -> int:
         WARMUP += (0,) * (3 - len(WARMUP))
         assert len(WARMUP) == 3 and WARMUP[0] >= 2 and WARMUP[1] >= 1 and WARMUP[2] >= 0
     except (ValueError, AssertionError):
-        ap.error(f"--warmup must be D,S with integers D >= 2, S >= 1, got {args.warmup!r}")
+        ap.error(f"--warmup must be D,S[,B] with integers D >= 2, S >= 1, B >= 0 (0: the whole batch), got {args.warmup!r}")
     GRADIENT[WARM]["warmup_steps"] = WARMUP[1]
     block = NAME if not args.draw else f"{NAME}_draw{args.draw}"
     stored = {}
