@@ -17,10 +17,10 @@ operation acts per sample), and its saved values after the failure are NaN.
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 import enum
 import math
 import warnings
+from functools import partial
 from typing import Any
 
 import equinox as eqx

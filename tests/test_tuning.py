@@ -454,7 +454,7 @@ def test_checkpoint_resume_is_bit_identical_and_other_problems_are_refused(tmp_p
         tune(net, QP, VP, checkpoint=tmp_path / "junk.npz", **kw)
 
 
-def test_tracking_and_callable_objectives_match_their_formulas():
+def test_tracking_storage_and_callable_objectives_match_their_formulas():
     net = SC.network("backstepping_sync")
     tau0 = 7.0
     ev = tuning.objectives.evaluate(net, Q0, V0, **SMALL, objective="tracking", effort_weight=0.1, tau0=tau0)
@@ -468,6 +468,20 @@ def test_tracking_and_callable_objectives_match_their_formulas():
     np.testing.assert_allclose(float(ev.objective), want_obj, rtol=1e-12)
     np.testing.assert_allclose(float(ev.effort), want_eff, rtol=1e-12)
     np.testing.assert_allclose(float(ev.cost), want_obj + want_eff, rtol=1e-12)
+
+    # the storage objectives against dense numpy: Prop. 2's S = 1/2 q~'A q~ + 1/2 s'M s, s = v + A q~
+    # (unit masses, q_d' = 0), A = Pi + B Delta B', weighed by the reference gains (Pi = 3.5, Delta = 1)
+    # for "storage" and by the network's own (here other: Pi = 7, Delta = 2) for "storage_own"
+    own = net.replace(Pi=7.0, Delta=2.0)
+    L = np.asarray(SC.graph.incidence()) @ np.asarray(SC.graph.incidence()).T
+    for objective, (Pi, Delta) in (("storage", (3.5, 1.0)), ("storage_own", (7.0, 2.0))):
+        ev = tuning.objectives.evaluate(own, Q0, V0, **SMALL, objective=objective, effort_weight=0.0, tau0=tau0)
+        t, qt, v = np.asarray(ev.trajectory.t), np.asarray(ev.trajectory.q)[..., 0] - 0.36, np.asarray(ev.trajectory.v)[..., 0]
+        A = Pi * np.eye(6) + Delta * L
+        s = v + qt @ A.T
+        S = 0.5 * np.einsum("bti,ij,btj->bt", qt, A, qt) + 0.5 * (s**2).sum(-1)
+        want = (np.trapezoid(S / S[:, :1], t, axis=-1) / T).mean()
+        np.testing.assert_allclose(float(ev.objective), want, rtol=1e-12, err_msg=objective)
 
     def final_spread(traj):  # a user objective: one value per sample
         return jnp.ptp(traj.q[:, -1], axis=(-2, -1))

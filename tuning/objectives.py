@@ -166,22 +166,23 @@ def metric_network(net: Network, metric: str = "reference") -> Network:
     raise ValueError(f"metric must be 'reference' or 'own', got {metric!r}.")
 
 
-def tuning_storage(net: Network, traj: Trajectory, metric: str = "reference") -> jax.Array:
+def tuning_storage(net: Network, traj: Trajectory, metric: str = "reference", first: bool = False) -> jax.Array:
     """``(B, T)``: the law's :meth:`~netpbc.controllers.base.Controller.tuning_storage` along a batched
     trajectory of ``net``, weighed by the gains of :func:`metric_network` (``metric="own"``: ``net``'s,
-    the saved ``traj.storage`` when the law's tuning storage is its storage ``S``)."""
+    the saved ``traj.storage`` when the law's tuning storage is its storage ``S``); ``first``: at the
+    first saved point only, ``(B, 1)``."""
     mnet = metric_network(net, metric)
     c = mnet.controller
+    k = 1 if first else traj.t.shape[0]
     if metric == "own" and not c.has_own_tuning_storage():
-        return traj.storage
-    net = mnet
-    z = None if traj.zeta is None else jnp.moveaxis(traj.zeta, 0, -1)  # (T, E, n, B)
+        return traj.storage[:, :k]
+    z = None if traj.zeta is None else jnp.moveaxis(traj.zeta[:, :k], 0, -1)  # (T, E, n, B)
 
     def at(t, q, v, zeta):
-        return c.tuning_storage(net, t, q, v, zeta)
+        return c.tuning_storage(mnet, t, q, v, zeta)
 
     V = jax.vmap(at, in_axes=(0, 0, 0, None if z is None else 0))(
-        traj.t, jnp.moveaxis(traj.q, 0, -1), jnp.moveaxis(traj.v, 0, -1), z)  # (T, B)
+        traj.t[:k], jnp.moveaxis(traj.q[:, :k], 0, -1), jnp.moveaxis(traj.v[:, :k], 0, -1), z)  # (T, B)
     return V.T
 
 
@@ -220,7 +221,7 @@ def rollout_terms(net: Network, q0, v0, zeta0, dt, num_steps: int, save_every: i
     """
     traj = simulate(net, q0, v0, dt=dt, zeta0=zeta0, num_steps=num_steps, save_every=save_every, check_dt="off")
     obj, effort = terms_from_trajectory(net, traj, objective)
-    S0 = tuning_storage(net, traj, STORAGE_METRIC.get(objective, "own"))[:, 0]
+    S0 = tuning_storage(net, traj, STORAGE_METRIC.get(objective, "own"), first=True)[:, 0]
     return obj, effort, S0, traj.status
 
 
