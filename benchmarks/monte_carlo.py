@@ -776,10 +776,10 @@ def profile_arms(case: Case, results, log, B: int = 1000) -> dict:
     try:
         import diffrax
 
-        from netpbc.simulation import _prepare_state
+        from netpbc.simulation import prepare_state
         from netpbc.steppers import diffrax_solver
 
-        x0, _ = _prepare_state(net, case.q0[:B], case.v0[:B], None)
+        x0, _ = prepare_state(net, case.q0[:B], case.v0[:B], None)
         for r in results:
             if r["family"] == "netpbc" and r["kind"] == "adaptive" and r.get("setting_value"):
                 meth = r["label"].split('"')[1]

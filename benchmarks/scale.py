@@ -169,12 +169,12 @@ def profile_child(kind: str, N: int) -> dict:
     import numpy as np
 
     import netpbc as npc
-    from netpbc.simulation import _prepare_state, rk4_step
+    from netpbc.simulation import prepare_state, rk4_step
 
     net = npc.Network(npc.Graph(N, edges_for(kind, N)), npc.models.PointMass(1.0),
                       npc.controllers.ArtificialSpring(Pi=3.5, K=12.0, K_zeta=5.0), 0.36)
     rng = np.random.default_rng(1)
-    x0, _ = _prepare_state(net, rng.uniform(-1, 1, (N, 1)), rng.uniform(-0.5, 0.5, (N, 1)), None)
+    x0, _ = prepare_state(net, rng.uniform(-1, 1, (N, 1)), rng.uniform(-0.5, 0.5, (N, 1)), None)
     step = jax.jit(lambda x: rk4_step(net, 0.0, x, DT)[0])
     comp = step.lower(x0).compile()
     cost = comp.cost_analysis()

@@ -47,7 +47,7 @@ from scipy.integrate import solve_ivp  # noqa: E402
 
 import netpbc as npc  # noqa: E402
 from netpbc.network import State  # noqa: E402
-from netpbc.simulation import _prepare_state  # noqa: E402
+from netpbc.simulation import prepare_state  # noqa: E402
 from netpbc.stability import max_stable_dt  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -111,7 +111,7 @@ def main(argv=None):
     t = time.perf_counter()
     net, q0, v0 = build(args)
     res["build_s"] = time.perf_counter() - t
-    x0, _ = _prepare_state(net, q0, v0, None)
+    x0, _ = prepare_state(net, q0, v0, None)
     t = time.perf_counter()
     limit, rate = max_stable_dt(net, x0)
     res["check_dt"] = {"limit_s": limit, "rate": rate, "wall_s": time.perf_counter() - t, "state_size": net.state_size}

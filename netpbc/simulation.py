@@ -121,7 +121,7 @@ def _batch_first(x: jax.Array, batch: tuple[int, ...]) -> jax.Array:
     return x.reshape(batch + x.shape[1:])
 
 
-def _prepare_state(net: Network, q0, v0, zeta0, init_edge_state: bool = True):
+def prepare_state(net: Network, q0, v0, zeta0, init_edge_state: bool = True):
     """Validate ``q0, v0 (..., N, n)`` (and ``zeta0 (..., E, n)``) and return the batch-last
     :class:`State` and the batch shape; ``init_edge_state=False`` leaves ``zeta`` None when no
     ``zeta0`` is given (the sweep's chunk starts the law's edge state inside its program)."""
@@ -345,7 +345,7 @@ def simulate(
             f"save_every = {save_every} does not divide the {num_steps} steps; pick a divisor "
             f"(e.g. {math.gcd(num_steps, save_every) or 1})."
         )
-    x0, batch = _prepare_state(net, q0, v0, zeta0)
+    x0, batch = prepare_state(net, q0, v0, zeta0)
     if net.effects:
         from .effects import EffectRK4, configure
 

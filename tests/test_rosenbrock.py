@@ -22,7 +22,7 @@ from scipy.integrate import solve_ivp
 import netpbc as npc
 from netpbc.rollout import drive
 from netpbc.rosenbrock import RosenbrockW
-from netpbc.simulation import _prepare_state
+from netpbc.simulation import prepare_state
 from _reference import NumpyNetwork, SpongArms, sinusoid
 from test_stiff import ARM, GAINS, N, REF, stiff_case
 
@@ -112,7 +112,7 @@ def test_rosw_matches_radau_on_a_stiff_arm_ring_cost_does_not_grow_and_divergenc
     st = RosenbrockW(1e-10, 1e-10)
     steps = []
     for factor in (1.0, 0.1):
-        x0, _ = _prepare_state(lighter(net, factor), qb, vb, None)
+        x0, _ = prepare_state(lighter(net, factor), qb, vb, None)
         xs, status, used = _run(st, lighter(net, factor), x0, BLOCKS - 1)
         assert list(np.asarray(status)) == [0, 0]
         arm = {**ARM, "m2": ARM["m2"] * factor, "I2": ARM["I2"] * factor}
@@ -128,7 +128,7 @@ def test_rosw_matches_radau_on_a_stiff_arm_ring_cost_does_not_grow_and_divergenc
     # other sample's states equal those of the run without it (per-sample step control)
     bad = vb.copy()
     bad[1] += 1e8
-    x1, _ = _prepare_state(net, qb, bad, None)
+    x1, _ = prepare_state(net, qb, bad, None)
     xs, status, _ = _run(st, net, x1, BLOCKS - 1)
     status = np.asarray(status)
     assert status[0] == 0 and status[1] != 0, status

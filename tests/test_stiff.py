@@ -15,7 +15,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import netpbc as npc
-from netpbc.simulation import _prepare_state
+from netpbc.simulation import prepare_state
 from netpbc.stability import _flat_field, _jacobian, max_stable_dt
 from _reference import NumpyNetwork, SpongArms, sinusoid
 
@@ -37,7 +37,7 @@ def stiff_case():
 
 def test_check_dt_sees_the_stiff_wrist_and_its_jacobian_is_the_dense_one():
     net, q0, v0 = stiff_case()
-    x0, _ = _prepare_state(net, q0, v0, None)
+    x0, _ = prepare_state(net, q0, v0, None)
     limit, rate = max_stable_dt(net, x0)
     assert rate > 5e3 and limit < 5e-4, (rate, limit)
     x = jax.tree_util.tree_map(lambda a: a[..., :1], x0)
@@ -50,7 +50,7 @@ def test_kvaerno5_matches_radau_on_a_stiff_ring():
     """Kvaerno5 at rtol = atol = 1e-8 with outputs every 0.05 s over 0.3 s (far beyond RK4's step
     limit) agrees with Radau (1e-12) to 1e-6 in q and v."""
     net, q0, v0 = stiff_case()
-    x0, _ = _prepare_state(net, q0, v0, None)
+    x0, _ = prepare_state(net, q0, v0, None)
     limit, _ = max_stable_dt(net, x0)
     h = 0.05
     assert h > 100 * limit
@@ -78,7 +78,7 @@ def test_check_dt_on_a_ring_of_six_mjcf_arms():
     net = npc.Network(npc.Graph.ring(6), model, npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.2)
     rng = np.random.default_rng(0)
     q0 = rng.uniform(-0.5, 0.5, (6, 3))
-    x0, _ = _prepare_state(net, q0, 0 * q0, None)
+    x0, _ = prepare_state(net, q0, 0 * q0, None)
     limit, rate = max_stable_dt(net, x0)
     assert np.isfinite(limit) and limit > 0
     x = _equilibrium(net, x0)

@@ -514,7 +514,7 @@ def test_theta_map_positive_inside_bounds_and_invertible():
 def test_default_bounds_rule_bounds_the_jacobian_rate(law):
     """The rule's rate estimate bounds the closed loop's Jacobian eigenvalues (netpbc.stability),
     and on the default box dt * estimate <= margin, far inside RK4's region."""
-    from netpbc.simulation import _prepare_state
+    from netpbc.simulation import prepare_state
     from netpbc.stability import max_stable_dt
 
     net = SC.network(law) if law in SC.laws else npc.Network(SC.graph, SC.model, LAWS[law](), SC.reference)
@@ -525,7 +525,7 @@ def test_default_bounds_rule_bounds_the_jacobian_rate(law):
         u = np.ones(len(hi)) if trial == 0 else rng.uniform(0.02, 1.0, len(hi))
         g = {k: 0.999 * hi[k] * u[i] for i, k in enumerate(hi)}
         n2 = net.replace(**g)
-        x0, _ = _prepare_state(n2, Q0, V0, None)
+        x0, _ = prepare_state(n2, Q0, V0, None)
         limit, rate = max_stable_dt(n2, x0)
         est = fastest_rate_estimate(n2, Q0)
         assert rate <= est * (1 + 1e-9), (g, rate, est)

@@ -356,10 +356,10 @@ def _check_dt(net: Network, q0, v0, zeta0, dt, check_dt: str) -> None:
         raise ValueError(f"check_dt must be 'raise', 'warn' or 'off', got {check_dt!r}.")
     if check_dt == "off" or not is_concrete(net):
         return
-    from netpbc.simulation import _prepare_state
+    from netpbc.simulation import prepare_state
     from netpbc.stability import max_stable_dt
 
-    x0, _ = _prepare_state(net, q0[:1], v0[:1], None if zeta0 is None else zeta0[:1])
+    x0, _ = prepare_state(net, q0[:1], v0[:1], None if zeta0 is None else zeta0[:1])
     limit, rate = max_stable_dt(net, x0)
     if float(dt) > limit:
         msg = (f"dt = {float(dt):g} s is outside RK4's stability region for this closed loop (fastest linearized "
@@ -444,9 +444,9 @@ def cost(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1e-3,
 def _initial_storage(net: Network, q0, v0, zeta0, metric: str = "reference"):
     """The tuning storage at ``t = 0`` per sample ``(B,)`` (the rollout's initial edge state included),
     weighed by :func:`metric_network`'s gains."""
-    from netpbc.simulation import _prepare_state
+    from netpbc.simulation import prepare_state
 
-    x0, _ = _prepare_state(net, q0, v0, zeta0)
+    x0, _ = prepare_state(net, q0, v0, zeta0)
     mnet = metric_network(net, metric)
     return mnet.controller.tuning_storage(mnet, jnp.zeros((), q0.dtype), x0.q, x0.v, x0.zeta)
 

@@ -19,7 +19,7 @@ import numpy as np
 from .._checks import as_float, float_dtype
 from ..network import Network, State
 from ..rollout import _TRACES, drive
-from ..simulation import _prepare_state
+from ..simulation import prepare_state
 from ..simulation import Status
 from ..steppers import RK4, Stepper
 from .certificate import _host_metrics
@@ -149,7 +149,7 @@ def _run_piece(problem: _Problem, values: dict[str, np.ndarray], width: int) -> 
     q0 = padded["q0"]
     v0 = padded.get("v0", np.zeros_like(q0))
     # without zeta0 the law's own edge state is computed per sample inside the rollout
-    x0, _ = _prepare_state(net, q0, v0, padded.get("zeta0"), init_edge_state=False)
+    x0, _ = prepare_state(net, q0, v0, padded.get("zeta0"), init_edge_state=False)
     net_keys = {k: kv for k, kv in problem.kinds.items() if kv[0] not in ("initial", "stream")}
     batched, group = None, width
     if net_keys:
