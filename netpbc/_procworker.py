@@ -1,8 +1,9 @@
-"""The worker side of :class:`netpbc.parallel.ProcessPool` (imported in fresh processes).
+"""The worker side of :class:`netpbc.executors.ProcessPool` (imported in fresh processes).
 
 This module imports no JAX at import time: :func:`init` sets the worker's XLA flags (one
 thread per worker: the pool's processes are the parallelism) and JAX's precision first, then
-the tasks import JAX and netpbc. A worker keeps its compiled rollouts between tasks.
+the tasks import JAX and netpbc. A worker keeps its compiled rollouts between tasks. It sits
+below :mod:`netpbc.executors` and imports netpbc only inside the task it runs.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import os
 
 SINGLE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-#: the :class:`~netpbc.simulation.Trajectory` fields a share returns (joined by ``netpbc.parallel``)
+#: the :class:`~netpbc.simulation.Trajectory` fields a share returns (joined by ``netpbc.executors``)
 FIELDS = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time")
 
 
@@ -23,14 +24,15 @@ def init(x64: bool, single_thread: bool) -> None:
     jax.config.update("jax_enable_x64", bool(x64))
 
 
-def simulate_share(net, q0, v0, args, kwargs) -> dict:
-    """:func:`netpbc.simulate` of one share of the batch; the trajectory's fields as numpy arrays."""
+def simulate_share(net, q0, v0, z, args, kwargs) -> dict:
+    """:func:`netpbc.simulate` of one share of the batch (every core busy: sub-batches); the
+    trajectory's fields as numpy arrays."""
     import numpy as np
 
-    from .simulation import simulate
+    from .parallel import Execution
+    from .simulation import simulate_with
 
-    # a worker is one core of several busy ones: simulate's default sub-batches keep its working set in cache
-    traj = simulate(net, q0, v0, *args, _cores_busy=True, **kwargs)
+    traj = simulate_with(Execution(cores_busy=True), net, q0, v0, *args, zeta0=z, **kwargs)
     return {k: (None if getattr(traj, k) is None else np.asarray(getattr(traj, k))) for k in FIELDS}
 
 

@@ -9,31 +9,21 @@ inspected.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 
 from ._checks import is_concrete
-from .controllers.base import Controller, agent_map, compensated_feedback
+from .controllers.base import Controller
+from .effects import field
+from .effects.base import resolve_effects
 from .graph import Graph
 from .models.base import Model
 from .reference import Reference, as_reference
+from .state import State
 
-
-class State(NamedTuple):
-    """The rollout state, batch axis last.
-
-    Attributes:
-        q: positions ``(N, n, B)``.
-        v: velocities ``(N, n, B)``.
-        zeta: edge state ``(E, n, B)`` (``zeta`` or Arcak's ``z``), or None.
-    """
-
-    q: jax.Array
-    v: jax.Array
-    zeta: jax.Array | None
+__all__ = ["Network", "State"]
 
 
 class Network(eqx.Module):
@@ -79,8 +69,6 @@ class Network(eqx.Module):
         self.model = model
         self.controller = controller
         self.reference = reference
-        from .effects.base import resolve_effects
-
         self.effects = resolve_effects(effects, graph, model)
 
     # ------------------------------------------------------------------ sizes
@@ -120,55 +108,34 @@ class Network(eqx.Module):
         )
 
     # ------------------------------------------------------------------ dynamics
+    # The closed loop is evaluated once, in netpbc.effects.field: the nominal loop passed through
+    # the network's field-level effects (none: the paper's closed loop, to the operation).
     def vector_field(self, t, x: State) -> tuple[State, jax.Array]:
-        """Closed-loop rates and torque: ``(dx/dt, tau (N, n, B))`` for the model plant.
+        """Closed-loop rates and torque at ``(t, x)``: ``(dx/dt, tau (N, n, B))`` for the model plant.
 
         Computed-torque laws (:meth:`Controller.computed_torque`) evaluate law and plant in one
         pass over each agent's model, the other laws the torque and then the model's forward
         dynamics. The model's passive force is compensated at the law's reference velocity
-        ``w`` (``tau`` holds ``-f_p(q, w)``). With effects (:mod:`netpbc.effects`), the closed loop
-        with saturation and switching, and undelayed, lossless neighbour values.
+        ``w`` (``tau`` holds ``-f_p(q, w)``). With effects (:mod:`netpbc.effects`): saturated and
+        switched, with undelayed, lossless neighbour values (the stepper supplies held ones).
         """
-        if self.effects:
-            from .effects.field import vector_field
-
-            return vector_field(self, t, x)
-        ct = self.controller.computed_torque(self, t, x.q, x.v, x.zeta)
-        if ct is not None:
-            a_r, w, f, zeta_dot = ct
-            f = compensated_feedback(self, x.q, w, f)
-            tau, a = agent_map(self, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
-                                x.q, x.v, a_r, w, f)
-            return State(x.v, a, zeta_dot), tau
-        tau, zeta_dot = self.controller.closed_loop(self, t, x.q, x.v, x.zeta)
-        a = agent_map(self, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
-        return State(x.v, a, zeta_dot), tau
+        return field.vector_field(self, t, x)
 
     def storage(self, t, x: State) -> jax.Array:
         """The law's storage function ``S`` at ``t``, ``(B,)`` (with effects: on the graph switched
         on at ``t``, and with two copies of each edge state under Delay/PacketLoss, at their mean)."""
-        if self.effects:
-            from .effects.field import storage_parts
-
-            net, x = storage_parts(self, t, x)
-            return net.controller.storage(net, t, x.q, x.v, x.zeta)
-        return self.controller.storage(self, t, x.q, x.v, x.zeta)
+        net, x = field.storage_parts(self, t, x)
+        return net.controller.storage(net, t, x.q, x.v, x.zeta)
 
     def applied_torque(self, t, x: State) -> jax.Array:
-        """The torque the plant receives at ``(t, x)``, ``(N, n, B)``: the law's, saturated with
-        :class:`~netpbc.effects.Saturation` (undelayed neighbour values, no hold)."""
-        if self.effects:
-            return self.vector_field(t, x)[1]
-        return self.controller.closed_loop(self, t, x.q, x.v, x.zeta)[0]
+        """The torque the plant receives at ``(t, x)``, ``(N, n, B)`` (N m or N): the law's,
+        saturated with :class:`~netpbc.effects.Saturation` (undelayed neighbour values, no hold)."""
+        return field.law_output(self, t, x)[0]
 
     def storage_rate(self, t, x: State) -> jax.Array:
         """The law's closed form of ``dS/dt`` (docs/THEORY.md), ``(B,)``."""
-        if self.effects:
-            from .effects.field import storage_parts
-
-            net, x = storage_parts(self, t, x)
-            return net.controller.storage_rate(net, t, x.q, x.v, x.zeta)
-        return self.controller.storage_rate(self, t, x.q, x.v, x.zeta)
+        net, x = field.storage_parts(self, t, x)
+        return net.controller.storage_rate(net, t, x.q, x.v, x.zeta)
 
     def __repr__(self) -> str:
         return (

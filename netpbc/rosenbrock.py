@@ -70,7 +70,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .network import Network, State
+from .state import State
 from .steppers import Stepper, guard
 
 
@@ -105,8 +105,8 @@ def _tree(f, *xs):
 class RosenbrockW(Stepper):
     """Adaptive Rosenbrock-W method ROS34PW2 (order 3(2), L-stable) for stiff arms.
 
-    ``simulate(net, q0, v0, dt=..., save_every=..., method="rosw", rtol=..., atol=...)`` or
-    ``stepper=RosenbrockW(rtol, atol)``: each saved block of ``save_every * dt`` seconds is
+    ``simulate(net, q0, v0, dt=..., save_every=..., method="rosw")`` (``rtol = atol = 1e-10``) or
+    ``method=RosenbrockW(rtol, atol)``: each saved block of ``save_every * dt`` seconds is
     integrated with steps chosen by the error control (``dt`` then only sets the output
     spacing), see the module docstring for the method, the W matrix and the shapes.
 
@@ -156,19 +156,22 @@ class RosenbrockW(Stepper):
     def name(self) -> str:
         return "RosenbrockW(ROS34PW2)"
 
-    def check(self, net: Network) -> None:
-        if net.effects:
-            raise ValueError(
-                "method='rosw' (RosenbrockW) does not step networks with effects (saturation, delay, packet "
-                f"loss, noise: {[type(e).__name__ for e in net.effects]}); use method='rk4' for them."
-            )
+    field_effects: ClassVar[bool] = False
+
+    def effects_refusal(self, names: str) -> str:
+        return (f"method='rosw' (RosenbrockW) does not step networks with effects ({names}); use method='rk4' "
+                "for them.")
+
+    @property
+    def shared_step(self) -> bool:
+        return not self.per_sample
 
     # -------------------------------------------------------------- pieces
     def _coefficients(self):
         tab = self.tableau
         return _transformed(tab["gamma"], tab["A"], tab["Gamma"], tab["b"], tab["bhat"])
 
-    def _jacobian(self, net: Network, t, x: State):
+    def _jacobian(self, net, t, x: State):
         """``(A, B)``, the Jacobians of the accelerations in ``q`` and ``v`` as batches of
         matrices: ``"network"``: ``(B, Nn, Nn)`` per sample (``2 N n`` JVPs, one seed per
         coordinate); ``"agent"``: ``(N, B, n, n)``, agent ``i``'s ``sum_k d a_i / d q_k`` (``2 n``
@@ -201,7 +204,7 @@ class RosenbrockW(Stepper):
         N, n, Bs = shape
         return u.T.reshape(N, n, Bs) if self.jacobian == "network" else jnp.transpose(u, (0, 2, 1))
 
-    def linearize(self, net: Network, t, x: State):
+    def linearize(self, net, t, x: State):
         """``(A, B, f_t)``: the W matrix's Jacobians (:meth:`_jacobian`) and the field's time
         derivative ``f_t`` (a :class:`State`, one JVP in ``t``: the reference's rate enters the
         stiff rows, so it is kept rather than set to 0)."""

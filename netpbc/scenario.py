@@ -255,7 +255,9 @@ class Scenario:
         opts.update(kwargs)
         if net.controller.has_edge_state and "zeta0" not in opts and self.zeta0() is not None:
             opts["zeta0"] = self.zeta0()
-        if any(e.random for e in net.effects) and "key" not in opts:
+        from .effects import is_random
+
+        if is_random(net) and "key" not in opts:
             import jax
 
             opts["key"] = jax.random.key(self.effects_seed)

@@ -28,11 +28,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import effects, memory
 from ._checks import as_float, check_finite, is_concrete, warn_float32_once
-from .network import Network, State
+from .methods import from_method
+from .network import Network
+from .parallel import Execution, run_trajectory
+from .rollout import trace_count
+from .stability import max_stable_dt
+from .state import State
 
-SUB_BATCH = 256  #: samples per sub-batch when every core is busy (``simulate(sub_batch=None)``)
-
+__all__ = ["Status", "Trajectory", "prepare_state", "simulate", "simulate_with", "trace_count"]
 
 class Status(enum.IntEnum):
     """Per-sample outcome of a rollout."""
@@ -99,14 +104,6 @@ class Trajectory(eqx.Module):
                           pick(self.storage), pick(self.status), pick(self.failure_time), self.dt)
 
 
-# ---------------------------------------------------------------------- the compiled rollout
-# the driver and the steppers live in netpbc.rollout / netpbc.steppers; these names stay here
-from .rollout import trace_count  # noqa: E402,F401
-from .steppers import (  # noqa: E402,F401
-    DIVERGENCE_BOUND, Diffrax, Stepper, guard, rk4_increment, rk4_step, sample_max as _sample_max,
-)
-
-
 # ---------------------------------------------------------------------- public entry point
 def _batch_last(x: jax.Array, tail: tuple[int, ...]) -> tuple[jax.Array, tuple[int, ...]]:
     batch = x.shape[: x.ndim - len(tail)]
@@ -154,11 +151,7 @@ def prepare_state(net: Network, q0, v0, zeta0, init_edge_state: bool = True):
         check_finite(zeta0, "zeta0")
         zeta0 = jnp.broadcast_to(zeta0, batch + (E, n))
         zeta0, _ = _batch_last(zeta0, (E, n))
-    zeta = net.controller.init_edge_state(net, q, zeta0)
-    if net.effects:  # Delay / PacketLoss: each endpoint keeps its own copy (netpbc.effects)
-        from .effects.field import edge_state_copies
-
-        zeta = edge_state_copies(net, zeta)
+    zeta = effects.field.edge_state_copies(net, net.controller.init_edge_state(net, q, zeta0))
     return State(q, v, zeta), batch
 
 
@@ -195,221 +188,160 @@ def simulate(
     net: Network,
     q0: Any,
     v0: Any,
-    t_final: float = 10.0,
+    t_final: float | None = None,
     dt: Any = 1e-3,
     zeta0: Any = None,
     save_every: int = 1,
     *,
     t0: float = 0.0,
     num_steps: int | None = None,
-    check_dt: str = "raise",
-    method: str | Stepper = "rk4",
+    method: Any = "rk4",
     plant: str = "model",
-    rtol: float = 1e-10,
-    atol: float = 1e-10,
-    max_steps: int = 100_000,
-    linear: bool | None = None,
-    stepper: Stepper | None = None,
-    shard: bool | str | None = None,
-    check_memory: str = "raise",
     key: Any = None,
-    sub_batch: int | None = None,
-    _cores_busy: bool = False,
+    check_dt: str = "raise",
+    check_memory: str = "raise",
 ) -> Trajectory:
     """Simulate the closed loop from a batch of initial conditions in one jitted call.
 
     A pure JAX function of its array arguments: ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (over
     gains, model parameters, initial states) apply at every batch size and for every stepper and
-    give the numbers of a plain call. Multi-core throughput comes from outside it: shard the
-    batch over CPU devices (give the process several, :func:`netpbc.parallel.use_cpu_devices`
-    or ``XLA_FLAGS``, and ``simulate`` shards a concrete batch over them) or run batches on
-    an executor (the sweep's).
+    give the numbers of a plain call. A concrete batch is sharded over the process's CPU devices
+    when it has several (:mod:`netpbc.parallel`); execution options (sharding, sub-batches) are
+    :func:`simulate_with`'s, threads and processes :mod:`netpbc.executors`'.
 
     Args:
         net: the :class:`~netpbc.Network`.
-        q0, v0: initial positions (rad or m) and velocities ``(..., N, n)``; leading axes are a
-            batch, simulated together. They broadcast against each other. ``v0=None``: at rest.
-        t_final: horizon (s); must be a whole number of steps of ``dt``.
+        q0, v0: initial positions (rad or m) and velocities (rad/s or m/s) ``(..., N, n)``;
+            leading axes are a batch, simulated together. They broadcast against each other.
+            ``v0=None``: at rest.
+        t_final: horizon (s), a whole number of steps of ``dt``; default 10 s. Give it or
+            ``num_steps``, not both.
         dt: step (s); may be a traced scalar when ``num_steps`` is given.
         zeta0: initial edge state ``(..., E, n)`` for laws with one (default: ``zeta_d`` for
             :class:`ArtificialSpring`, ``B^T q0`` for :class:`ArcakDiffusive`).
         save_every: keep every ``save_every``-th step (memory ``T = steps/save_every + 1``).
         t0: initial time (s).
-        num_steps: number of steps; when given, ``t_final`` is ignored (lets ``dt`` be traced).
-        check_dt: ``"raise"`` (default), ``"warn"`` or ``"off"``: what to do when ``dt`` is
-            outside RK4's stability region for the closed loop's fastest linearized rate
-            (:func:`netpbc.stability.max_stable_dt`; fixed-step RK4 steppers only).
-        method: a stepper object (:mod:`netpbc.steppers`), or a name that maps to one:
+        num_steps: number of steps instead of ``t_final`` (lets ``dt`` be traced).
+        method: a stepper object (:mod:`netpbc.steppers`: ``RK4()``, ``Tsit5(rtol=1e-8)``,
+            ``Diffrax(...)``, ``TransitionMatrix()``, ``Exact()``, :class:`~netpbc.rosenbrock.RosenbrockW`),
+            or a name that maps to one (:func:`netpbc.methods.from_method`):
 
-            * ``"rk4"`` (default): :class:`~netpbc.steppers.RK4`, classical RK4 with step ``dt``.
-              For a small affine closed loop (linear agents such as point masses; state size
-              ``<= netpbc.linear.LINEAR_MAX_STATE``) :class:`~netpbc.steppers.TransitionMatrix`,
-              RK4's exact transition matrix applied to the whole batch as one matmul: the same
-              trajectory to round-off (``linear=False`` forces :class:`RK4`).
-            * ``"exact"``: :class:`~netpbc.steppers.Exact`, exact discretisation of an affine
-              closed loop with a constant reference (``expm``): the solution at the saved times
-              to round-off; ``dt * save_every`` is then only the output spacing.
-            * ``"tsit5"``, ``"dopri5"``, ``"dopri8"``: :class:`~netpbc.steppers.Diffrax` with
-              that adaptive Runge-Kutta pair, tolerances ``rtol``, ``atol``, one shared step
-              size for the batch, saving every ``save_every * dt``. When a sample fails in the
-              shared solve, the batch is solved again sample by sample.
-            * ``"kvaerno5"``: the implicit (L-stable ESDIRK) diffrax solver, per sample: stiff
-              arms (light, stiffly-gained wrists) at a step set by accuracy, not stability.
-            * ``"rosw"``: :class:`~netpbc.rosenbrock.RosenbrockW`, an adaptive linearly-implicit
-              Rosenbrock-W method (ROS34PW2, order 3, L-stable) with the network's Jacobian
-              refreshed once per saved block, per-sample step control: stiff arms for less than
-              RK4 costs at its step limit (benchmarks/RESULTS.md, stiff_xarm7).
-        plant: ``"model"``: the agents follow the model's ``M``, ``C``, ``g``;
-            ``"mjx"``: MuJoCo MJX steps the physics of an MJCF model (:mod:`netpbc.plants`;
-            the stepper :class:`~netpbc.steppers.Plant`).
-        rtol, atol, max_steps: tolerances and step budget of the adaptive methods.
-        linear: None (auto), True or False: use the transition-matrix rollout of ``"rk4"``.
-        stepper: a stepper object (same as passing it as ``method``).
-        shard: None (default): shard a concrete batch of at least two samples per device over
-            the process's CPU devices when it has several (:mod:`netpbc.parallel`; the same
-            numbers as unsharded), except a shared-step adaptive solve, whose step-size
-            control would need the devices to agree at every step; True: that one too (XLA
-            partitions the one solve: an all-reduce per step, the unsharded numbers); ``"per_device"``:
-            that one as one shared-step solve per device on its share (no communication, every core
-            busy; a sample's steps are then set by the samples of its device, as they are by the
-            batch's in a one-device call: the numbers agree with the unsharded ones to the
-            tolerance, not to round-off); False: never.
-        check_memory: ``"raise"`` (default), ``"warn"`` or ``"off"``: what to do when the run's
-            memory estimate (:mod:`netpbc.memory`: state, RK4 stages, edge arrays, the saved
-            trajectory, for the whole batch) exceeds the memory available now.
+            * ``"rk4"`` (default): classical RK4 with step ``dt``; on a small affine closed loop
+              (linear agents such as point masses, state size ``<= netpbc.linear.LINEAR_MAX_STATE``)
+              RK4's exact transition matrix applied to the whole batch as one matmul, the same
+              trajectory to round-off (``method=netpbc.steppers.RK4()`` forces plain RK4);
+            * ``"exact"``: exact discretisation of an affine closed loop with a constant
+              reference (``expm``); ``dt * save_every`` is then only the output spacing;
+            * ``"tsit5"``, ``"dopri5"``, ``"dopri8"``: adaptive diffrax pairs at ``rtol = atol =
+              1e-10``, one shared step size for the batch (a batch in which a sample failed is
+              solved again sample by sample); ``"kvaerno5"``: diffrax's implicit solver, per
+              sample; ``"rosw"``: an adaptive Rosenbrock-W method for stiff arms.
+        plant: ``"model"``: the agents follow the model's ``M``, ``C``, ``g``; ``"mjx"``: MuJoCo
+            MJX steps the physics of an MJCF model (:mod:`netpbc.plants`).
         key: a PRNG key (``jax.random.key(0)``) for the network's random effects
             (:class:`~netpbc.effects.MeasurementNoise`, :class:`~netpbc.effects.PacketLoss`):
-            split into one stream per sample, so the same key gives the same rollout and samples
-            are independent. Required when the network has one; traced.
-        sub_batch: run the batch in sub-batches of this many samples, one after the other inside
-            the one program (:func:`netpbc.rollout.sub_batched`, ``lax.map``): the same numbers
-            (to round-off in the implicit methods' linear solves),
-            the working set of ``sub_batch`` samples. None (default): :data:`SUB_BATCH` samples
-            when every core is busy (the batch sharded over several CPU devices, a share of
-            :func:`netpbc.parallel.simulate_threaded`, or of a :class:`netpbc.parallel.ProcessPool`
-            worker), where a smaller working set keeps a
-            light model's rollout in cache (point masses: about 1.2x, ``benchmarks/pure_core.py``),
-            else the whole batch (one device may then spread a large step over its threads);
-            0: the whole batch. Only for steppers that act on each sample alone (not a
-            shared-step adaptive solve, not stepper-level effects). Static.
+            one stream per sample, so the same key gives the same rollout and samples are
+            independent. Required when the network has one; traced.
+        check_dt: ``"raise"`` (default), ``"warn"`` or ``"off"``: what to do when ``dt`` is
+            outside RK4's stability region for the closed loop's fastest linearized rate
+            (:func:`netpbc.stability.max_stable_dt`; steppers whose ``rk4_region`` is True).
+        check_memory: ``"raise"`` (default), ``"warn"`` or ``"off"``: what to do when the run's
+            memory estimate (:mod:`netpbc.memory`) exceeds the memory available now.
 
     Returns:
         A :class:`Trajectory`; batch axes first in every field.
 
     Raises:
-        ValueError: bad shapes, NaN initial states or reference, a horizon that is not a whole
-            number of steps or not > 0, a run whose memory estimate exceeds the available memory, a ``save_every`` that does not divide the steps, a stepper that cannot
-            integrate this network, or (``check_dt="raise"``) an unstable ``dt``.
+        ValueError: bad shapes, NaN initial states or reference, both or neither of ``t_final``
+            and ``num_steps`` meaningful, a horizon that is not a whole number of steps or not
+            > 0, a run whose memory estimate exceeds the available memory, a ``save_every`` that
+            does not divide the steps, a stepper that cannot integrate this network, or
+            (``check_dt="raise"``) an unstable ``dt``.
     """
-    from .rollout import trajectory, trajectory_with_fallback
-    from .steppers import RK4, Plant, TransitionMatrix, from_method
+    return simulate_with(Execution(), net, q0, v0, t_final, dt, zeta0, save_every, t0=t0, num_steps=num_steps,
+                         method=method, plant=plant, key=key, check_dt=check_dt, check_memory=check_memory)
 
-    if not isinstance(net, Network):
-        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
-    if stepper is None and isinstance(method, Stepper):
-        stepper = method
-    if stepper is not None:
-        if not isinstance(stepper, Stepper):
-            raise ValueError(f"stepper must be a netpbc.steppers.Stepper (e.g. netpbc.steppers.RK4()), got {type(stepper).__name__}.")
-        if plant != "model" and not isinstance(stepper, Plant):
-            raise ValueError(f"plant = {plant!r} steps the physics itself: drop plant= or pass netpbc.steppers.Plant({plant!r}).")
-    else:
-        if plant != "model":
-            from .plants import check_plant
 
-            check_plant(net, plant)
-        stepper = from_method(net, method, plant, linear, rtol, atol, max_steps)
-    stepper.check(net)
-    if check_dt not in ("raise", "warn", "off"):
-        raise ValueError(f"check_dt must be 'raise', 'warn' or 'off', got {check_dt!r}.")
-    if sub_batch is not None and (isinstance(sub_batch, bool) or not isinstance(sub_batch, (int, np.integer))
-                                  or sub_batch < 0):
-        raise ValueError(f"sub_batch must be None or an integer >= 0 (samples per sub-batch; 0: all at once), "
-                         f"got {sub_batch!r}.")
-    if not (shard is None or isinstance(shard, bool) or shard == "per_device"):
-        raise ValueError(f"shard must be None, True, False or 'per_device', got {shard!r}.")
-    if check_memory not in ("raise", "warn", "off"):
-        raise ValueError(f"check_memory must be 'raise', 'warn' or 'off', got {check_memory!r}.")
+def _choice(value, name: str) -> None:
+    if value not in ("raise", "warn", "off"):
+        raise ValueError(f"{name} must be 'raise', 'warn' or 'off', got {value!r}.")
+
+
+def _horizon(t_final, dt, num_steps, save_every) -> int:
+    """The number of steps, checked (module-level errors of :func:`simulate`)."""
     if num_steps is None:
         if not is_concrete(dt):
             raise ValueError("dt is traced: pass num_steps as well (t_final / dt must be static).")
         if not float(dt) > 0:
             raise ValueError(f"dt must be positive, got {dt}.")
-        num_steps = num_steps_for(t_final, dt)
-    elif not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
+        num_steps = num_steps_for(10.0 if t_final is None else t_final, dt)
+    elif t_final is not None:
+        raise ValueError(f"pass t_final (s) or num_steps, not both (got t_final = {t_final}, num_steps = "
+                         f"{num_steps}); drop one.")
+    elif isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
         raise ValueError(f"num_steps must be a positive integer, got {num_steps!r}.")
-    if not isinstance(save_every, (int, np.integer)) or save_every < 1:
+    if isinstance(save_every, bool) or not isinstance(save_every, (int, np.integer)) or save_every < 1:
         raise ValueError(f"save_every must be a positive integer, got {save_every!r}.")
     if num_steps % save_every:
         raise ValueError(
             f"save_every = {save_every} does not divide the {num_steps} steps; pick a divisor "
             f"(e.g. {math.gcd(num_steps, save_every) or 1})."
         )
-    x0, batch = prepare_state(net, q0, v0, zeta0)
-    if net.effects:
-        from .effects import EffectRK4, configure
+    return int(num_steps)
 
-        stepper = configure(net, stepper, dt, key, int(x0.q.shape[-1]))
-        if isinstance(stepper, EffectRK4):
-            shard = False  # the per-sample keys and buffers follow the batch on one device
+
+def _check_step(net, stepper, x0, dt, check_dt) -> None:
+    """``check_dt``: refuse (or warn about) a fixed step outside RK4's stability region of the
+    nominal closed loop (effects off, one edge state per edge)."""
+    if check_dt == "off" or not stepper.rk4_region or not is_concrete((net, dt)):
+        return
+    limit, rate = max_stable_dt(*effects.nominal(net, x0))
+    if float(dt) > limit:
+        msg = (
+            f"dt = {float(dt):g} s is outside RK4's stability region for this closed loop (fastest "
+            f"linearized rate {rate:.4g} 1/s); the largest stable dt is about {limit:.4g} s. "
+            "Use a smaller dt, lower the gains, a stiff method (method='rosw'), or pass check_dt='off'."
+        )
+        if check_dt == "raise":
+            raise ValueError(msg)
+        warnings.warn(msg, stacklevel=3)
+
+
+def simulate_with(execution: Execution, net: Network, q0: Any, v0: Any, t_final: float | None = None, dt: Any = 1e-3,
+                  zeta0: Any = None, save_every: int = 1, **options) -> Trajectory:
+    """:func:`simulate` under explicit execution options (:class:`netpbc.parallel.Execution`:
+    sharding over CPU devices, sub-batches); ``options`` are :func:`simulate`'s keywords. The
+    numbers are those of :func:`simulate` (to round-off in the implicit methods' solves, and to
+    the tolerance for a shared-step solve split per device)."""
+    t0, num_steps = options.pop("t0", 0.0), options.pop("num_steps", None)
+    method, plant, key = options.pop("method", "rk4"), options.pop("plant", "model"), options.pop("key", None)
+    check_dt, check_memory = options.pop("check_dt", "raise"), options.pop("check_memory", "raise")
+    if options:
+        raise ValueError(f"unknown option(s) {sorted(options)} of simulate; its keywords are t0, num_steps, method, "
+                         "plant, key, check_dt, check_memory (tolerances go into the stepper: method="
+                         "netpbc.steppers.Tsit5(rtol=1e-8); sharding and sub-batches into netpbc.parallel.Execution).")
+    if not isinstance(net, Network):
+        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
+    if plant != "model" and isinstance(method, str):
+        from .plants import check_plant
+
+        check_plant(net, plant)
+    stepper = from_method(net, method, plant)
+    stepper.check(net)
+    _choice(check_dt, "check_dt")
+    _choice(check_memory, "check_memory")
+    num_steps = _horizon(t_final, dt, num_steps, save_every)
+    x0, batch = prepare_state(net, q0, v0, zeta0)
+    stepper = effects.configure(net, stepper, dt, key, int(x0.q.shape[-1]))
     dtype = x0.q.dtype
     warn_float32_once(dtype, "simulate")
     _check_reference(net, t0)
-    from . import memory
-
     memory.check(net.num_agents, net.dim, net.num_edges, int(x0.q.shape[-1]), num_steps // save_every + 1,
                  jnp.dtype(dtype).itemsize, x0.zeta is not None, check_memory)
     dt_arr = jnp.asarray(dt, dtype=dtype)
-    from .effects.stepper import EffectRK4
-
-    fixed = (RK4, Plant, TransitionMatrix, EffectRK4)
-    if check_dt != "off" and isinstance(stepper, fixed) and is_concrete((net, dt)):
-        from .stability import max_stable_dt
-
-        if net.effects:  # RK4's region of the nominal closed loop (effects off, one edge state per edge)
-            from .effects.field import nominal_state
-
-            limit, rate = max_stable_dt(net.replace(effects=()), nominal_state(net, x0))
-        else:
-            limit, rate = max_stable_dt(net, x0)
-        if float(dt) > limit:
-            msg = (
-                f"dt = {float(dt):g} s is outside RK4's stability region for this closed loop (fastest "
-                f"linearized rate {rate:.4g} 1/s); the largest stable dt is about {limit:.4g} s. "
-                "Use a smaller dt, lower the gains, a stiff method (method='rosw'), or pass check_dt='off'."
-            )
-            if check_dt == "raise":
-                raise ValueError(msg)
-            warnings.warn(msg, stacklevel=2)
-    from .parallel import shard_state
-
-    shared_step = isinstance(stepper, Diffrax) and not stepper.per_sample
-    x0, B, mesh = shard_state(x0, (shard in (True, "per_device")) if shared_step else shard is not False)
-    # a shared-step adaptive solve in which a sample failed is solved again sample by sample:
-    # decided on the host for a concrete call (compiles the per-sample solve only when needed),
-    # by lax.cond inside the program when traced (jit, grad, vmap): the same numbers either way
-    concrete = is_concrete((net, x0, dt_arr))
-    per_device = mesh is not None and (not shared_step or shard == "per_device")
-    independent = not shared_step and not isinstance(stepper, EffectRK4)  # each sample's rollout alone
-    if sub_batch is None:
-        sub_batch = SUB_BATCH if independent and (_cores_busy or per_device) else 0
-    elif sub_batch and not independent:
-        raise ValueError(f"sub_batch = {sub_batch}: {stepper.name} does not act on each sample alone (a shared step "
-                         "size, or the effects' per-sample buffers); drop sub_batch (or use per_sample=True).")
-    sub_batch = int(sub_batch)
-    run = trajectory_with_fallback if shared_step and not concrete else partial(trajectory, sub_batch=sub_batch)
-    go = lambda x, s=stepper: run(s, net, x, jnp.asarray(t0, dtype), dt_arr, int(num_steps), int(save_every))  # noqa: E731
-    if per_device:  # every device runs its share (netpbc.parallel)
-        from .parallel import per_device_trajectory
-
-        go = lambda x, s=stepper: per_device_trajectory(s, net, x, jnp.asarray(t0, dtype), dt_arr,  # noqa: E731
-                                                        int(num_steps), int(save_every), mesh, sub_batch)
-    out = go(x0)  # a shared-step solve on sharded input: XLA partitions it (all-reduce per step)
-    if shared_step and concrete and not bool(np.all(np.asarray(out[3]) == 0)):
-        out = go(x0, dataclasses.replace(stepper, per_sample=True))
-    if x0.q.shape[-1] != B:  # drop the padding of a sharded batch
-        out = jax.tree_util.tree_map(lambda a: a[..., :B], out)
-    xs, taus, Ss, status, tfail = out
+    _check_step(net, stepper, x0, dt, check_dt)
+    xs, taus, Ss, status, tfail = run_trajectory(execution, stepper, net, x0, jnp.asarray(t0, dtype), dt_arr,
+                                                 num_steps, int(save_every))
     T = num_steps // save_every + 1
     t = jnp.asarray(t0, dtype) + jnp.arange(T, dtype=dtype) * save_every * dt_arr
     return Trajectory(

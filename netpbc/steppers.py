@@ -40,7 +40,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .network import Network, State
+from .reference import Constant
+from .state import State
 
 DIVERGENCE_BOUND = 1e10
 
@@ -51,18 +52,27 @@ def _axpy(a, x: State, y: State) -> State:
     return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4_increment(net: Network, t, x: State, dt) -> tuple[State, jax.Array]:
-    """The classical Runge-Kutta increment ``dt/6 (k1 + 2 k2 + 2 k3 + k4)`` and ``tau(t, x)``."""
-    f = net.vector_field
-    k1, tau = f(t, x)
-    k2, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, x))
-    k3, _ = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, x))
-    k4, _ = f(t + dt, _axpy(dt, k3, x))
+def rk4_tableau(f, x: State, dt) -> tuple[State, jax.Array]:
+    """The classical Runge-Kutta increment ``dt/6 (k1 + 2 k2 + 2 k3 + k4)`` and the torque of stage 1.
+
+    ``f(c, y) -> (dy/dt, tau)`` is the field at the stage time ``t + c dt`` (``c`` a Python float:
+    0, 1/2, 1/2, 1); every fixed-step stepper (:class:`RK4`, :class:`netpbc.effects.EffectRK4`,
+    the transition matrix of :mod:`netpbc.linear`) uses this one tableau.
+    """
+    k1, tau = f(0.0, x)
+    k2, _ = f(0.5, _axpy(0.5 * dt, k1, x))
+    k3, _ = f(0.5, _axpy(0.5 * dt, k2, x))
+    k4, _ = f(1.0, _axpy(dt, k3, x))
     incr = jax.tree_util.tree_map(lambda a, b, c, d: (dt / 6.0) * (a + 2 * b + 2 * c + d), k1, k2, k3, k4)
     return incr, tau
 
 
-def rk4_step(net: Network, t, x: State, dt) -> tuple[State, jax.Array]:
+def rk4_increment(net, t, x: State, dt) -> tuple[State, jax.Array]:
+    """:func:`rk4_tableau` of the network's closed loop from ``(t, x)``: ``(increment, tau(t, x))``."""
+    return rk4_tableau(lambda c, y: net.vector_field(t if c == 0.0 else t + c * dt, y), x, dt)
+
+
+def rk4_step(net, t, x: State, dt) -> tuple[State, jax.Array]:
     """One classical Runge-Kutta step of the closed loop; returns ``(x(t+dt), tau(t, x))``."""
     incr, tau = rk4_increment(net, t, x, dt)
     return jax.tree_util.tree_map(jnp.add, x, incr), tau
@@ -136,32 +146,69 @@ def freeze_saved(ts, xs, ok):
 class Stepper(eqx.Module):
     """Base class of the steppers (see the module docstring for the contract).
 
-    ``remat_block``: the driver wraps each block in ``jax.checkpoint`` (reverse mode stores
-    block-start states only); False for steppers that checkpoint themselves (diffrax's adjoint).
+    A stepper declares what it can run; callers (``simulate``, :func:`netpbc.effects.configure`,
+    the sweep) ask it, they never test its class:
+
+    * ``remat_block``: the driver wraps each block in ``jax.checkpoint`` (reverse mode stores
+      block-start states only); False for steppers that checkpoint themselves (diffrax's adjoint).
+    * ``rk4_region``: a fixed step whose stability is RK4's region (``simulate``'s ``check_dt``).
+    * ``field_effects``: runs the effects that act in the vector field (Saturation, Switching read
+      at every evaluation); False: refuses every effect (:meth:`effects_refusal` says why).
+    * ``hosts_carried_effects``: the effects that keep a state between fixed steps (sampled data,
+      noise, delay, packet loss, a schedule held over each step) may run on
+      :class:`netpbc.effects.EffectRK4`, RK4 with that state in its carry, in its place.
+    * ``carries_effects``: it keeps that state itself (:class:`netpbc.effects.EffectRK4`).
+    * :attr:`plant`: who steps the physics (``"model"``: the model's ODE).
+    * :attr:`shared_step`: one step size for the whole batch (samples are not independent).
+    * :attr:`independent_samples`: every sample's rollout depends on that sample alone, so the
+      batch may be split (devices, sub-batches, executors) with the same numbers.
     """
 
     remat_block: ClassVar[bool] = True
+    rk4_region: ClassVar[bool] = False
+    field_effects: ClassVar[bool] = True
+    hosts_carried_effects: ClassVar[bool] = False
+    carries_effects: ClassVar[bool] = False
 
     @property
     def whole_horizon(self) -> bool:
         """True when :meth:`solve` computes every block-start state at once (module docstring)."""
         return False
 
-    def solve(self, net: Network, x0: State, t0, dt, num_blocks: int, block: int):
+    @property
+    def plant(self) -> str:
+        """Who steps the physics: ``"model"`` (the model's ODE) or another plant (``"mjx"``)."""
+        return "model"
+
+    @property
+    def shared_step(self) -> bool:
+        """One step size for the whole batch (an adaptive solve of the batch as one system)."""
+        return False
+
+    @property
+    def independent_samples(self) -> bool:
+        """Each sample's rollout depends on that sample alone (the batch may be split)."""
+        return not self.shared_step and not self.carries_effects
+
+    def effects_refusal(self, names: str) -> str:
+        """Why this stepper does not run the effects ``names`` (when :attr:`field_effects` is False)."""
+        return f"{self.name} does not step networks with effects ({names}); use method='rk4' for them."
+
+    def solve(self, net, x0: State, t0, dt, num_blocks: int, block: int):
         """Every block-start state at once: ``(xs, status, tfail)`` (module docstring)."""
         raise NotImplementedError
 
-    def init(self, net: Network, x0: State, t0, dt, block: int) -> Any:
+    def init(self, net, x0: State, t0, dt, block: int) -> Any:
         """Precomputation before the first block (default: nothing)."""
         return None
 
-    def advance(self, net: Network, aux, t, x: State, dt, block: int, status, tfail):
+    def advance(self, net, aux, t, x: State, dt, block: int, status, tfail):
         raise NotImplementedError
 
-    def check(self, net: Network) -> None:
+    def check(self, net) -> None:
         """Refuse a network this stepper cannot integrate (a ValueError naming the fix)."""
 
-    def final_torque(self, net: Network, aux, t, x: State, dt) -> jax.Array:
+    def final_torque(self, net, aux, t, x: State, dt) -> jax.Array:
         """The torque applied at the last saved point ``(t, x)`` (default: the law's, saturated)."""
         return net.applied_torque(t, x)
 
@@ -176,10 +223,10 @@ class FixedStep(Stepper):
     to step (held values, buffers: :class:`netpbc.effects.EffectRK4`) overrides
     :meth:`step_aux` instead."""
 
-    def step(self, net: Network, aux, t, x: State, dt) -> tuple[State, jax.Array]:
+    def step(self, net, aux, t, x: State, dt) -> tuple[State, jax.Array]:
         raise NotImplementedError
 
-    def step_aux(self, net: Network, aux, t, x: State, dt) -> tuple[State, jax.Array, Any]:
+    def step_aux(self, net, aux, t, x: State, dt) -> tuple[State, jax.Array, Any]:
         """One step that may update ``aux``: ``(x_new, tau(t, x), aux_new)``."""
         x_new, tau = self.step(net, aux, t, x, dt)
         return x_new, tau, aux
@@ -210,6 +257,9 @@ class FixedStep(Stepper):
 class RK4(FixedStep):
     """Classical fourth-order Runge-Kutta on the model's ODE, step ``dt``; ``tau`` from stage 1."""
 
+    rk4_region: ClassVar[bool] = True
+    hosts_carried_effects: ClassVar[bool] = True
+
     def step(self, net, aux, t, x, dt):
         return rk4_step(net, t, x, dt)
 
@@ -217,7 +267,19 @@ class RK4(FixedStep):
 class Plant(FixedStep):
     """Another plant steps the physics: ``Plant("mjx")`` (:func:`netpbc.plants.mjx_step`)."""
 
-    plant: str = eqx.field(static=True, default="mjx")
+    rk4_region: ClassVar[bool] = True
+    field_effects: ClassVar[bool] = False
+    physics: str = eqx.field(static=True, default="mjx")
+
+    def __init__(self, physics: str = "mjx"):
+        self.physics = physics
+
+    @property
+    def plant(self) -> str:
+        return self.physics
+
+    def effects_refusal(self, names: str) -> str:
+        return f"effects ({names}) are not applied by plant={self.plant!r}; use plant='model'."
 
     def check(self, net):
         from .plants import check_plant
@@ -240,15 +302,25 @@ class TransitionMatrix(Stepper):
     trajectory to round-off. Samples are columns, so the guard runs once per block (a failure
     time is the end of the block in which the sample failed). Returns no ``tau``."""
 
-    time_varying: bool = eqx.field(static=True, default=False)
+    rk4_region: ClassVar[bool] = True
+    field_effects: ClassVar[bool] = False
+    time_varying: bool | None = eqx.field(static=True, default=None)
+
+    def _varying(self, net) -> bool:
+        """``c(t)`` is recomputed every step unless the reference is constant (None: decided by it)."""
+        return (not isinstance(net.reference, Constant)) if self.time_varying is None else bool(self.time_varying)
+
+    def effects_refusal(self, names: str) -> str:
+        return (f"effects ({names}) make the closed loop non-affine or time-varying, so {self.name} (transition "
+                "matrix) does not apply; use method='rk4' or method=netpbc.steppers.RK4().")
 
     def check(self, net):
         from . import linear
 
         if not linear.is_affine(net):
             raise ValueError(
-                f"linear=True needs an affine closed loop on plant='model' (TransitionMatrix); "
-                f"{type(net.model).__name__} under {type(net.controller).__name__} is not. Drop linear=True (RK4)."
+                f"TransitionMatrix needs an affine closed loop on plant='model'; {type(net.model).__name__} under "
+                f"{type(net.controller).__name__} is not. Use method='rk4' (netpbc.steppers.RK4())."
             )
 
     def init(self, net, x0, t0, dt, block):
@@ -264,7 +336,7 @@ class TransitionMatrix(Stepper):
         @jax.checkpoint
         def one(carry, _):
             z, j = carry
-            c = linear.rk4_offset(net, t + j.astype(dt.dtype) * dt, dt, x, rk4_increment) if self.time_varying else c0
+            c = linear.rk4_offset(net, t + j.astype(dt.dtype) * dt, dt, x, rk4_increment) if self._varying(net) else c0
             return (z + (D @ z + c[:, None]), j + 1), None
 
         z0 = linear.flatten(x)
@@ -277,6 +349,12 @@ class Exact(Stepper):
     """Exact discretisation of an affine closed loop with a constant reference: one block is
     ``x + (E - I) x + F`` with ``E = expm(block dt A)`` (:func:`netpbc.linear.exact_transition`),
     the solution at the saved times to round-off whatever ``dt``. Returns no ``tau``."""
+
+    field_effects: ClassVar[bool] = False
+
+    def effects_refusal(self, names: str) -> str:
+        return (f"effects ({names}) make the closed loop non-affine or time-varying, so {self.name} (expm) does "
+                "not apply; use method='rk4'.")
 
     def check(self, net):
         from .linear import check_exact
@@ -335,6 +413,10 @@ class Diffrax(Stepper):
     @property
     def name(self) -> str:
         return f"Diffrax({type(self.solver).__name__})"
+
+    @property
+    def shared_step(self) -> bool:
+        return not self.per_sample
 
     @property
     def whole_horizon(self) -> bool:
@@ -437,50 +519,25 @@ class Diffrax(Stepper):
         return x_new, None, aux, status, tfail
 
 
-# ---------------------------------------------------------------------- the method= strings
-ADAPTIVE = ("tsit5", "dopri5", "dopri8", "kvaerno5")
-METHODS = ("rk4", "exact") + ADAPTIVE + ("rosw",)
+# ---------------------------------------------------------------------- diffrax solvers by name
+def _diffrax(solver_name: str, doc: str):
+    def make(rtol=1e-10, atol=1e-10, max_steps: int = 100_000, per_sample: bool | None = None,
+             one_solve: bool | None = None) -> Diffrax:
+        import diffrax
+
+        solver = getattr(diffrax, solver_name)()
+        if per_sample is None:
+            per_sample = not isinstance(solver, diffrax.AbstractERK)  # implicit: a dense Jacobian per sample
+        return Diffrax(solver, rtol, atol, int(max_steps), per_sample=per_sample, one_solve=one_solve)
+
+    make.__name__ = make.__qualname__ = solver_name
+    make.__doc__ = (f"{doc}: a :class:`Diffrax` stepper with tolerances ``rtol``, ``atol`` (state units), at most "
+                    "``max_steps`` steps, one shared step size for the batch (``per_sample=False``; default for "
+                    "explicit pairs) or one per sample (default for implicit solvers).")
+    return make
 
 
-def diffrax_solver(name: str):
-    """The diffrax solver behind ``method=name`` (``"tsit5"``, ``"dopri5"``, ``"dopri8"``, ``"kvaerno5"``)."""
-    import diffrax
-
-    return {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8,
-            "kvaerno5": diffrax.Kvaerno5}[name]()
-
-
-def from_method(net: Network, method: str = "rk4", plant: str = "model", linear: bool | None = None,
-                rtol=1e-10, atol=1e-10, max_steps: int = 100_000) -> Stepper:
-    """The stepper object that ``simulate(method=..., plant=..., linear=...)`` names.
-
-    ``"rk4"`` on an affine closed loop of state size ``<= netpbc.linear.LINEAR_MAX_STATE`` maps
-    to :class:`TransitionMatrix` unless ``linear=False``; ``"kvaerno5"`` is solved per sample;
-    ``"rosw"`` is :class:`netpbc.rosenbrock.RosenbrockW` (one step size per sample).
-    """
-    from . import linear as lin
-    from .reference import Constant
-
-    if method not in METHODS:
-        raise ValueError(f"method = {method!r} is not available; use one of {METHODS} or pass a stepper object.")
-    if plant != "model":
-        if method != "rk4":
-            raise ValueError(f"plant = {plant!r} steps the physics itself: use method='rk4' (got {method!r}).")
-        return Plant(plant)
-    if method == "rk4" and linear is not True and any(e.stepper_level for e in net.effects):
-        from .effects import EffectRK4
-
-        return EffectRK4()
-    if method == "exact":
-        return Exact()
-    if method == "rosw":
-        from .rosenbrock import RosenbrockW
-
-        return RosenbrockW(rtol, atol, int(max_steps))
-    if method in ADAPTIVE:
-        return Diffrax(diffrax_solver(method), rtol, atol, int(max_steps), per_sample=method == "kvaerno5")
-    if linear is None:
-        linear = not net.effects and lin.is_affine(net) and net.state_size <= lin.LINEAR_MAX_STATE
-    if linear:
-        return TransitionMatrix(time_varying=not isinstance(net.reference, Constant))
-    return RK4()
+Tsit5 = _diffrax("Tsit5", "Tsitouras' 5(4) explicit Runge-Kutta pair (``method='tsit5'``)")
+Dopri5 = _diffrax("Dopri5", "Dormand-Prince 5(4) explicit Runge-Kutta pair (``method='dopri5'``)")
+Dopri8 = _diffrax("Dopri8", "Dormand-Prince 8(7) explicit Runge-Kutta pair (``method='dopri8'``)")
+Kvaerno5 = _diffrax("Kvaerno5", "Kvaerno's 5(4) implicit ESDIRK, L-stable (``method='kvaerno5'``)")

@@ -46,8 +46,8 @@ def test_shared_matrix_gain_equals_the_tiled_one():
     tiled = net_with(Pi=np.tile(PI1, (N, 1, 1)), K=np.tile(K1, (N, 1, 1)), Delta=0.7)
     q0 = RNG.uniform(-1, 1, (4, N, n))
     v0 = RNG.uniform(-1, 1, (4, N, n))
-    a = npc.simulate(shared, q0, v0, dt=DT, t_final=T, save_every=5, linear=False)
-    b = npc.simulate(tiled, q0, v0, dt=DT, t_final=T, save_every=5, linear=False)
+    a = npc.simulate(shared, q0, v0, dt=DT, t_final=T, save_every=5, method=npc.steppers.RK4())
+    b = npc.simulate(tiled, q0, v0, dt=DT, t_final=T, save_every=5, method=npc.steppers.RK4())
     np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q), rtol=0, atol=1e-14)
     np.testing.assert_allclose(np.asarray(a.tau), np.asarray(b.tau), rtol=0, atol=1e-12)
     ca, cb = npc.certify(shared, a), npc.certify(tiled, b)
@@ -77,7 +77,7 @@ def test_sweep_samples_matrix_gains_like_simulate_and_certify():
     for i in range(2):
         net = NET.replace(K=Ks[i])
         traj = npc.simulate(net, samples.values["q0"][i], samples.values["v0"][i], dt=DT, t_final=T, save_every=1,
-                            linear=False)
+                            method=npc.steppers.RK4())
         cert = npc.certify(net, traj)
         err = np.abs(np.asarray(traj.q)[-1] - np.array([0.2, -0.1])).max()
         assert df["final_error"].iloc[i] == pytest.approx(err, rel=1e-10)

@@ -78,7 +78,7 @@ def test_delay_margin_matches_characteristic_roots(delayed_pair):
 
 def test_zero_delay_all_on_and_loose_limits_are_the_nominal_loop(delayed_pair):
     q0, v0 = np.array([[0.5], [-0.5]]), np.array([[0.1], [0.0]])
-    nom = npc.simulate(delayed_pair, q0, v0, t_final=0.5, dt=1e-2, linear=False)
+    nom = npc.simulate(delayed_pair, q0, v0, t_final=0.5, dt=1e-2, method=npc.steppers.RK4())
     for eff in ((fx.Delay(0.0),), (fx.Switching([0.0], [[1.0]]),), (fx.Saturation(1e6),)):
         tr = npc.simulate(delayed_pair.replace(effects=eff), q0, v0, t_final=0.5, dt=1e-2, key=jax.random.key(1))
         np.testing.assert_allclose(tr.q, nom.q, rtol=0, atol=1e-13)
@@ -269,7 +269,7 @@ def test_unsupported_combinations_are_refused(delayed_pair):
     with pytest.raises(ValueError, match="Delay keep a state between fixed steps .* need method='rk4'"):
         npc.simulate(net, q0, v0, t_final=0.1, dt=1e-2, method="tsit5")
     with pytest.raises(ValueError, match="TransitionMatrix"):
-        npc.simulate(net, q0, v0, t_final=0.1, dt=1e-2, linear=True)
+        npc.simulate(net, q0, v0, t_final=0.1, dt=1e-2, method=npc.steppers.TransitionMatrix())
     with pytest.raises(ValueError, match="Exact"):
         npc.simulate(delayed_pair.replace(effects=(fx.Saturation(1.0),)), q0, v0, t_final=0.1, dt=1e-2, method="exact")
     with pytest.raises(ValueError, match="Saturation: low has shape"):

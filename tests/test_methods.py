@@ -53,8 +53,8 @@ def expm_reference(law, q0, v0, h, T):
 def test_transition_matrix_rollout_is_the_sparse_rollout(law):
     net = point_mass_net(law)
     q0, v0 = initial(8)
-    fast = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=100, linear=True)
-    sparse = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=100, linear=False)
+    fast = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=100, method=npc.steppers.TransitionMatrix())
+    sparse = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=100, method=npc.steppers.RK4())
     for f in ("q", "v", "tau", "storage"):
         np.testing.assert_allclose(np.asarray(getattr(fast, f)), np.asarray(getattr(sparse, f)), rtol=0, atol=1e-13)
     ref = np.stack([expm_reference(law, q0[b], v0[b], 0.1, 11) for b in range(8)])
@@ -65,8 +65,8 @@ def test_transition_matrix_rollout_with_a_time_varying_reference():
     ref = npc.reference.Sinusoid(amplitude=0.5, omega=2.0, phase=0.3)
     net = point_mass_net("backstepping_sync", ref)
     q0, v0 = initial(4)
-    fast = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=50, linear=True)
-    sparse = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=50, linear=False)
+    fast = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=50, method=npc.steppers.TransitionMatrix())
+    sparse = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=50, method=npc.steppers.RK4())
     np.testing.assert_allclose(np.asarray(fast.q), np.asarray(sparse.q), rtol=0, atol=1e-13)
 
 
@@ -87,8 +87,8 @@ def test_exact_method_refuses_what_is_not_exact():
     sine = point_mass_net("artificial_spring", npc.reference.Sinusoid(0.5, 1.0))
     with pytest.raises(ValueError, match="constant reference"):
         npc.simulate(sine, np.zeros((4, 1)), np.zeros((4, 1)), t_final=1.0, dt=0.1, method="exact")
-    with pytest.raises(ValueError, match="linear=True needs an affine closed loop"):
-        npc.simulate(arm, np.zeros((3, 2)), np.zeros((3, 2)), t_final=0.1, dt=0.01, linear=True)
+    with pytest.raises(ValueError, match="TransitionMatrix needs an affine closed loop"):
+        npc.simulate(arm, np.zeros((3, 2)), np.zeros((3, 2)), t_final=0.1, dt=0.01, method=npc.steppers.TransitionMatrix())
     with pytest.raises(ValueError, match="method = 'rk5'"):
         npc.simulate(sine, np.zeros((4, 1)), np.zeros((4, 1)), t_final=0.1, dt=0.01, method="rk5")
 
@@ -106,7 +106,7 @@ def test_adaptive_methods_meet_their_tolerance(method):
     rng = np.random.default_rng(2)
     q0, v0 = rng.uniform(-1, 1, (2, 3, 2)), rng.uniform(-0.5, 0.5, (2, 3, 2))
     tol = 1e-10 if method == "dopri8" else 1e-9
-    tr = npc.simulate(net, q0, v0, t_final=2.0, dt=0.1, save_every=5, method=method, rtol=tol, atol=tol)
+    tr = npc.simulate(net, q0, v0, t_final=2.0, dt=0.1, save_every=5, method=getattr(npc.steppers, method.capitalize())(rtol=tol, atol=tol))
 
     f = jax.jit(lambda t, x: flatten(net.vector_field(t, unflatten(x[:, None], like))[0])[:, 0])
     for b in range(2):
@@ -126,12 +126,13 @@ def test_adaptive_divergent_sample_is_flagged_alone():
     net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.0)
     q0 = np.array([[[0.1], [0.2], [0.3]], [[0.2], [0.1], [-0.1]]])
     v0 = np.zeros_like(q0)
-    good = npc.simulate(net, q0, v0, t_final=1.0, dt=0.1, save_every=1, method="tsit5", rtol=1e-8, atol=1e-8)
+    good = npc.simulate(net, q0, v0, t_final=1.0, dt=0.1, save_every=1, method=npc.steppers.Tsit5(rtol=1e-8, atol=1e-8))
     bad_v = v0.copy()
     bad_v[1, 0, 0] = np.inf  # refused up front: non-finite initial states never reach a solver
     with pytest.raises(ValueError, match="v0 contains a non-finite value"):
         npc.simulate(net, q0, bad_v, t_final=1.0, dt=0.1, method="tsit5")
-    tiny = npc.simulate(net, q0, v0, t_final=1.0, dt=0.1, save_every=1, method="tsit5", rtol=1e-8, atol=1e-8, max_steps=3)
+    tiny = npc.simulate(net, q0, v0, t_final=1.0, dt=0.1, save_every=1,
+                        method=npc.steppers.Tsit5(rtol=1e-8, atol=1e-8, max_steps=3))
     assert np.all(np.asarray(tiny.status) != 0)  # the step budget is too small for every sample
     assert np.all(np.asarray(good.status) == 0)
 
@@ -144,10 +145,10 @@ def test_adaptive_failure_stays_with_its_sample():
     q0 = np.array([[[0.1], [0.2], [0.3]], [[0.2], [0.1], [-0.1]], [[0.3], [0.0], [0.1]], [[0.1], [0.1], [0.2]]])
     v0 = np.zeros_like(q0)
     v0[3, 0, 0] = 300.0  # a fast transient: many more steps than the others
-    kw = dict(t_final=1.0, dt=0.1, save_every=1, method="tsit5", rtol=1e-8, atol=1e-8)
-    alone = [npc.simulate(net, q0[b], v0[b], **kw) for b in range(4)]
+    kw = dict(t_final=1.0, dt=0.1, save_every=1)
+    alone = [npc.simulate(net, q0[b], v0[b], method=npc.steppers.Tsit5(rtol=1e-8, atol=1e-8), **kw) for b in range(4)]
     # alone, the gentle samples take 43 to 47 steps and the fast one 82
-    tr = npc.simulate(net, q0, v0, max_steps=65, **kw)
+    tr = npc.simulate(net, q0, v0, method=npc.steppers.Tsit5(rtol=1e-8, atol=1e-8, max_steps=65), **kw)
     status = np.asarray(tr.status)
     assert status[3] != 0 and np.all(status[:3] == 0), status
     for b in range(3):
@@ -184,7 +185,7 @@ def test_one_solve_and_per_block_diffrax_agree():
 def test_transition_matrix_equals_sparse_on_130_samples():
     net = point_mass_net("artificial_spring")
     q0, v0 = initial(130)
-    one = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, linear=False)
+    one = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, method=npc.steppers.RK4())
     three = npc.simulate(net, q0, v0, t_final=0.5, dt=1e-3, save_every=100, method=npc.steppers.TransitionMatrix())
     for f in ("q", "v", "zeta", "tau", "storage", "status"):
         np.testing.assert_allclose(np.asarray(getattr(one, f), float), np.asarray(getattr(three, f), float), rtol=0, atol=1e-13)
@@ -199,13 +200,13 @@ def test_divergent_sample_in_the_matmul_rollout_leaves_the_others_alone():
     v_bad = v0.copy()
     v_bad[2] = 1e9  # grows past 1e10 within the first block
     # dt beyond RK4's stability region makes every sample's RK4 iteration blow up ...
-    blow = npc.simulate(net, q0, v_bad, t_final=25.0, dt=0.25, save_every=1, check_dt="off", linear=True)
+    blow = npc.simulate(net, q0, v_bad, t_final=25.0, dt=0.25, save_every=1, check_dt="off", method=npc.steppers.TransitionMatrix())
     assert np.all(np.asarray(blow.status) == npc.Status.DIVERGED)
     assert float(blow.failure_time[2]) < float(blow.failure_time[0])  # the huge sample fails first
     # ... a stable dt keeps the good ones, with the huge sample flagged
-    base = npc.simulate(net, np.delete(q0, 2, 0), np.delete(v0, 2, 0), t_final=1.0, dt=1e-2, save_every=10, linear=True)
+    base = npc.simulate(net, np.delete(q0, 2, 0), np.delete(v0, 2, 0), t_final=1.0, dt=1e-2, save_every=10, method=npc.steppers.TransitionMatrix())
     mixed = npc.simulate(net, q0, np.where(np.arange(5)[:, None, None] == 2, 1e11, v0), t_final=1.0, dt=1e-2,
-                         save_every=10, linear=True, check_dt="off")
+                         save_every=10, method=npc.steppers.TransitionMatrix(), check_dt="off")
     assert int(mixed.status[2]) == npc.Status.DIVERGED
     np.testing.assert_allclose(np.delete(np.asarray(mixed.q), 2, 0), np.asarray(base.q), rtol=0, atol=1e-14)
     assert np.isnan(np.asarray(mixed.q[2, 1:])).all()

@@ -42,8 +42,10 @@ def _cost(net, q0, v0, K, method):
         import diffrax
 
         method = steppers.Diffrax(diffrax.Tsit5(), 1e-11, 1e-11, per_sample=True)
+    if isinstance(method, str) and method in ("tsit5", "dopri5", "dopri8"):
+        method = getattr(steppers, method.capitalize())(rtol=1e-11, atol=1e-11)
     tr = npc.simulate(net.replace(K=K), q0, v0, dt=DT, num_steps=STEPS, save_every=STEPS // 2, method=method,
-                      rtol=1e-11, atol=1e-11, check_dt="off")
+                      check_dt="off")
     return jnp.mean(jnp.sum(tr.q[..., -1, :, :] ** 2, axis=(-1, -2))) + jnp.mean(tr.storage)
 
 
@@ -77,8 +79,8 @@ def test_jit_of_a_shared_step_adaptive_solve_with_a_failing_sample():
     q0 = np.array([[[0.1], [0.2], [0.3]], [[0.2], [0.1], [-0.1]], [[0.3], [0.0], [0.1]]])
     v0 = np.zeros_like(q0)
     v0[2, 0, 0] = 300.0  # needs many more steps than the budget allows
-    run = lambda q: npc.simulate(net, q, v0, t_final=1.0, dt=0.1, save_every=1, method="tsit5", rtol=1e-8,  # noqa: E731
-                                 atol=1e-8, max_steps=65)
+    run = lambda q: npc.simulate(net, q, v0, t_final=1.0, dt=0.1, save_every=1,  # noqa: E731
+                                 method=steppers.Tsit5(rtol=1e-8, atol=1e-8, max_steps=65))
     plain = run(q0)
     jitted = jax.jit(run)(q0)
     assert list(np.asarray(plain.status)) == [0, 0, 1] and list(np.asarray(jitted.status)) == [0, 0, 1]
@@ -183,9 +185,9 @@ def test_what_recompiles():
 
 
 def test_threaded_executor_equals_one_call():
-    """netpbc.parallel.simulate_threaded: an odd batch over 2 threads (shares padded to one size)
+    """netpbc.executors.simulate_threaded: an odd batch over 2 threads (shares padded to one size)
     gives the plain call's trajectory, edge states and status bit for bit, in one compilation."""
-    import netpbc.parallel as par
+    import netpbc.executors as par
 
     net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.ArtificialSpring(), 0.1)
     rng = np.random.default_rng(1)
@@ -206,42 +208,45 @@ def test_threaded_executor_equals_one_call():
 
 
 def test_sub_batches_give_the_one_call_numbers():
-    """simulate(sub_batch=): the batch in sub-batches inside the one program (lax.map; the last one
+    """Execution(sub_batch=): the batch in sub-batches inside the one program (lax.map; the last one
     padded) gives the plain call's numbers, under grad too; simulate_threaded's default runs each
     share of more than SUB_BATCH samples in sub-batches, with the plain call's trajectory; a
     shared-step solve and a bad value are refused by name."""
-    import netpbc.parallel as par
-    from netpbc.simulation import SUB_BATCH
+    import netpbc.executors as par
+    from netpbc.parallel import SUB_BATCH, Execution
+    from netpbc.simulation import simulate_with
 
     net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.1)
     q0 = np.random.default_rng(0).uniform(-1, 1, (7, 3, 1))
     kw = dict(t_final=0.2, dt=1e-2, save_every=5)
-    a = npc.simulate(net, q0, 0 * q0, sub_batch=0, **kw)
-    b = npc.simulate(net, q0, 0 * q0, sub_batch=3, **kw)  # 3 + 3 + (1 + 2 copies of sample 0)
+    a = simulate_with(Execution(sub_batch=0), net, q0, 0 * q0, **kw)
+    b = simulate_with(Execution(sub_batch=3), net, q0, 0 * q0, **kw)  # 3 + 3 + (1 + 2 copies of sample 0)
     for name in ("q", "v", "tau", "storage", "status", "failure_time"):
         np.testing.assert_array_equal(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), err_msg=name)
 
     def cost(K, sub):
-        return npc.simulate(net.replace(K=K), q0, 0 * q0, sub_batch=sub, **kw).storage[:, -1].sum()
+        return simulate_with(Execution(sub_batch=sub), net.replace(K=K), q0, 0 * q0, **kw).storage[:, -1].sum()
 
     np.testing.assert_allclose(float(jax.grad(cost)(12.0, 3)), float(jax.grad(cost)(12.0, 0)), rtol=1e-13)
     pm = npc.Network(npc.Graph.ring(4), npc.models.PointMass(dim=1), npc.controllers.ArtificialSpring(), 0.2)
     qb = np.random.default_rng(1).uniform(-1, 1, (2 * SUB_BATCH + 10, 4, 1))  # shares of SUB_BATCH + 5
-    c = npc.simulate(pm, qb, 0 * qb, linear=False, **kw)
-    d = par.simulate_threaded(pm, qb, 0 * qb, linear=False, workers=2, **kw)
+    c = npc.simulate(pm, qb, 0 * qb, method=npc.steppers.RK4(), **kw)
+    d = par.simulate_threaded(pm, qb, 0 * qb, method=npc.steppers.RK4(), workers=2, **kw)
     np.testing.assert_array_equal(np.asarray(d.q), np.asarray(c.q))
     with pytest.raises(ValueError, match="does not act on each sample alone"):
-        npc.simulate(net, q0, 0 * q0, method="tsit5", sub_batch=3, **kw)
+        simulate_with(Execution(sub_batch=3), net, q0, 0 * q0, method="tsit5", **kw)
     with pytest.raises(ValueError, match="sub_batch must be None or an integer"):
-        npc.simulate(net, q0, 0 * q0, sub_batch=-1, **kw)
+        Execution(sub_batch=-1)
+    with pytest.raises(ValueError, match="unknown option"):
+        npc.simulate(net, q0, 0 * q0, sub_batch=3, **kw)
 
 
 def test_process_pool_equals_one_call():
-    """netpbc.parallel.ProcessPool: an odd batch of an edge-state law over 2 worker processes
+    """netpbc.executors.ProcessPool: an odd batch of an edge-state law over 2 worker processes
     (fresh Pythons, single-threaded XLA, the parent's float64) gives the plain call's trajectory
     and status bit for bit; a second call reuses the workers' compiled rollout; a worker's
     validation error reaches the caller; random effects are refused."""
-    import netpbc.parallel as par
+    import netpbc.executors as par
 
     net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.ArtificialSpring(), 0.1)
     rng = np.random.default_rng(2)
@@ -272,6 +277,7 @@ def test_sharded_over_cpu_devices_equals_one_device():
     code = textwrap.dedent("""
         import sys
         import netpbc.parallel as par
+        import netpbc.executors as ex
         par.use_cpu_devices(2)
         import jax, numpy as np
         jax.config.update("jax_enable_x64", True)
@@ -280,20 +286,22 @@ def test_sharded_over_cpu_devices_equals_one_device():
         net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.SlotineLiSync(Pi=3.5, Delta=1.0, K=12.0), 0.1)
         rng = np.random.default_rng(0)
         q0 = rng.uniform(-1, 1, (7, 3, 1))
-        a = npc.simulate(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5, shard=False)
-        b = par.simulate_sharded(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
+        from netpbc.simulation import simulate_with
+        one = par.Execution(shard=False)
+        a = simulate_with(one, net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
+        b = ex.simulate_sharded(net, q0, 0 * q0, t_final=0.2, dt=1e-2, save_every=5)
         assert b.q.shape == a.q.shape, (a.q.shape, b.q.shape)
         print(float(np.abs(np.asarray(a.q) - np.asarray(b.q)).max()))
         # a shared-step solve, one per device: within the tolerance of the one-device solve, and
         # device 0's share (samples 0-3 of 7, padded to 8) is exactly the solve of those samples alone
-        tol = dict(method="tsit5", rtol=1e-9, atol=1e-9, t_final=0.2, dt=1e-2, save_every=5)
-        c = par.simulate_sharded(net, q0, 0 * q0, shard="per_device", **tol)
-        d = npc.simulate(net, q0, 0 * q0, shard=False, **tol)
-        e = npc.simulate(net, q0[:4], 0 * q0[:4], shard=False, **tol)
+        tol = dict(method=npc.steppers.Tsit5(rtol=1e-9, atol=1e-9), t_final=0.2, dt=1e-2, save_every=5)
+        c = ex.simulate_sharded(net, q0, 0 * q0, shard="per_device", **tol)
+        d = simulate_with(one, net, q0, 0 * q0, **tol)
+        e = simulate_with(one, net, q0[:4], 0 * q0[:4], **tol)
         print(float(np.abs(np.asarray(c.q) - np.asarray(d.q)).max()), float(np.abs(np.asarray(c.q)[:4] - np.asarray(e.q)).max()))
         for bad in ("yes", 2):
             try:
-                npc.simulate(net, q0, 0 * q0, shard=bad, **tol)
+                par.Execution(shard=bad)
             except ValueError as err:
                 print("bad shard:", "'per_device'" in str(err))
         try:

@@ -54,7 +54,7 @@ def test_kvaerno5_matches_radau_on_a_stiff_ring():
     limit, _ = max_stable_dt(net, x0)
     h = 0.05
     assert h > 100 * limit
-    tr = npc.simulate(net, q0, v0, dt=h, num_steps=6, save_every=1, method="kvaerno5", rtol=1e-8, atol=1e-8)
+    tr = npc.simulate(net, q0, v0, dt=h, num_steps=6, save_every=1, method=npc.steppers.Kvaerno5(rtol=1e-8, atol=1e-8))
     assert bool(tr.ok)
     npn = NumpyNetwork("slotine_li_sync", SpongArms(N, **ARM), net.graph.edges, GAINS,
                        lambda t: sinusoid(t, *REF.values(), 2))

@@ -34,7 +34,7 @@ dampers): every theorem then holds with ``K + D`` (docs/THEORY.md, "Certificates
 from __future__ import annotations
 
 import abc
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -42,9 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import as_float, check_positive, check_setpoint_shape, is_concrete, per_edge, setpoint
-
-if TYPE_CHECKING:  # pragma: no cover
-    from ..network import Network
+from ..state import State
 
 EXPONENTIAL = "exponential"  #: ``S(t) <= S(0) exp(-beta_tight t)``
 NON_INCREASING = "non-increasing"  #: ``S(t) <= S(s)`` for ``t >= s``
@@ -204,8 +202,6 @@ class Controller(eqx.Module):
         Default (a law without a closed form): the JVP of :meth:`storage` along the vector field,
         exact but not an independent check (certify's ``rate_residual`` is then 0 by construction).
         """
-        from ..network import State
-
         x = State(q, v, zeta)
         dx, _ = net.vector_field(t, x)
         return jax.jvp(lambda tt, xx: net.storage(tt, xx), (t, x), (jnp.ones_like(t), dx))[1]
@@ -241,8 +237,6 @@ class Controller(eqx.Module):
     def equilibrium(self, net: "Network", t, dtype=None):
         """The state the certificate is about, one sample: ``q = 1 (x) q_d(t)``, ``v = 1 (x) q_d'(t)``
         (``(N, n, 1)``) and the law's equilibrium edge state; ``S = 0`` there."""
-        from ..network import State
-
         dtype = dtype or jnp.result_type(float)
         qd, dqd, _ = net.reference.derivatives(jnp.asarray(t, dtype), net.dim)
         shape = (net.num_agents, net.dim, 1)

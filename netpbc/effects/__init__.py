@@ -35,18 +35,32 @@ from .stepper import EffectRK4, sample_keys
 
 __all__ = [
     "Delay", "Effect", "EffectRK4", "MeasurementNoise", "PacketLoss", "SampledData", "Saturation", "Switching",
-    "actuator_limits", "configure", "stepper_level", "is_random",
+    "actuator_limits", "configure", "has_effects", "is_random", "nominal", "stepper_level",
 ]
 
 
+def has_effects(net) -> bool:
+    """The network has effects (off the paper's closed loop)."""
+    return bool(net.effects)
+
+
 def stepper_level(net) -> list:
-    """The network's effects that need :class:`EffectRK4`."""
+    """The network's effects that need :class:`EffectRK4` under fixed-step RK4."""
     return [e for e in net.effects if e.stepper_level]
 
 
 def is_random(net) -> bool:
     """The network has a random effect (needs a PRNG key)."""
     return any(e.random for e in net.effects)
+
+
+def nominal(net, x=None):
+    """The network without its effects (the theorem's closed loop), and ``x`` with one edge state
+    per edge (the mean of the endpoints' copies under Delay / PacketLoss); ``x`` None: the network."""
+    from .field import nominal_state
+
+    bare = net.replace(effects=()) if net.effects else net
+    return bare if x is None else (bare, nominal_state(net, x))
 
 
 def _check_period(value, dt, what: str) -> None:
@@ -61,37 +75,32 @@ def _check_period(value, dt, what: str) -> None:
 
 def configure(net, stepper, dt, key, batch_size: int):
     """The stepper a network with effects runs on, checked (a ValueError naming the effect and
-    the fix for an unsupported combination), with one PRNG key per sample for the random ones."""
-    import jax
+    the fix for an unsupported combination), with one PRNG key per sample for the random ones.
 
-    from ..steppers import RK4, Diffrax, Exact, Plant, TransitionMatrix
+    The stepper is asked what it can run (:class:`netpbc.steppers.Stepper`'s declarations): one
+    that hosts carried effects (:class:`~netpbc.steppers.RK4`) is replaced by :class:`EffectRK4`
+    when the network has effects that need a state between steps; a network without effects gets
+    ``stepper`` back unchanged.
+    """
+    import jax
 
     if not net.effects:
         return stepper
     names = ", ".join(e.name for e in net.effects)
-    if isinstance(stepper, (TransitionMatrix, Exact)):
-        raise ValueError(f"effects ({names}) make the closed loop non-affine or time-varying, so {stepper.name} "
-                         "(transition matrix / expm) does not apply; use method='rk4' (linear=False).")
-    if isinstance(stepper, Plant):
-        raise ValueError(f"effects ({names}) are not applied by plant={stepper.plant!r}; use plant='model'.")
+    if not stepper.field_effects:
+        raise ValueError(stepper.effects_refusal(names))
     level = stepper_level(net)
-    if not level:
-        return stepper
-    which = ", ".join(e.name for e in level)
-    carried = [e for e in level if not isinstance(e, Switching)]
-    if isinstance(stepper, Diffrax) and not carried:
-        return stepper  # the adaptive solver reads the schedule at every evaluation
-    if isinstance(stepper, Diffrax):
-        which = ", ".join(e.name for e in carried)
-        raise ValueError(f"{which} keep a state between fixed steps (sample-and-hold, delay buffer, held "
-                         f"messages) and need method='rk4'; {stepper.name} is adaptive. Use method='rk4'.")
-    if not isinstance(stepper, (RK4, EffectRK4)):
-        raise ValueError(f"{which} need method='rk4' (netpbc.effects.EffectRK4); got stepper {stepper.name}.")
+    carried = [e for e in level if e.carried]
+    if not level or not (stepper.hosts_carried_effects or stepper.carries_effects):
+        if carried:
+            which = ", ".join(e.name for e in carried)
+            raise ValueError(f"{which} keep a state between fixed steps (sample-and-hold, delay buffer, held "
+                             f"messages) and need method='rk4'; {stepper.name} cannot carry it. Use method='rk4'.")
+        return stepper  # field effects only (an adaptive solver reads a schedule at every evaluation)
     for e in level:
-        for attr in ("period",):
-            val = getattr(e, attr, None)
-            if val is not None:
-                _check_period(val, dt, f"{e.name}.{attr}")
+        val = getattr(e, "period", None)
+        if val is not None:
+            _check_period(val, dt, f"{e.name}.period")
     keys = None
     if is_random(net):
         rnd = ", ".join(e.name for e in net.effects if e.random)
@@ -107,17 +116,22 @@ def configure(net, stepper, dt, key, batch_size: int):
 
         # sample b's stream is fold_in(key, b): independent of the other samples and of the batch size
         keys = sample_keys(key, jnp.arange(batch_size))
-    L = 0
+    return EffectRK4(keys=keys, buffer_len=_buffer_len(net, dt))
+
+
+def _buffer_len(net, dt) -> int:
+    """The delay ring buffer's length in steps (0 without :class:`Delay`)."""
     delay = find(net.effects, Delay)
-    if delay is not None:
-        if delay.buffer_steps is not None:
-            L = delay.buffer_steps
-            if is_concrete(dt) and L < math.ceil(delay.max_seconds / float(dt) - 1e-9) + 2:
-                raise ValueError(f"Delay.buffer_steps = {L} is too short for max_seconds = {delay.max_seconds:g} s at "
-                                 f"dt = {float(dt):g} s; it needs {math.ceil(delay.max_seconds / float(dt) - 1e-9) + 2}.")
-        elif not is_concrete(dt):
-            raise ValueError("Delay sizes its history buffer from dt, which is traced here: pass "
-                             "Delay(..., buffer_steps=ceil(max_seconds / dt) + 2) or a concrete dt.")
-        else:
-            L = int(math.ceil(delay.max_seconds / float(dt) - 1e-9)) + 2
-    return EffectRK4(keys=keys, buffer_len=L)
+    if delay is None:
+        return 0
+    need = None if not is_concrete(dt) else math.ceil(delay.max_seconds / float(dt) - 1e-9) + 2
+    if delay.buffer_steps is not None:
+        L = delay.buffer_steps
+        if need is not None and L < need:
+            raise ValueError(f"Delay.buffer_steps = {L} is too short for max_seconds = {delay.max_seconds:g} s at "
+                             f"dt = {float(dt):g} s; it needs {need}.")
+        return L
+    if need is None:
+        raise ValueError("Delay sizes its history buffer from dt, which is traced here: pass "
+                         "Delay(..., buffer_steps=ceil(max_seconds / dt) + 2) or a concrete dt.")
+    return int(need)

@@ -30,15 +30,32 @@ from .._checks import as_float, is_concrete
 
 
 class Effect(eqx.Module):
-    """Base class. ``stepper_level``: needs :class:`~netpbc.effects.stepper.EffectRK4` (a state
-    in the scan carry); ``random``: needs ``simulate(..., key=...)``."""
+    """Base class. What an effect needs is declared, never inferred from its class:
+
+    * ``stepper_level``: under fixed-step RK4 it runs on :class:`~netpbc.effects.stepper.EffectRK4`
+      (a state in the scan carry, or a value held over each step);
+    * ``carried``: it keeps a state between steps (sample-and-hold, a delay buffer, held messages),
+      so an adaptive stepper cannot run it (a Switching schedule is not: an adaptive solver reads
+      it at every evaluation);
+    * ``random``: it draws random numbers and needs ``simulate(..., key=...)``.
+    """
 
     stepper_level: ClassVar[bool] = False
+    carried: ClassVar[bool] = False
     random: ClassVar[bool] = False
+    acts_on_torque: ClassVar[bool] = False
 
     def resolve(self, graph, model) -> "Effect":
         """This effect checked against the network (shapes; defaults taken from the model)."""
         return self
+
+    def torque(self, t, q: jax.Array, v: jax.Array, tau: jax.Array) -> jax.Array:
+        """The torque the plant receives when the law asks ``tau`` at ``(t, q, v)``, all
+        ``(N, n, B)`` (N m or N); only called when ``acts_on_torque`` is True. Every stepper that
+        evaluates the network's vector field applies it (the fused acceleration of a
+        computed-torque law is corrected by ``M^{-1}`` of the difference), so a new effect on the
+        actuators is this one method (docs/EXTENDING.md)."""
+        return tau
 
     @property
     def name(self) -> str:
@@ -133,9 +150,14 @@ class Saturation(Effect):
         low, high = (node_array(jnp.asarray(getattr(self, k)), k, N, n, "Saturation") for k in ("low", "high"))
         return eqx.tree_at(lambda s: (s.low, s.high), self, (low, high))
 
+    acts_on_torque: ClassVar[bool] = True
+
     def apply(self, tau: jax.Array) -> jax.Array:
         """``clip(tau, low, high)`` for ``tau: (N, n, B)``."""
         return jnp.clip(tau, node_value(self.low), node_value(self.high))
+
+    def torque(self, t, q, v, tau):
+        return self.apply(tau)
 
 
 def actuator_limits(model) -> tuple[np.ndarray, np.ndarray]:
@@ -175,6 +197,7 @@ class SampledData(Effect):
 
     period: jax.Array
     stepper_level: ClassVar[bool] = True
+    carried: ClassVar[bool] = True
 
     def __init__(self, period):
         self.period = as_float(period, "period")
@@ -202,6 +225,7 @@ class MeasurementNoise(Effect):
     period: Any = None
     seed: int | None = eqx.field(static=True, default=None)
     stepper_level: ClassVar[bool] = True
+    carried: ClassVar[bool] = True
     random: ClassVar[bool] = True
 
     def __init__(self, q_std=0.0, v_std=0.0, period=None, seed=None):
@@ -244,6 +268,7 @@ class Delay(Effect):
     max_seconds: float = eqx.field(static=True)
     buffer_steps: int | None = eqx.field(static=True, default=None)
     stepper_level: ClassVar[bool] = True
+    carried: ClassVar[bool] = True
 
     def __init__(self, seconds, amplitude=0.0, frequency=0.0, max_seconds=None, buffer_steps=None):
         if buffer_steps is not None and (isinstance(buffer_steps, bool) or not isinstance(buffer_steps, (int, np.integer))
@@ -297,6 +322,7 @@ class PacketLoss(Effect):
     recover: Any = None
     seed: int | None = eqx.field(static=True, default=None)
     stepper_level: ClassVar[bool] = True
+    carried: ClassVar[bool] = True
     random: ClassVar[bool] = True
 
     def __init__(self, p, period, recover=None, seed=None):
@@ -333,6 +359,7 @@ class Switching(Effect):
     times: jax.Array
     on: jax.Array
     stepper_level: ClassVar[bool] = True  # under RK4 the schedule is held over each step
+    carried: ClassVar[bool] = False
 
     def __init__(self, times, on):
         self.times = as_float(times, "times")

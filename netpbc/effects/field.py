@@ -11,8 +11,8 @@ network with effects; the laws are unchanged.
   neighbour value minus the endpoint's own (orientation kept), and ``B y``'s share for the view
   agent is dropped with the view agents' rows. The edge state has one copy per half-edge
   ``(2E, n, B)``. Node gains of a view agent are the neighbour's, edge gains are repeated.
-* Saturation: ``tau`` is clipped; a computed-torque law's fused acceleration gets
-  ``M^{-1} (tau_sat - tau)``.
+* Saturation (any effect that ``acts_on_torque``): ``tau`` is clipped; a computed-torque law's fused
+  acceleration gets ``M^{-1} (tau_sat - tau)``.
 * Sampled data / noise: the torque and the edge-state rate are ``held`` (given by the stepper).
 """
 
@@ -25,7 +25,8 @@ import jax.numpy as jnp
 from ..controllers.base import agent_map, compensated_feedback, reference_torque
 from ..graph import Graph
 from ..models.base import solve_spd
-from .base import Delay, PacketLoss, Saturation, Switching, find
+from ..state import State
+from .base import Delay, PacketLoss, Switching, find
 
 
 class GatedGraph(Graph):
@@ -122,11 +123,15 @@ def law_terms(net, t, q, v, zeta, views=None, gate=None):
     return a_r[:N], w[:N], f[:N], zeta_dot
 
 
-def _saturate(net, q, tau, a=None):
-    sat = find(net.effects, Saturation)
-    if sat is None:
+def _actuate(net, t, q, v, tau, a=None):
+    """The torque the plant receives (every effect that ``acts_on_torque``, in order) and, for a
+    fused computed-torque pass, its acceleration corrected by ``M^{-1} (tau_applied - tau)``."""
+    acting = [e for e in net.effects if e.acts_on_torque]
+    if not acting:
         return tau, a
-    tau_s = sat.apply(tau)
+    tau_s = tau
+    for e in acting:
+        tau_s = e.torque(t, q, v, tau_s)
     if a is not None:
         a = a + agent_map(net, lambda m, qi, d: solve_spd(m.mass(qi), d), q, tau_s - tau)
     return tau_s, a
@@ -141,14 +146,12 @@ def law_output(net, t, x, views=None, gate=None):
     else:
         a_r, w, f, zeta_dot = ct
         tau = reference_torque(net, x.q, x.v, a_r, w) + f
-    return _saturate(net, x.q, tau)[0], zeta_dot
+    return _actuate(net, t, x.q, x.v, tau)[0], zeta_dot
 
 
 def vector_field(net, t, x, views=None, held=None, gate=None):
     """``(dx/dt, tau)`` of a network with effects; ``held = (tau, dzeta/dt)`` under sampled data,
     ``gate (E,)`` the edge weights held over the step (Switching)."""
-    from ..network import State
-
     if held is not None:
         tau, zeta_dot = held
         a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
@@ -157,14 +160,14 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
     if ct is None:
         lnet = law_network(net, t, gate)
         tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
-        tau, _ = _saturate(net, x.q, tau)
+        tau, _ = _actuate(net, t, x.q, x.v, tau)
         a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
         return State(x.v, a, zeta_dot), tau
     a_r, w, f, zeta_dot = ct
     f = compensated_feedback(net, x.q, w, f)
     tau, a = agent_map(net, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
                        x.q, x.v, a_r, w, f)
-    tau, a = _saturate(net, x.q, tau, a)
+    tau, a = _actuate(net, t, x.q, x.v, tau, a)
     return State(x.v, a, zeta_dot), tau
 
 

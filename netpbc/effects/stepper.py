@@ -19,13 +19,13 @@ version), and samples are independent.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..steppers import FixedStep
+from ..steppers import FixedStep, rk4_tableau
 from . import field
 from .base import Delay, MeasurementNoise, PacketLoss, SampledData, Switching, find
 
@@ -63,6 +63,8 @@ class EffectRK4(FixedStep):
         buffer_len: the delay ring buffer's length ``L`` in steps (static; 0 without Delay).
     """
 
+    rk4_region: ClassVar[bool] = True
+    carries_effects: ClassVar[bool] = True
     keys: Any = None
     buffer_len: int = eqx.field(static=True, default=0)
 
@@ -186,13 +188,8 @@ class EffectRK4(FixedStep):
         def f(c, xx):
             return field.vector_field(net, t + c * dt, xx, self._views(net, aux, t, xx, dt, c), held, gate)
 
-        ax = lambda a, dx, y: jax.tree_util.tree_map(lambda yi, di: yi + a * di, y, dx)  # noqa: E731
-        k1, tau = f(0.0, x)
-        k2, _ = f(0.5, ax(0.5 * dt, k1, x))
-        k3, _ = f(0.5, ax(0.5 * dt, k2, x))
-        k4, _ = f(1.0, ax(dt, k3, x))
-        x_new = jax.tree_util.tree_map(lambda y, a, b, c, d: y + (dt / 6.0) * (a + 2 * b + 2 * c + d), x, k1, k2, k3, k4)
-        return x_new, tau
+        incr, tau = rk4_tableau(f, x, dt)
+        return jax.tree_util.tree_map(lambda y, d: y + d, x, incr), tau
 
     def final_torque(self, net, aux, t, x, dt):
         aux = self._prepare(net, aux, t, x, dt)
