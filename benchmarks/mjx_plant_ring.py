@@ -5,7 +5,7 @@ inertias of Gaz et al. 2019, Franka's joint limits, armature 0.1, motors with ct
 MJCF ``integrator="RK4"``.
 
 1. ``backend="mjx"``: one ``M(q)`` + bias at a batch of 1 and per state at a batch of 256
-   (compiled once; best of 20), with and without :func:`netpbc.models.mjcf.unfused_mjx_scans`
+   (compiled once; best of 20), with and without :func:`netpbc.models.mjx_support.unfused_mjx_scans`
    (MJX's tree scans fused by XLA recompute every level above each element).
 2. ``plant="mjx"``: a ring of six arms under ``BacksteppingSync`` (Pi = 3, Delta = 1, K = 8),
    ``Sinusoid(0.5, 1)``, one initial condition, dt = 1e-3, ``--seconds`` of simulated time:
@@ -70,12 +70,12 @@ def main(argv=None) -> int:
     import numpy as np
 
     import netpbc as npc
-    from netpbc.models import mjcf
+    from netpbc.models import mjx_backend
 
     warnings.simplefilter("ignore")
     m = npc.models.from_mjcf(panda_xml(), backend="mjx")
     for label, guard in () if args.skip_backend else (("unfused (netpbc)", True), ("MJX as is", False)):
-        ctx = contextlib.nullcontext if guard else _no_guard(mjcf)
+        ctx = contextlib.nullcontext if guard else _no_guard(mjx_backend)
         with ctx():
             one = jax.jit(lambda m, q: (m.mass(q), m.bias(q, q)))
             many = jax.jit(lambda m, Q: jax.vmap(lambda q: (m.mass(q), m.bias(q, q)))(Q))
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def _no_guard(mjcf):
+def _no_guard(mjx_backend):
     @contextlib.contextmanager
     def ctx():
         saved = mjcf.unfused_mjx_scans
