@@ -148,8 +148,11 @@ def run(args) -> str:
         samples = sampling.product(sampling.grid(**st["grid"]), samples)
     client = None
     if st["scheduler"]:
-        from distributed import Client
-
+        try:
+            from distributed import Client
+        except ImportError as err:
+            raise ValueError(f"--scheduler {st['scheduler']!r} sends the sweep to a Dask cluster, which needs Dask: "
+                             "pip install 'netpbc[dask]' (or run without --scheduler, on this machine's cores).") from err
         client = Client(st["scheduler"])
     tables, titles = [], {}
     try:
