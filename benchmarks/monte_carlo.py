@@ -43,7 +43,7 @@ Wall times exclude compilation (the "first call" column has it); each is the bes
 CPU/wall is the number of cores a method kept busy. Writes its tables between
 ``<!-- monte_carlo:start -->`` and ``<!-- monte_carlo:end -->`` of benchmarks/RESULTS.md
 (``monte_carlo_arms`` for ``--laws arms``). ``EQX_ON_ERROR=nan`` is set unless the environment
-sets it (see :mod:`netpbc.adaptive`: without it netpbc's adaptive batch split runs its parts one
+sets it (see :mod:`netpbc.parallel`: without it netpbc's adaptive batch split runs its parts one
 after the other).
 
     python benchmarks/monte_carlo.py                 # the four laws, about 5 min on 2 cores
@@ -61,7 +61,7 @@ import time
 import warnings
 
 # equinox's documented switch: diffrax's runtime checks compile to a plain cond instead of a host
-# callback, so XLA runs the parts of netpbc's batch split concurrently (netpbc.adaptive). It is
+# callback, so XLA runs the parts of netpbc's batch split concurrently (netpbc.parallel). It is
 # process-wide: the diffrax peers run with it too. Set before equinox is imported.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 

@@ -25,7 +25,7 @@ import pytest
 
 import netpbc as npc
 from netpbc import sampling
-from netpbc.montecarlo import DEFAULT_METRICS, Metric
+from netpbc.sweeps import DEFAULT_METRICS, Metric
 
 T, DT = 1.0, 1e-2  # 100 RK4 steps: every test below shares this horizon
 RTOL = 1e-12
@@ -412,3 +412,32 @@ def test_package_exports():
     assert "sweep" in npc.__all__ and "sampling" in npc.__all__
     # importing netpbc configured nothing: the tests' conftest is what enabled float64
     assert "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
+
+
+def test_dask_and_networkx_are_not_core_dependencies(tmp_path, capsys, monkeypatch):
+    """Dask is the extra ``netpbc[dask]`` and networkx is for the tests: importing every module
+    of netpbc and tuning imports neither, and ``--scheduler`` without Dask names the extra."""
+    import pkgutil
+
+    import tuning
+
+    code = ("import importlib, pkgutil, sys, netpbc, tuning\n"
+            "for pkg in (netpbc, tuning):\n"
+            "    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
+            "        if m.name.rpartition('.')[2] not in ('__main__', '_procworker'):\n"
+            "            importlib.import_module(m.name)\n"
+            "print(sorted(m for m in ('dask', 'distributed', 'networkx') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.dirname(npc.__file__)),
+                                                                        os.environ.get("PYTHONPATH", "")])))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "[]"
+    assert len(list(pkgutil.walk_packages(tuning.__path__))) > 3  # the walk saw the modules
+
+    from netpbc.cli import main
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # `from distributed import ...` raises ImportError
+    scen = tmp_path / "s.toml"
+    scen.write_text(SCENARIO.format(T=T, DT=DT))
+    assert main(["sweep", str(scen), "--scheduler", "tcp://127.0.0.1:8786", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "pip install 'netpbc[dask]'" in capsys.readouterr().err
