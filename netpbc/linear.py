@@ -1,7 +1,8 @@
 """Affine closed loops: RK4's exact transition matrix, and exact discretisation.
 
-When the agents are linear (``M`` constant, ``C = 0``, ``g`` and the passive force zero, e.g.
-:class:`~netpbc.models.PointMass`) and the law is affine in the state (all four laws with the
+When the agents are linear (``M`` constant, ``C = 0``, ``g = 0``, the passive force affine, e.g.
+:class:`~netpbc.models.PointMass`; declared by the class that defines the dynamics, see
+:func:`is_affine`) and the law is affine in the state (all four laws with the
 quadratic edge potential), the closed loop is ``x' = A x + b(t)`` with the forcing ``b`` coming
 from the reference. Then, exactly:
 
@@ -32,8 +33,12 @@ LINEAR_MAX_STATE = 96  # above this the dense S x S matmul costs more than the s
 
 
 def is_affine(net: Network) -> bool:
-    """The closed loop is affine in the state: linear agents and an affine law."""
-    return bool(getattr(net.model, "is_linear", False)) and net.controller.is_affine()
+    """The whole closed loop is affine in the state: agents declared linear by the class that defines
+    their dynamics (:meth:`Model.affine_dynamics`: a ``PointMass`` subclass that overrides
+    ``passive``, ``mass``, ``inverse_dynamics``, ... is not, unless its own body says
+    ``is_linear = True``) and an affine law (:meth:`Controller.is_affine`)."""
+    affine = getattr(net.model, "affine_dynamics", None)
+    return bool(affine is not None and affine()) and net.controller.is_affine()
 
 
 def flatten(x: State) -> jax.Array:

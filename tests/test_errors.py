@@ -62,9 +62,10 @@ def test_arcak_refuses_empty_edge_list(graph):
         npc.Network(graph, PM, C.ArcakDiffusive())
 
 
-@pytest.mark.parametrize("law", [C.SlotineLiSync, C.BacksteppingSync, C.ArcakDiffusive])
+@pytest.mark.parametrize("law", [C.ArcakDiffusive])
 def test_sync_laws_refuse_disconnected_graph_listing_components(law):
-    """A disconnected graph is refused, and the message lists the components it found."""
+    """A disconnected graph is refused by Arcak (agreement needs one component; issue 24 item 7:
+    Cor. 1 and Prop. 2 accept it, below), and the message lists the components it found."""
     g = npc.Graph(6, [(0, 1), (2, 3), (3, 4)])
     with pytest.raises(ValueError) as err:
         npc.Network(g, PM, law())
@@ -73,6 +74,19 @@ def test_sync_laws_refuse_disconnected_graph_listing_components(law):
     for comp in ("[0, 1]", "[2, 3, 4]", "[5]"):
         assert comp in msg
     npc.Network(g, PM, C.ArtificialSpring())  # Prop. 1 does not need connectivity
+
+
+@pytest.mark.parametrize("law", [C.SlotineLiSync, C.BacksteppingSync, C.PassiveOutputSync])
+def test_sync_laws_warn_on_disconnected_graph_listing_components(law):
+    """Cor. 1 and Prop. 2 need only A = Pi + B Delta B^T > 0: a disconnected graph is accepted, with
+    a UserWarning that lists the components and says they agree only through q_d."""
+    g = npc.Graph(6, [(0, 1), (2, 3), (3, 4)])
+    with pytest.warns(UserWarning) as rec:
+        npc.Network(g, PM, law())
+    msg = " ".join(str(w.message) for w in rec)
+    assert "3 components" in msg and "through q_d" in msg
+    for comp in ("[0, 1]", "[2, 3, 4]", "[5]"):
+        assert comp in msg
 
 
 # ---------------------------------------------------------------------- gains

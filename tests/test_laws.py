@@ -334,9 +334,16 @@ def test_storage_rate_autodiff_fallback_for_a_law_without_closed_form():
 def test_a_user_model_with_a_passive_force_is_compensated():
     """A model that overrides ``passive`` (a linear damper ``-d v`` on a point mass) is compensated
     by every law: Cor. 1's closed loop is ``m s' = -(K + d) s`` exactly, so ``S_s`` decays at
-    ``2 (K + d) / m`` (the certified rate) and the closed form of ``dS/dt`` has zero residual."""
+    ``2 (K + d) / m`` (the certified rate, the damper being declared linear) and the closed form of
+    ``dS/dt`` has zero residual. Undeclared, the same damper earns no credit: ``2 K / m`` (issue 24)."""
 
     class DampedMass(npc.models.PointMass):
+        passive_linear_damper = True
+
+        def passive(self, q, v):
+            return -0.5 * v
+
+    class UndeclaredDampedMass(npc.models.PointMass):
         def passive(self, q, v):
             return -0.5 * v
 
@@ -347,3 +354,8 @@ def test_a_user_model_with_a_passive_force_is_compensated():
     np.testing.assert_allclose(S, S[0] * np.exp(-2 * 3.5 / 2.0 * t), rtol=1e-9)
     cert = npc.certify(net, traj)
     assert cert.holds and float(cert.beta_tight) == pytest.approx(3.5, rel=1e-14)
+    undeclared = net.replace(model=UndeclaredDampedMass(2.0))
+    cert = npc.certify(undeclared, npc.simulate(undeclared, np.array([[0.9], [0.1], [-0.4]]), np.zeros((3, 1)),
+                                                dt=1e-3, num_steps=1000, save_every=100))
+    assert cert.holds and float(cert.beta_tight) == pytest.approx(2 * 3.0 / 2.0, rel=1e-14)
+    assert float(cert.measured_rate) == pytest.approx(3.5, rel=1e-6)  # the true decay, above the claim

@@ -96,7 +96,9 @@ def test_library_refusals_are_reported_with_the_table(tmp_path):
     p = write(tmp_path, BASE.replace("K = 5.0", "K = -5.0"))
     with pytest.raises(ScenarioError, match=r"s.toml:\d+: 'law'.*K must be positive"):
         load(p)
-    p = write(tmp_path, BASE.replace('kind = "ring"\nnum_agents = 4', 'kind = "edges"\nnum_agents = 4\nedges = [[0, 1], [2, 3]]'))
+    # (Arcak: Cor. 1 and Prop. 2 accept a disconnected graph since issue 24, with a warning)
+    p = write(tmp_path, BASE.replace('kind = "ring"\nnum_agents = 4', 'kind = "edges"\nnum_agents = 4\nedges = [[0, 1], [2, 3]]')
+              .replace('kind = "backstepping_sync"\nPi = 2.0\nDelta = 1.0\nK = 5.0', 'kind = "arcak"\nK = 5.0\nK_z = 5.0'))
     with pytest.raises(ScenarioError, match="connected graph.*2 components"):
         load(p)
 

@@ -69,6 +69,18 @@ class ArcakDiffusive(Controller):
         self._set_gains(K=K, K_z=K_z, z_d=z_d)
 
     def validate(self, graph, n):
+        """Shapes as every law, and a connected graph (docs/THEORY.md, "Connectivity"): Arcak's law
+        tracks no absolute position, so its guarantee, agreement, needs one component."""
+        N = graph.num_agents
+        if N > 1 and graph.num_edges and not graph.is_connected():
+            comps = graph.components()
+            shown = "; ".join(str(c) for c in comps[:5]) + ("; ..." if len(comps) > 5 else "")
+            raise ValueError(
+                f"ArcakDiffusive needs a connected graph: its guarantee is agreement (velocities reach q_d', "
+                f"relative positions B^T q reach z_d) and it tracks no absolute position, so agents in different "
+                f"components would never agree; the graph has {len(comps)} components: {shown}. Add edges joining "
+                "them, or use a law that tracks q_d on any graph (SlotineLiSync, BacksteppingSync, ArtificialSpring)."
+            )
         super().validate(graph, n)
         _warn_if_not_realizable(graph, np.asarray(self.z_d) if not isinstance(self.z_d, jax.core.Tracer) else None, n)
 

@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .._checks import is_concrete
 from .base import (
     Controller,
     apply_edge,
@@ -73,10 +74,20 @@ class SlotineLiSync(Controller):
     edge_gains = ("Delta",)
     matrix_gains = ("Pi", "K", "Delta")
     reference_gains = {"Pi": 3.5, "Delta": 1.0, "K": 12.0}
-    needs_connected = True
+    # any graph with A = Pi + B Delta B^T > 0 (Pi > 0 suffices): q~ -> 0 on every component
+    needs_connected = False
 
     def __init__(self, Pi=3.5, Delta=1.0, K=12.0):
         self._set_gains(Pi=Pi, Delta=Delta, K=K)
+
+    def validate(self, graph, n: int) -> None:
+        """Shapes as every law, then the graph the theorem needs: any graph with
+        ``A = Pi + B Delta B^T`` positive definite (docs/THEORY.md, "Connectivity"). ``Pi > 0``
+        makes it so on any graph; with concrete gains ``lambda_min(A) > 0`` is checked here (outside
+        jit). A disconnected graph is accepted with a UserWarning naming its components: agents in
+        different components agree only through ``q_d`` (each tracks it), not through edges."""
+        super().validate(graph, n)
+        check_sync_graph(type(self).__name__, graph, self.Pi, self.Delta, n)
 
     def apply_A(self, net, x):
         """``(A (x) I) x = Pi x + B Delta B^T x`` for ``x: (N, n, B)``, by gather and segment sum."""
@@ -134,6 +145,48 @@ class SlotineLiSync(Controller):
         if net.num_edges == 0:
             return {"Pi": r / 2, "Delta": np.inf, "K": r * m / 2}
         return {"Pi": r / 4, "Delta": r / (4 * L1), "K": r * m / 2}
+
+
+_SPECTRUM_CHECK_MAX = 20_000  # above: A > 0 from Pi > 0 (checked on the gains), no eigenvalue solve
+
+
+def check_sync_graph(law: str, graph, Pi, Delta, n: int) -> None:
+    """Cor. 1 / Prop. 2 on ``graph``: refuse ``A = Pi + B Delta B^T`` not positive definite (concrete
+    gains), warn when the graph has several components. Connected graphs pass silently.
+
+    Args:
+        law: the class name, for the messages.
+        graph: the :class:`~netpbc.Graph`; ``Pi``: node gain; ``Delta``: edge gain; ``n``: dofs.
+    """
+    import warnings
+
+    N = graph.num_agents
+    if N <= 1 or graph.is_connected():
+        return
+    if is_concrete(Pi) and is_concrete(Delta):
+        lam_pi = _gain_min_eig(Pi)
+        if not lam_pi > 0:
+            raise ValueError(f"{law}: Pi has smallest eigenvalue {lam_pi:.4g}; on a disconnected graph "
+                             "A = Pi + B Delta B^T is positive definite only with Pi > 0 on every agent: pass Pi > 0.")
+        if N <= _SPECTRUM_CHECK_MAX:
+            amin = sync_spectrum(graph, Pi, Delta, n)[0]
+            if not amin > 0:
+                raise ValueError(f"{law}: A = Pi + B Delta B^T has lambda_min = {amin:.4g} <= 0 on this disconnected "
+                                 "graph, so the theorem does not apply: pass Pi > 0 (or join the components).")
+    comps = graph.components()
+    shown = "; ".join(str(c) for c in comps[:5]) + ("; ..." if len(comps) > 5 else "")
+    warnings.warn(
+        f"{law}: the graph has {len(comps)} components ({shown}). A = Pi + B Delta B^T > 0, so every agent "
+        "still tracks q_d (the theorem and its rate hold), but agents in different components agree only "
+        "through q_d: no edge synchronises their transients. Add edges joining them for synchronisation.",
+        UserWarning, stacklevel=4,
+    )
+
+
+def _gain_min_eig(x) -> float:
+    """Smallest entry (eigenvalue, for matrix gains) of a concrete gain."""
+    a = np.asarray(x, dtype=float)
+    return float(np.linalg.eigvalsh(a)[..., 0].min()) if a.ndim == 3 else float(a.min())
 
 
 def sync_spectrum(graph, Pi, Delta, n: int) -> tuple[float, float]:

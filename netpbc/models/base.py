@@ -18,6 +18,19 @@ plant; the laws compensate them in their reference terms (``-passive(q, v_r)``, 
 constraint) are not covered; :meth:`uncompensated_forces` names them and
 :class:`~netpbc.Network` warns.
 
+**Declarations.** What a model claims about its own dynamics is a declaration of the class that
+defines the dynamics it is about, never inherited past an override (docs/THEORY.md, "Passive
+forces", "What is credited"):
+
+* ``is_linear = True``: ``M`` constant, ``C = 0``, ``g = 0`` and a passive force affine in
+  ``(q, v)`` (the affine fast paths of :mod:`netpbc.linear`). A subclass that overrides any of
+  :data:`DYNAMICS` (``passive``, ``mass``, ``inverse_dynamics``, ...) is not linear unless its
+  own body says ``is_linear = True`` again (:meth:`Model.affine_dynamics`).
+* ``passive_linear_damper = True``: ``passive(q, v) = f_0(q) - D v`` with a constant ``D``
+  (linear dampers, any springs): the certificates credit ``D``. Without it, a model credits
+  only the constant it proves with :meth:`Model.incremental_damping`; otherwise no damping
+  (:meth:`Model.damping_matrix`).
+
 :meth:`mass_upper_bound` is a rigorous upper bound of ``lambda_max(M(q))`` over every ``q``
 (None when the model has none): the certificates' rates use it, so they hold along the whole
 trajectory and not only at the saved points.
@@ -46,8 +59,11 @@ class Model(eqx.Module):
 
     # base ndim of each array parameter (0 = scalar per agent); fields not listed are scalars
     param_ndim: ClassVar[dict] = {}
-    # M constant, C = 0, g = 0 and no passive force: the closed loop of an affine law is affine
+    # M constant, C = 0, g = 0 and a passive force affine in (q, v): the closed loop of an affine law is
+    # affine. Honoured only for the class that declares it (affine_dynamics): not past an override.
     is_linear: ClassVar[bool] = False
+    # passive(q, v) = f_0(q) - D v with a constant D (linear dampers, any springs); same rule (passive)
+    passive_linear_damper: ClassVar[bool] = False
     # constructor argument name of a field where they differ (for error messages)
     arg_names: ClassVar[dict] = {}
 
@@ -83,13 +99,56 @@ class Model(eqx.Module):
             return bool(self.has_passive)
         return type(self).passive is not Model.passive
 
-    def damping_matrix(self, q: jax.Array) -> jax.Array:
-        """``D(q) = -d passive / d v`` at ``q`` (``(n, n)``): the damping the closed loop adds to ``K``.
+    def declares(self, flag: str) -> bool:
+        """Whether this model's class declares ``flag`` (``"is_linear"``, ``"passive_linear_damper"``,
+        or a hook such as ``"incremental_damping"``) for the dynamics it actually runs.
 
-        Exact for linear dampers (MuJoCo's joint ``damping``); for a passive force that is not
-        affine in ``v`` the certificates use its value at ``v = 0``.
+        The class that gives ``flag`` its value must be the class, or a subclass of the class,
+        that defines each method the flag is about (:data:`DECLARED_ABOUT`): a subclass that
+        overrides ``passive`` (``mass``, ...) inherits no claim about it unless its own body
+        restates the flag. Static (class attributes only).
         """
-        return -jax.jacfwd(lambda v: self.passive(q, v))(jnp.zeros_like(q))
+        return declared(type(self), flag)
+
+    def affine_dynamics(self) -> bool:
+        """The agent dynamics are affine in ``(q, v, tau)`` as declared (``is_linear``, honoured only
+        by the class that defines every method of :data:`DYNAMICS`): the condition of
+        :func:`netpbc.linear.is_affine`'s fast paths. Static."""
+        return self.declares("is_linear")
+
+    def incremental_damping(self, q: jax.Array) -> jax.Array | None:
+        """A constant the model proves for its passive force, ``(n, n)`` symmetric positive
+        semi-definite: ``(f_p(q, v) - f_p(q, w))^T (v - w) <= -(v - w)^T D_inc (v - w)`` for all
+        ``q, v, w`` (an incrementally passive, monotone damper; e.g. ``0`` for any monotone
+        ``-c tanh(v / v0)``, ``c_min I`` for ``-c_min v - c tanh(v / v0)``). Default None (no claim).
+
+        Counts only where :meth:`declares` it (the class that overrides ``passive`` states it),
+        and only where ``D_inc`` is the same at every ``q`` (the certificates evaluate it once).
+        """
+        return None
+
+    def damping_matrix(self, q: jax.Array) -> jax.Array:
+        """The damping ``D (n, n)`` the certificates' rates add to ``K`` (N s/m or N m s/rad): only
+        what is proven. Zero without passive forces; for a passive force declared affine in ``v``
+        with a constant ``D`` (``passive_linear_damper``, or ``is_linear``), ``-d passive / d v``
+        (exact); otherwise the model's :meth:`incremental_damping` where it states one, MuJoCo's joint
+        dampers for an :class:`~netpbc.models.MJCFModel` (:func:`~netpbc.models.passive.known_damping`),
+        else zero (the rate without damping credit: a nonlinear damper's slope at ``v = 0`` proves
+        nothing about the closed loop away from it).
+        """
+        zero = jnp.zeros((self.dim, self.dim), q.dtype)
+        if not self.has_passive_forces():
+            return zero
+        if self.declares("passive_linear_damper") or self.affine_dynamics():
+            return -jax.jacfwd(lambda v: self.passive(q, v))(jnp.zeros_like(q))
+        if self.declares("incremental_damping"):
+            D = self.incremental_damping(q)
+            if D is not None:
+                return jnp.broadcast_to(jnp.asarray(D, q.dtype), zero.shape)
+        from .passive import known_damping
+
+        D = known_damping(self, q)
+        return zero if D is None else D
 
     def uncompensated_forces(self) -> tuple[str, ...]:
         """Forces the plant applies that are not in :meth:`passive` (so the laws cannot
@@ -205,6 +264,38 @@ class Model(eqx.Module):
             else:
                 parts.append(f"{name}=<{tuple(x.shape)}>")
         return f"{type(self).__name__}({', '.join(parts)})"
+
+
+#: the methods that make up an agent's dynamics (what ``is_linear`` is a claim about)
+DYNAMICS = ("mass", "coriolis", "coriolis_times", "gravity", "passive", "bias", "inverse_dynamics",
+            "forward_dynamics", "computed_torque_dynamics", "has_passive_forces", "plant_step")
+#: each declaration and the methods it is a claim about
+DECLARED_ABOUT = {"is_linear": DYNAMICS, "passive_linear_damper": ("passive", "has_passive_forces"),
+                  "incremental_damping": ("passive", "has_passive_forces")}
+
+
+def _owner(cls: type, name: str) -> type | None:
+    """The class of ``cls``'s MRO whose body defines ``name`` (None when none does)."""
+    return next((c for c in cls.__mro__ if name in c.__dict__), None)
+
+
+def declared(cls: type, flag: str) -> bool:
+    """:meth:`Model.declares` for a class: ``flag`` is set (a true class attribute, or a hook
+    method defined below :class:`Model`) by a class at or below every class that defines one of
+    the methods in ``DECLARED_ABOUT[flag]``."""
+    if flag not in DECLARED_ABOUT:
+        raise ValueError(f"unknown declaration {flag!r}; known: {sorted(DECLARED_ABOUT)}.")
+    holder = _owner(cls, flag)
+    if holder is None or holder is Model:
+        return False
+    value = holder.__dict__[flag]
+    if isinstance(value, bool) and not value:
+        return False
+    for name in DECLARED_ABOUT[flag]:
+        owner = _owner(cls, name)
+        if owner is not None and not issubclass(holder, owner):
+            return False
+    return True
 
 
 _SCALAR_CHOLESKY_MAX = 12  # above: rank-one updates on arrays (the scalar graph grows as n^3)
