@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -242,3 +243,27 @@ def test_arcak_on_two_rings_is_refused_naming_what_is_not_covered():
     with warnings.catch_warnings():  # Prop. 1 needs no connectivity and says nothing about it
         warnings.simplefilter("error")
         npc.Network(TWO_RINGS, npc.models.PointMass(MASSES), C.ArtificialSpring())
+
+
+def test_mjcf_joint_dampers_are_credited_and_fluid_forces_are_not():
+    """MuJoCo's ``qfrc_passive``: joint dampers are linear (credit ``diag(damping)``, equal to the
+    Jacobian of the passive force, on both backends); with fluid forces the MJX passive force is not
+    shown dissipative and nothing is credited."""
+    from pathlib import Path
+
+    from netpbc.models.passive import known_damping
+
+    xml = (Path(__file__).resolve().parent.parent / "examples" / "two_link_arm.xml").read_text()
+    xml = xml.replace('damping="0" armature="0"', 'damping="0.8" stiffness="2" springref="0.3" armature="0"')
+    q = jnp.array([0.1, 0.2])
+    for backend in ("tree", "mjx"):
+        model = npc.models.from_mjcf(xml, backend=backend)
+        jac = -np.asarray(jax.jacfwd(lambda v: model.passive(q, v))(jnp.zeros(2)))
+        np.testing.assert_allclose(np.asarray(model.damping_matrix(q)), 0.8 * np.eye(2), rtol=1e-15)
+        np.testing.assert_allclose(jac, 0.8 * np.eye(2), rtol=1e-12, atol=1e-15)
+    fluid = xml.replace("<option", '<option density="1.2"', 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = npc.models.from_mjcf(fluid, backend="mjx")
+    np.testing.assert_array_equal(np.asarray(model.damping_matrix(q)), 0.0)
+    assert known_damping(TanhDamped(), jnp.zeros(1)) is None  # not MuJoCo's passive force
