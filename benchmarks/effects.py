@@ -26,12 +26,12 @@ def cases(fx, E: int):
         ("Saturation(5)", (fx.Saturation(5.0),)),
         ("Switching (2 graphs)", (fx.Switching([0.0, 0.5], on),)),
         ("SampledData(5 ms)", (fx.SampledData(0.005),)),
-        ("MeasurementNoise (every step)", (fx.MeasurementNoise(1e-3, 1e-3),)),
+        ("MeasurementNoise (1 kHz sensor)", (fx.MeasurementNoise(1e-3, 1e-3, period=1e-3),)),
         ("Delay(20 ms)", (fx.Delay(0.02),)),
         ("Delay(20 +- 10 ms, 1 Hz)", (fx.Delay(0.02, amplitude=0.01, frequency=1.0),)),
         ("PacketLoss(0.2, 10 ms)", (fx.PacketLoss(0.2, 0.01),)),
         ("all six", (fx.Saturation(5.0), fx.Switching([0.0, 0.5], on), fx.SampledData(0.005),
-                     fx.MeasurementNoise(1e-3, 1e-3), fx.Delay(0.02), fx.PacketLoss(0.2, 0.01))),
+                     fx.MeasurementNoise(1e-3, 1e-3, period=1e-3), fx.Delay(0.02), fx.PacketLoss(0.2, 0.01))),
     ]
 
 

@@ -12,7 +12,7 @@ import os
 
 SINGLE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 #: the :class:`~netpbc.simulation.Trajectory` fields a share returns (joined by ``netpbc.executors``)
-FIELDS = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time")
+FIELDS = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time", "monitors")
 
 
 def init(x64: bool, single_thread: bool) -> None:
@@ -33,7 +33,9 @@ def simulate_share(net, q0, v0, z, args, kwargs) -> dict:
     from .simulation import simulate_with
 
     traj = simulate_with(Execution(cores_busy=True), net, q0, v0, *args, zeta0=z, **kwargs)
-    return {k: (None if getattr(traj, k) is None else np.asarray(getattr(traj, k))) for k in FIELDS}
+    as_np = lambda a: None if a is None else (  # noqa: E731
+        {k: np.asarray(v) for k, v in a.items()} if isinstance(a, dict) else np.asarray(a))
+    return {k: as_np(getattr(traj, k)) for k in FIELDS}
 
 
 def ping() -> int:

@@ -120,7 +120,10 @@ def join_trajectories(outs: list, B: int) -> Trajectory:
     cut to ``B`` samples."""
     join = lambda *xs: None if xs[0] is None else jnp.concatenate([jnp.asarray(x) for x in xs], axis=0)[:B]  # noqa: E731
     fields = {k: join(*(o[k] for o in outs)) for k in ("q", "v", "zeta", "tau", "storage", "status", "failure_time")}
-    return Trajectory(t=jnp.asarray(outs[0]["t"]), dt=jnp.asarray(outs[0]["dt"]), **fields)  # t, dt: every share's
+    mons = [o.get("monitors") for o in outs]
+    monitors = None if mons[0] is None else {k: join(*(m[k] for m in mons)) for k in mons[0]}
+    return Trajectory(t=jnp.asarray(outs[0]["t"]), dt=jnp.asarray(outs[0]["dt"]), monitors=monitors,  # t, dt: every share's
+                      **fields)
 
 
 def _share_fields(net, q, v, z, args, kwargs) -> dict:

@@ -139,8 +139,9 @@ def sub_batched(fn, x, size: int):
 
 @partial(jax.jit, static_argnames=("num_steps", "save_every", "sub_batch"))
 def trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int, save_every: int, sub_batch: int = 0):
-    """``simulate``'s rollout: ``(xs, taus (T, N, n, B), S (T, B), status (B,), tfail (B,))``
-    at the ``T = num_steps / save_every + 1`` saved points, NaN after a sample's failure.
+    """``simulate``'s rollout: ``(xs, taus (T, N, n, B), S (T, B), status (B,), tfail (B,), monitors)``
+    at the ``T = num_steps / save_every + 1`` saved points, NaN after a sample's failure;
+    ``monitors`` the stepper's per-step records ``{name: (B,)}`` or None.
     ``sub_batch > 0`` (static): the batch in sub-batches of that many samples (:func:`sub_batched`;
     only for a stepper that acts on each sample alone)."""
     _TRACES["rollout"] += 1
@@ -151,6 +152,7 @@ def _trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: in
     xT, tT, status, tfail, _, (xs, taus, Ss, sts), auxT = drive(
         stepper, net, x0, t0, dt, num_steps // save_every, save_every, partial(_save, net), with_aux=True)
     tauT = stepper.final_torque(net, auxT, tT, xT, dt)
+    monitors = None if auxT is None else stepper.monitors(auxT)
     ST = net.storage(tT, xT)
     cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
     xs = jax.tree_util.tree_map(cat, xs, xT)
@@ -158,7 +160,7 @@ def _trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: in
     # NaN after a failure: the frozen state is not a solution
     failed = sts != 0  # (T, B): status as it was when the point was saved
     nanify = lambda a: jnp.where(failed.reshape(failed.shape[:1] + (1,) * (a.ndim - 2) + failed.shape[1:]), jnp.nan, a)  # noqa: E731
-    return jax.tree_util.tree_map(nanify, xs), nanify(taus), jnp.where(failed, jnp.nan, Ss), status, tfail
+    return jax.tree_util.tree_map(nanify, xs), nanify(taus), jnp.where(failed, jnp.nan, Ss), status, tfail, monitors
 
 
 @partial(jax.jit, static_argnames=("num_steps", "save_every"))

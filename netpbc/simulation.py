@@ -67,6 +67,12 @@ class Trajectory(eqx.Module):
         status: ``(...,)`` int :class:`Status` codes (0 ok, 1 diverged, 2 non-finite).
         failure_time: ``(...,)`` time of the step that failed (s), ``inf`` when ok.
         dt: the step (s).
+        monitors: what happened between saved points, recorded at every step by the stepper
+            (:class:`~netpbc.effects.EffectRK4`), ``{name: (...,)}``, or None:
+            ``saturated_steps`` (steps on which the law asked more than a
+            :class:`~netpbc.effects.Saturation` limit), ``max_torque_ratio`` (the largest
+            ``tau / limit`` the law asked), ``messages``, ``messages_lost``
+            (:class:`~netpbc.effects.PacketLoss`).
     """
 
     t: jax.Array
@@ -78,6 +84,7 @@ class Trajectory(eqx.Module):
     status: jax.Array
     failure_time: jax.Array
     dt: jax.Array
+    monitors: dict | None = None
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -101,7 +108,8 @@ class Trajectory(eqx.Module):
             raise IndexError("this trajectory has no batch axes to index")
         pick = lambda x: None if x is None else x[idx]  # noqa: E731
         return Trajectory(self.t, pick(self.q), pick(self.v), pick(self.zeta), pick(self.tau),
-                          pick(self.storage), pick(self.status), pick(self.failure_time), self.dt)
+                          pick(self.storage), pick(self.status), pick(self.failure_time), self.dt,
+                          None if self.monitors is None else {k: pick(v) for k, v in self.monitors.items()})
 
 
 # ---------------------------------------------------------------------- public entry point
@@ -332,7 +340,7 @@ def simulate_with(execution: Execution, net: Network, q0: Any, v0: Any, t_final:
     _choice(check_memory, "check_memory")
     num_steps = _horizon(t_final, dt, num_steps, save_every)
     x0, batch = prepare_state(net, q0, v0, zeta0)
-    stepper = effects.configure(net, stepper, dt, key, int(x0.q.shape[-1]))
+    stepper = effects.configure(net, stepper, dt, key, int(x0.q.shape[-1]), num_steps)
     dtype = x0.q.dtype
     warn_float32_once(dtype, "simulate")
     _check_reference(net, t0)
@@ -340,8 +348,8 @@ def simulate_with(execution: Execution, net: Network, q0: Any, v0: Any, t_final:
                  jnp.dtype(dtype).itemsize, x0.zeta is not None, check_memory)
     dt_arr = jnp.asarray(dt, dtype=dtype)
     _check_step(net, stepper, x0, dt, check_dt)
-    xs, taus, Ss, status, tfail = run_trajectory(execution, stepper, net, x0, jnp.asarray(t0, dtype), dt_arr,
-                                                 num_steps, int(save_every))
+    xs, taus, Ss, status, tfail, mon = run_trajectory(execution, stepper, net, x0, jnp.asarray(t0, dtype), dt_arr,
+                                                      num_steps, int(save_every))
     T = num_steps // save_every + 1
     t = jnp.asarray(t0, dtype) + jnp.arange(T, dtype=dtype) * save_every * dt_arr
     return Trajectory(
@@ -354,4 +362,5 @@ def simulate_with(execution: Execution, net: Network, q0: Any, v0: Any, t_final:
         status=status.reshape(batch),
         failure_time=tfail.reshape(batch),
         dt=dt_arr,
+        monitors=None if mon is None else {k: a.reshape(batch) for k, a in mon.items()},
     )

@@ -212,6 +212,11 @@ class Stepper(eqx.Module):
         """The torque applied at the last saved point ``(t, x)`` (default: the law's, saturated)."""
         return net.applied_torque(t, x)
 
+    def monitors(self, aux) -> dict | None:
+        """What the stepper recorded at every step for the certificate, from its final ``aux``
+        (``{name: (B,)}``; :class:`netpbc.effects.EffectRK4`'s), or None."""
+        return None
+
     @property
     def name(self) -> str:
         return type(self).__name__

@@ -232,7 +232,7 @@ def test_noise_stationary_covariance_against_discrete_lyapunov():
 
 def test_key_determinism_and_independent_samples():
     net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.ArcakDiffusive(K=2.0, K_z=1.0),
-                      effects=(fx.MeasurementNoise(0.02, 0.02), fx.PacketLoss(0.3, 0.02)))
+                      effects=(fx.MeasurementNoise(0.02, 0.02, period=1e-2), fx.PacketLoss(0.3, 0.02)))
     q0 = np.broadcast_to(np.array([[1.0], [0.0], [-0.5]]), (3, 3, 1))
     v0 = np.zeros((3, 3, 1))
     run = lambda key: npc.simulate(net, q0, v0, t_final=0.4, dt=1e-2, key=key)  # noqa: E731
@@ -394,7 +394,7 @@ def test_tuning_cost_with_effects_has_the_finite_difference_gradient():
 
     net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.SlotineLiSync(),
                       effects=(fx.Saturation(3.0), fx.Delay(0.02, max_seconds=0.05, buffer_steps=12),
-                               fx.MeasurementNoise(0.01, 0.01, seed=1)))
+                               fx.MeasurementNoise(0.01, 0.01, period=1e-2, seed=1)))
     rng = np.random.default_rng(0)
     q0, v0 = rng.uniform(-1, 1, (4, 3, 1)), np.zeros((4, 3, 1))
     J = lambda K: tuning.cost(net.replace(K=K), q0, v0, t_final=1.0, dt=1e-2)  # noqa: E731

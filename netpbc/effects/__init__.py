@@ -73,7 +73,7 @@ def _check_period(value, dt, what: str) -> None:
                          f"(e.g. {max(m, 1) * h:g} s) or a dt that divides it.")
 
 
-def configure(net, stepper, dt, key, batch_size: int):
+def configure(net, stepper, dt, key, batch_size: int, num_steps: int | None = None):
     """The stepper a network with effects runs on, checked (a ValueError naming the effect and
     the fix for an unsupported combination), with one PRNG key per sample for the random ones.
 
@@ -97,6 +97,7 @@ def configure(net, stepper, dt, key, batch_size: int):
             raise ValueError(f"{which} keep a state between fixed steps (sample-and-hold, delay buffer, held "
                              f"messages) and need method='rk4'; {stepper.name} cannot carry it. Use method='rk4'.")
         return stepper  # field effects only (an adaptive solver reads a schedule at every evaluation)
+    _check_against_run(net, dt, num_steps)
     for e in level:
         val = getattr(e, "period", None)
         if val is not None:
@@ -117,6 +118,31 @@ def configure(net, stepper, dt, key, batch_size: int):
         # sample b's stream is fold_in(key, b): independent of the other samples and of the batch size
         keys = sample_keys(key, jnp.arange(batch_size))
     return EffectRK4(keys=keys, buffer_len=_buffer_len(net, dt))
+
+
+def _check_against_run(net, dt, num_steps) -> None:
+    """Refuse effect parameters that make the run meaningless (a ValueError naming the fix): a
+    delay as long as the horizon, a hold, sensor or message period longer than the run, a noisy
+    sensor without a sample rate."""
+    noise = find(net.effects, MeasurementNoise)
+    if noise is not None and noise.period is None and find(net.effects, SampledData) is None:
+        raise ValueError("MeasurementNoise needs the sensor's sample period: MeasurementNoise(q_std, v_std, "
+                         "period=0.001) (one draw per sensor sample, whatever dt), or a SampledData effect whose "
+                         "period it shares.")
+    loss = find(net.effects, PacketLoss)  # (p = 1, every message lost, is refused when it is built)
+    if num_steps is None or not is_concrete(dt):
+        return
+    T = float(num_steps) * float(dt)
+    delay = find(net.effects, Delay)
+    if delay is not None and is_concrete(delay.seconds) and float(np.min(np.asarray(delay.seconds))) >= T:
+        raise ValueError(f"Delay({float(np.min(np.asarray(delay.seconds))):g} s) on a {T:g} s run: no message sent "
+                         "during the run arrives, so the neighbours never update; shorten the delay or lengthen "
+                         "t_final.")
+    for e in (find(net.effects, SampledData), noise, loss):
+        p = None if e is None else e.period
+        if p is not None and is_concrete(p) and float(p) > T:
+            raise ValueError(f"{e.name}.period = {float(p):g} s is longer than the run ({T:g} s): the law (or the "
+                             "messages) would update once; shorten the period or lengthen t_final.")
 
 
 def _buffer_len(net, dt) -> int:

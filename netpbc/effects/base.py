@@ -126,6 +126,10 @@ class Saturation(Effect):
 
     low: Any = None
     high: Any = None
+    # on fixed-step RK4 it runs on EffectRK4, whose carry records at every step whether it acted
+    # (Trajectory.monitors); an adaptive solver applies it in the field, unrecorded
+    stepper_level: ClassVar[bool] = True
+    carried: ClassVar[bool] = False
 
     def __init__(self, limit=None, low=None, high=None):
         if limit is not None and (low is not None or high is not None):
@@ -158,6 +162,15 @@ class Saturation(Effect):
 
     def torque(self, t, q, v, tau):
         return self.apply(tau)
+
+    def excess(self, tau: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """For the law's own torque ``tau (N, n, B)``: ``(outside (B,), ratio (B,))``, whether any dof
+        asks beyond the limits, and the largest ``tau / high`` or ``tau / low`` (1: at a limit)."""
+        lo, hi = node_value(self.low), node_value(self.high)
+        outside = ((tau > hi) | (tau < lo)).reshape(-1, tau.shape[-1]).any(0)
+        r = jnp.maximum(jnp.where(hi > 0, tau / jnp.where(hi > 0, hi, 1.0), 0.0),
+                        jnp.where(lo < 0, tau / jnp.where(lo < 0, lo, -1.0), 0.0))
+        return outside, jnp.where(jnp.isinf(r), 0.0, r).reshape(-1, tau.shape[-1]).max(0)
 
 
 def actuator_limits(model) -> tuple[np.ndarray, np.ndarray]:
@@ -206,18 +219,28 @@ class SampledData(Effect):
 
 
 class MeasurementNoise(Effect):
-    """White Gaussian noise on what the law measures: ``q + q_std w_q``, ``v + v_std w_v`` drawn
-    at every sample instant (each agent, dof and sample independently) and held over the sample
-    period (the :class:`SampledData` period, else ``period``, else one step ``dt``).
+    """A noisy sensor: what the law measures is ``q + q_std w_q``, ``v + v_std w_v``, one
+    independent Gaussian draw per agent, dof and sample at every sensor sample, held until the
+    next one. The law runs at the sensor's samples (its torque held in between), and the
+    neighbours receive the same measured values (through :class:`Delay` and :class:`PacketLoss`
+    too), so every value a law reads from a sensor carries that sensor's noise.
+
+    The sample period is the sensor's, never the integrator's: the statistics of the closed
+    loop do not change with ``dt`` (a ``dt`` must divide the period), and with the same key the
+    draws at a given sample instant are the same whatever ``dt``.
 
     Args:
-        q_std, v_std: standard deviations (rad or m, rad/s or m/s): scalar, ``(n,)``, ``(N,)``, ``(N, n)``.
-        period: sample period (s) when the network has no :class:`SampledData`; default ``dt``.
+        q_std, v_std: per-sample standard deviations (rad or m, rad/s or m/s): scalar, ``(n,)``,
+            ``(N,)``, ``(N, n)``.
+        period: the sensor's sample period (s). Required unless the network has
+            :class:`SampledData`, whose period it then shares.
         seed: the stream used when ``simulate`` gets no ``key`` (static: a new seed recompiles;
             lets rollouts without a key argument, such as tuning's cost, draw common random numbers).
+        q_density, v_density: the noise as a density instead (rad/sqrt(Hz) or m/sqrt(Hz), ...):
+            ``std = density / sqrt(period)``, the per-sample deviation of a white noise of that
+            density averaged over one sample (needs ``period``).
 
-    Neighbour values received through :class:`Delay` or :class:`PacketLoss` are the sent
-    (noise-free) states. Random: ``simulate(..., key=...)``.
+    Random: ``simulate(..., key=...)``.
     """
 
     q_std: jax.Array
@@ -228,10 +251,18 @@ class MeasurementNoise(Effect):
     carried: ClassVar[bool] = True
     random: ClassVar[bool] = True
 
-    def __init__(self, q_std=0.0, v_std=0.0, period=None, seed=None):
-        self.q_std = _nonneg(q_std, "q_std")
-        self.v_std = _nonneg(v_std, "v_std")
+    def __init__(self, q_std=0.0, v_std=0.0, period=None, seed=None, *, q_density=None, v_density=None):
         self.period = None if period is None else SampledData(period).period
+        if (q_density is not None or v_density is not None) and self.period is None:
+            raise ValueError("MeasurementNoise: a noise density needs the sensor's period= (s): "
+                             "std = density / sqrt(period).")
+        for name, std, dens in (("q", q_std, q_density), ("v", v_std, v_density)):
+            if dens is not None and np.any(np.asarray(std) != 0):
+                raise ValueError(f"MeasurementNoise: pass {name}_std or {name}_density, not both.")
+        self.q_std = (_nonneg(q_std, "q_std") if q_density is None
+                      else _nonneg(q_density, "q_density") / jnp.sqrt(self.period))
+        self.v_std = (_nonneg(v_std, "v_std") if v_density is None
+                      else _nonneg(v_density, "v_density") / jnp.sqrt(self.period))
         self.seed = _seed(seed)
 
     def resolve(self, graph, model):
@@ -260,6 +291,7 @@ class Delay(Effect):
             recompiles); default ``max(seconds + amplitude)`` at construction.
         buffer_steps: the buffer's length in steps (static); default
             ``ceil(max_seconds / dt) + 2`` from a concrete ``dt``. Give it when ``dt`` is traced.
+        history: the past before ``t0``: ``"rest"``, ``"hold"`` or a function (above; static).
     """
 
     seconds: jax.Array
@@ -267,10 +299,14 @@ class Delay(Effect):
     frequency: jax.Array
     max_seconds: float = eqx.field(static=True)
     buffer_steps: int | None = eqx.field(static=True, default=None)
+    history: Any = eqx.field(static=True, default="rest")
     stepper_level: ClassVar[bool] = True
     carried: ClassVar[bool] = True
 
-    def __init__(self, seconds, amplitude=0.0, frequency=0.0, max_seconds=None, buffer_steps=None):
+    def __init__(self, seconds, amplitude=0.0, frequency=0.0, max_seconds=None, buffer_steps=None, history="rest"):
+        if not (history in ("rest", "hold") or callable(history)):
+            raise ValueError(f"Delay: history must be 'rest', 'hold' or a function t -> (q, v), got {history!r}.")
+        self.history = history
         if buffer_steps is not None and (isinstance(buffer_steps, bool) or not isinstance(buffer_steps, (int, np.integer))
                                          or buffer_steps < 2):
             raise ValueError(f"Delay: buffer_steps must be an integer >= 2, got {buffer_steps!r}.")
@@ -344,8 +380,12 @@ class PacketLoss(Effect):
 class Switching(Effect):
     """Edges on and off over time: edge ``k`` has weight ``on[j, k]`` from ``times[j]`` until the
     next switch (``on[0]`` before ``times[0]``); the weight multiplies the edge's terms in both
-    directions (``B^T x`` and ``B y``), so an edge that is off carries nothing and its edge
-    state stays frozen. With ``method="rk4"`` the weights are read at each step's start and held
+    directions (``B^T x`` and ``B y``), so an edge that is off carries nothing. Its edge state
+    then evolves by the law's own dynamics with the edge's input removed: Arcak's ``z`` (whose
+    rate is the gated ``B^T v``) stays frozen while the agents move, so after the edge returns
+    ``z`` no longer equals ``B^T q`` and the relative positions settle at an offset from ``z_d``
+    (the formation is lost; the certificate says so); Prop. 1's spring state ``zeta`` keeps its
+    own ``-grad P`` term and moves. With ``method="rk4"`` the weights are read at each step's start and held
     over the step (exact for switch times on the step grid; others act from the next step); an
     adaptive solver reads them at every evaluation.
 

@@ -34,7 +34,11 @@ def _saturated(net, traj, B: int) -> np.ndarray:
     tol = 1e-9 * np.maximum(np.abs(hi - lo), 1.0)
     with np.errstate(invalid="ignore"):
         hit = (tau <= lo + tol) | (tau >= hi - tol)
-    return hit.reshape(B, -1).any(axis=1)
+    hit = hit.reshape(B, -1).any(axis=1)
+    mon = getattr(traj, "monitors", None) or {}
+    if "saturated_steps" in mon:  # recorded at every step inside the rollout, between saved points too
+        hit = hit | (np.asarray(mon["saturated_steps"]).reshape(B) > 0)
+    return hit
 
 
 def _graph_dependent_storage(net, traj, B: int, rtol: float) -> np.ndarray:
@@ -72,7 +76,7 @@ def review(net, traj, S, elapsed, ok, mismatch, rate_residual, rate_rtol, rtol, 
     B = S.shape[1]
     covered = np.ones(B, bool)
     notes = []
-    carried = [e.name for e in net.effects if e.stepper_level and not isinstance(e, Switching)]
+    carried = [e.name for e in net.effects if e.carried]
     if carried:
         covered[:] = False
         notes.append(f"{', '.join(carried)}: the law acts on held, noisy, old or missing values, which the theorems do "

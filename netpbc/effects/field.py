@@ -137,8 +137,9 @@ def _actuate(net, t, q, v, tau, a=None):
     return tau_s, a
 
 
-def law_output(net, t, x, views=None, gate=None):
-    """The applied torque ``(N, n, B)`` (saturated) and ``dzeta/dt`` of the law at ``(t, x)``."""
+def law_output(net, t, x, views=None, gate=None, asked: bool = False):
+    """The applied torque ``(N, n, B)`` (after every effect on the actuators) and ``dzeta/dt`` of
+    the law at ``(t, x)``; with ``asked``, also the law's own torque before them (the monitors)."""
     ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
         lnet = law_network(net, t, gate)
@@ -146,7 +147,8 @@ def law_output(net, t, x, views=None, gate=None):
     else:
         a_r, w, f, zeta_dot = ct
         tau = reference_torque(net, x.q, x.v, a_r, w) + f
-    return _actuate(net, t, x.q, x.v, tau)[0], zeta_dot
+    applied = _actuate(net, t, x.q, x.v, tau)[0]
+    return (applied, zeta_dot, tau) if asked else (applied, zeta_dot)
 
 
 def vector_field(net, t, x, views=None, held=None, gate=None):
