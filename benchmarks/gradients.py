@@ -82,7 +82,7 @@ def compiled_memory(net, q0, v0, t_final, dt, se, tau0):
     import jax.numpy as jnp
 
     from tuning.objectives import _forward, flatten_batch, horizon_steps
-    from tuning.tuner import _value_and_grad
+    from tuning.compiled import _value_and_grad
 
     num_steps = horizon_steps(t_final, dt)
     q, v, z = flatten_batch(net, q0, v0, None)

@@ -10,8 +10,8 @@ Baselines, each given the same budget of forward rollouts of the training batch 
 * Optuna's ``TPESampler`` and ``CmaEsSampler`` (one trial per rollout, ``suggest_float(log=True)``).
 
 The gradient tuner is ``tuning.tune`` three times: with its default optimiser (iRprop-), with
-``optimizer="lbfgs"``, and with ``optimizer="lbfgs"`` after a warm-up (``warmup_steps=20`` on
-``warmup_horizon`` = a quarter of the horizon's steps, ``--warmup``: the horizon continuation, one setting
+``optimizer="lbfgs"``, and with ``optimizer="lbfgs"`` after a warm-up (``Warmup(steps=20)`` on
+``Warmup(horizon=...)`` = a quarter of the horizon's steps, ``--warmup``: the horizon continuation, one setting
 for every problem), all from the file's gains, upper bounds as above and no lower bound (the
 parametrisation keeps gains positive). A step (one ``value_and_grad`` rollout) is charged its
 measured cost in forward rollouts (the larger of the wall and CPU ratios), a warm-up step its own
@@ -60,7 +60,7 @@ import numpy as np  # noqa: E402
 import _bench as bench  # noqa: E402
 
 NAME = "tuning_baselines"
-WARMUP = (4, 20, 0)  # tune(warmup_horizon=, warmup_steps=, warmup_batch=): (1/4 of the horizon, 20 steps, 0: the whole batch), one setting for every problem
+WARMUP = (4, 20, 0)  # tune(warmup=Warmup(horizon, steps, batch)): (1/4 of the horizon, 20 steps, 0: the whole batch), one setting for every problem
 GRADIENT = {"gradient (tune, iRprop-)": {}, "gradient (tune, L-BFGS)": {"optimizer": "lbfgs"},
             "gradient (tune, L-BFGS, warm-up)": {"optimizer": "lbfgs", "warmup_steps": WARMUP[1]}}  # label -> tune(...)
 TOL = 1e-3  # the shared-gain tables' extra column only: "reached" = within 0.1% of the baseline's best
@@ -127,7 +127,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
 
     import tuning
     from tuning.objectives import _forward, flatten_batch, horizon_steps
-    from tuning.tuner import _value_and_grad, use_forward
+    from tuning.compiled import _value_and_grad, use_forward
 
     net, shape, (q0, v0), (qh, vh) = problem(name, quick, per_agent, draw=seed, batch=batch)
     c = net.controller
@@ -197,7 +197,7 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
     runs = {}
 
     # ---- gradient tuner: the default (iRprop-), L-BFGS with its backtracking line search, and L-BFGS after a
-    # warm-up on 1/WARMUP[0] of the horizon (tune(warmup_steps=WARMUP[1]): each warm-up step charged its own measured cost)
+    # warm-up on 1/WARMUP[0] of the horizon (tune(warmup=Warmup(steps=WARMUP[1])): each warm-up step charged its own measured cost)
     def hist_xs(h):
         return np.log(np.stack([flat({k: h.gains[k][i] for k in params}) for i in range(len(h))]))
 
@@ -206,9 +206,10 @@ def run_problem(name: str, budget: int, quick: bool, per_agent: bool = False, se
         spent_w = (nw + 1) * ratio_w if nw else 0.0  # the warm-up's row 0 and its steps
         n_steps = max(1, int((budget - spent_w) // ratio) - 1)
         t0 = time.time()
-        res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False, refine=False, tau0=tau0,
+        res = tuning.tune(net, q0, v0, params=params, **shape, steps=n_steps, progress=False,
+                          rollout=tuning.Rollout(tau0=tau0, refine=False), optimizer=kw.get("optimizer"),
                           bounds={k: (None, np.exp(hi[cuts[i]:cuts[i + 1]]).reshape(shapes[k])) for i, k in enumerate(params)},
-                          **kw, **({"warmup_horizon": warm_T, "warmup_batch": WARMUP[2] or None} if nw else {}))
+                          warmup=tuning.Warmup(warm_T, nw, batch=WARMUP[2] or None) if nw else None)
         h = res.history
         fs = np.where(h.accepted, h.cost, np.inf)
         if nw:  # the warm-up's costs are on another horizon: its rows are charged but hold no incumbent here
@@ -351,13 +352,13 @@ def per_agent_note(results) -> str:
     if any(r["first_incumbent"].get(WARM) for r in results):
         first = [r["first_incumbent"][WARM] for r in results]
         parts.append(
-            f"The warm-up (`tune(warmup_horizon=T/{WARMUP[0]}, warmup_steps={WARMUP[1]})`), which was there to reach "
+            f"The warm-up (`tune(warmup=Warmup(horizon=T/{WARMUP[0]}, steps={WARMUP[1]}))`), which was there to reach "
             f"that corner sooner, is kept as the third configuration; its first incumbent on the full horizon comes at "
             f"{min(first):.0f}-{max(first):.0f} rollouts (compare the plain tuners' fractions above).")
     parts.append(
         "Not used: without the rollout's `jax.checkpoint` per step reverse mode is slower on this CPU (measured "
         "2026-12-17: value_and_grad 4.9 instead of 4.2 forward rollouts on the arm ring, 3.8 instead of 3.0 on "
-        "Arcak), and a 16-point start design (`tune(starts=16)`) is a lottery in 12-18 dimensions (docs/TUNING.md).")
+        "Arcak), and a 16-point start design (`tune(multistart=Multistart(16))`) is a lottery in 12-18 dimensions (docs/TUNING.md).")
     return " ".join(parts)
 
 
@@ -496,8 +497,8 @@ def main(argv=None) -> int:
                   f"at the file's value: 3 x 6 = 18 parameters (Arcak: 12). The point masses are unequal "
                   f"({', '.join(f'{m:g}' for m in UNEQUAL_MASSES)} kg), so the per-agent optima differ; the arms "
                   "are the six unequal arms of `examples/arms_ring.toml`. No tolerance: 'reached' means <= the "
-                  f"baseline's best. *L-BFGS, warm-up* is `tune(optimizer=\"lbfgs\", warmup_horizon=T/{WARMUP[0]}, "
-                  f"warmup_steps={WARMUP[1]})`: {WARMUP[1]} steps on 1/{WARMUP[0]} of the horizon's steps first, each "
+                  f"baseline's best. *L-BFGS, warm-up* is `tune(optimizer=\"lbfgs\", warmup=Warmup(horizon=T/{WARMUP[0]}, "
+                  f"steps={WARMUP[1]}))`: {WARMUP[1]} steps on 1/{WARMUP[0]} of the horizon's steps first, each "
                   "charged its measured cost ('a warm-up step' in each heading), then L-BFGS on T from their best "
                   "gains; the same setting on every problem.", ""]
         for r in results["per-agent"]:

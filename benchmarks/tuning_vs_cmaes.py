@@ -133,7 +133,7 @@ def run_problem(name, net, sc, args):
 
     import tuning
     from tuning.objectives import _forward, flatten_batch, horizon_steps
-    from tuning.tuner import _value_and_grad
+    from tuning.compiled import _value_and_grad
 
     c = net.controller
     params = tuple(c.gains)
@@ -193,8 +193,9 @@ def run_problem(name, net, sc, args):
     n_steps = max(1, int(budget // ratio) - 1)  # + the initial evaluation
     bounds = {k: (None, unflat(hi)[k]) for k in params}
     t0 = time.time()
-    res = tuning.tune(net, q0, v0, params=params, t_final=args.t_final, dt=args.dt, steps=n_steps, learning_rate=args.lr,
-                      bounds=bounds, progress=False, refine=False, tau0=tau0)
+    res = tuning.tune(net, q0, v0, params=params, t_final=args.t_final, dt=args.dt, steps=n_steps,
+                      optimizer=tuning.Optimizer(learning_rate=args.lr), bounds=bounds, progress=False,
+                      rollout=tuning.Rollout(tau0=tau0, refine=False))
     walls["gradient (tune)"] = time.time() - t0
     h = res.history
     hx = np.stack([np.concatenate([np.log(np.ravel(h.gains[k][i])) for k in params]) for i in range(len(h))])

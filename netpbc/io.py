@@ -13,7 +13,8 @@ a plain numeric or string array, so ``np.load(path, allow_pickle=False)`` reads 
     <law>/status                (...,) 0 ok, 1 diverged, 2 non-finite
     <law>/failure_time, <law>/dt
     <law>/certificate/<field>   each array of the law's :class:`~netpbc.certify.Certificate`
-    tuning/...                  a :class:`tuning.TuneResult`: history, gains, initial gains, bounds
+    tuning/...                  a tuning result (``tuning.TuneResult.save``, which writes through
+                                :func:`write_npz`): history, gains, initial gains, bounds
 
 The header: ``format`` (``"netpbc-result"``), ``version``, ``netpbc_version``, ``kind``
 (``"trajectory"``, ``"tuning"`` or ``"sweep"``), ``created`` (UTC), ``scenario`` (``{"text": the
@@ -95,6 +96,19 @@ def scenario_header(scenario) -> dict | None:
     return {"text": text, "path": str(path.resolve())}
 
 
+def as_scenario(scenario):
+    """A :class:`~netpbc.scenario.Scenario`: ``scenario`` itself, or the one read from its file (None: None)."""
+    if scenario is None:
+        return None
+    from .scenario import Scenario
+
+    if isinstance(scenario, Scenario):
+        return scenario
+    from .scenario import load as load_scenario
+
+    return load_scenario(scenario)
+
+
 def law_header(net) -> dict:
     """The law of a network: class, gains (nested lists) and options."""
     c = net.controller
@@ -131,7 +145,14 @@ def simulation_header(scenario=None, **overrides: Any) -> dict:
 
 
 # ---------------------------------------------------------------------- writing
-def _write_npz(path: Path, header: dict, arrays: dict[str, np.ndarray]) -> Path:
+def write_npz(path: str | Path, header: dict, arrays: Mapping[str, Any]) -> Path:
+    """Write ``header`` (JSON-able; numpy values become lists) and plain ``arrays`` to ``path`` atomically.
+
+    The primitive every ``.npz`` result goes through (:func:`save`, ``tuning.TuneResult.save``):
+    ``header`` needs a ``"kind"``; ``format``, ``version``, ``netpbc_version``, ``created``,
+    ``shapes`` and ``dtypes`` are added. Object arrays are refused (nothing is pickled).
+    :func:`load` reads the file back (``Saved.header``, ``Saved.arrays``).
+    """
     import os
 
     path = Path(path)
@@ -187,13 +208,7 @@ def save(path: str | Path, trajectories, certificates: Mapping | None = None, sc
     Returns:
         ``path``.
     """
-    from .scenario import Scenario
-
-    sc = scenario if isinstance(scenario, Scenario) else None
-    if scenario is not None and sc is None:
-        from .scenario import load as load_scenario
-
-        sc = load_scenario(scenario)
+    sc = as_scenario(scenario)
     if not isinstance(trajectories, Mapping):
         name = law or (next(iter(sc.laws)) if sc is not None else "run")
         trajectories = {name: trajectories}
@@ -227,62 +242,7 @@ def save(path: str | Path, trajectories, certificates: Mapping | None = None, sc
               "trajectories": list(trajectories), "certificates": cert_head,
               "simulation": simulation_header(sc, **dict(simulation or {})),
               "units": units(model) if model is not None else {}}
-    return _write_npz(Path(path), header, arrays)
-
-
-def _tuning_arrays(result, pre: str = "tuning/") -> dict[str, np.ndarray]:
-    """The arrays of a :class:`tuning.TuneResult` under ``pre`` (its warm-up's under ``pre + "warmup/"``)."""
-    h = result.history
-    arrays = {f"{pre}history/step": h.step, f"{pre}history/cost": h.cost, f"{pre}history/grad_norm": h.grad_norm,
-              f"{pre}history/accepted": h.accepted, f"{pre}history/scale": h.scale}
-    for k, v in h.gains.items():
-        arrays[f"{pre}history/gains/{k}"] = v
-    for k in result.gains:
-        arrays[f"{pre}gains/{k}"] = np.asarray(result.gains[k])
-        arrays[f"{pre}initial_gains/{k}"] = np.asarray(result.initial_gains[k])
-        arrays[f"{pre}bounds_low/{k}"] = np.asarray(result.bounds[k][0])
-        arrays[f"{pre}bounds_high/{k}"] = np.asarray(result.bounds[k][1])
-    starts = getattr(result, "starts", None)
-    if starts is not None:
-        arrays[f"{pre}starts/cost"] = np.asarray(starts["cost"])
-        arrays[f"{pre}starts/best"] = np.asarray(starts["best"])
-        for k, v in starts["gains"].items():
-            arrays[f"{pre}starts/gains/{k}"] = np.asarray(v)
-    if getattr(result, "warmup", None) is not None:
-        arrays.update(_tuning_arrays(result.warmup, pre + "warmup/"))
-    return arrays
-
-
-def _tuning_meta(result, law) -> dict:
-    meta = {"initial_cost": result.initial_cost, "final_cost": result.final_cost,
-            "heldout_initial_cost": result.heldout_initial_cost, "heldout_final_cost": result.heldout_final_cost,
-            "refinement": result.refinement, "refinement_ok": result.refinement_ok, "tau0": result.tau0,
-            "stop_reason": result.stop_reason, "message": result.message, "options": result.options,
-            "gain_names": list(result.gains), "law": law, "robust": getattr(result, "robust", None)}
-    if getattr(result, "warmup", None) is not None:
-        meta["warmup"] = _tuning_meta(result.warmup, law)
-    return meta
-
-
-def save_tuning(path: str | Path, result, scenario=None, law: str | None = None) -> Path:
-    """Write a :class:`tuning.TuneResult` to ``path`` (``.npz``): gains, initial gains, bounds,
-    history and the start design as arrays; costs, options and messages in the header; the
-    warm-up's result (``result.warmup``) the same way under ``tuning/warmup/``; the tuned network
-    as the scenario's law (``law``) with the tuned gains (plain numbers, no pickle)."""
-    arrays = _tuning_arrays(result)
-    from .scenario import Scenario
-
-    sc = scenario if isinstance(scenario, Scenario) or scenario is None else None
-    if scenario is not None and sc is None:
-        from .scenario import load as load_scenario
-
-        sc = load_scenario(scenario)
-    if law is None and sc is not None:
-        found = [k for k, c in sc.laws.items() if type(c) is type(result.network.controller)]
-        law = found[0] if found else None
-    header = {"kind": "tuning", "scenario": scenario_header(sc), "laws": {law or "tuned": law_header(result.network)},
-              "tuning": _tuning_meta(result, law), "units": units(result.network.model)}
-    return _write_npz(Path(path), header, arrays)
+    return write_npz(Path(path), header, arrays)
 
 
 def save_sweep(path: str | Path, df, scenario=None, laws: Mapping | None = None) -> Path:
@@ -293,13 +253,7 @@ def save_sweep(path: str | Path, df, scenario=None, laws: Mapping | None = None)
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from .scenario import Scenario
-
-    sc = scenario if isinstance(scenario, Scenario) or scenario is None else None
-    if scenario is not None and sc is None:
-        from .scenario import load as load_scenario
-
-        sc = load_scenario(scenario)
+    sc = as_scenario(scenario)
     nets = dict(laws or {})
     if sc is not None and not nets:
         nets = sc.networks()
@@ -403,38 +357,6 @@ class Saved:
         opts.update(overrides)
         return simulate(self.network(law), np.asarray(tr.q)[..., 0, :, :], np.asarray(tr.v)[..., 0, :, :], **opts)
 
-    def tuning(self, net=None):
-        """The :class:`tuning.TuneResult` of a tuning file; its network is :meth:`network` (or
-        ``net`` with the tuned gains)."""
-        if self.kind != "tuning":
-            raise ValueError(f"{self.path} is a {self.kind} result, not a tuning result.")
-        net = self.network() if net is None else net
-        return _tuning_from(self.header["tuning"], self.arrays, "tuning/", net)
-
-
-def _tuning_from(meta: dict, a: dict, pre: str, net):
-    """The :class:`tuning.TuneResult` stored under ``pre`` (:func:`_tuning_arrays`), ``net`` given the tuned gains."""
-    from tuning.tuner import History, TuneResult
-
-    names = meta["gain_names"]
-    gains = {k: a[f"{pre}gains/{k}"] for k in names}
-    hist = History(a[f"{pre}history/step"], a[f"{pre}history/cost"], a[f"{pre}history/grad_norm"],
-                   a[f"{pre}history/accepted"], a[f"{pre}history/scale"], {k: a[f"{pre}history/gains/{k}"] for k in names})
-    starts = None
-    if f"{pre}starts/cost" in a:
-        starts = {"cost": a[f"{pre}starts/cost"], "best": int(a[f"{pre}starts/best"]),
-                  "gains": {k: a[f"{pre}starts/gains/{k}"] for k in names}}
-    warmup = _tuning_from(meta["warmup"], a, pre + "warmup/", net) if "warmup" in meta else None
-    return TuneResult(
-        network=net.replace(**gains), gains=gains, initial_gains={k: a[f"{pre}initial_gains/{k}"] for k in names},
-        history=hist, initial_cost=meta["initial_cost"], final_cost=meta["final_cost"],
-        heldout_initial_cost=meta["heldout_initial_cost"], heldout_final_cost=meta["heldout_final_cost"],
-        refinement=meta["refinement"], refinement_ok=meta["refinement_ok"], tau0=meta["tau0"],
-        bounds={k: (a[f"{pre}bounds_low/{k}"], a[f"{pre}bounds_high/{k}"]) for k in names},
-        stop_reason=meta["stop_reason"], message=meta["message"], options=meta["options"],
-        robust=meta.get("robust"), starts=starts, warmup=warmup,
-    )
-
 
 def _read_npz(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     try:
@@ -466,7 +388,8 @@ def _read_npz(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
 
 
 def load(path: str | Path) -> Saved:
-    """Read a result written by :func:`save`, :func:`save_tuning` (``.npz``) or :func:`save_sweep`
+    """Read a result written by :func:`save`, :func:`write_npz` (``.npz``; a tuning result's
+    ``tuning.TuneResult.save``, which ``tuning.load`` turns back into a result) or :func:`save_sweep`
     (``.parquet``). Never unpickles.
 
     Raises:

@@ -34,6 +34,6 @@ def test_site_builds_strict(tmp_path):
     api = (site / "api" / "core" / "index.html").read_text()
     assert "Simulate the closed loop from a batch of initial conditions in one jitted call." in api
     io_page = (site / "api" / "io" / "index.html").read_text()
-    for name in ("save_sweep", "save_tuning", "ResultFormatError", "rerun"):
+    for name in ("save_sweep", "write_npz", "ResultFormatError", "rerun"):
         assert name in io_page, name
     assert "def " not in (site / "api" / "controllers" / "index.html").read_text()[:200]

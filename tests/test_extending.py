@@ -63,7 +63,7 @@ def test_fifth_law_tunes_and_sweeps():
     rng = np.random.default_rng(1)
     q0, v0 = QD + rng.uniform(-1, 1, (4, N, 1)), rng.uniform(-0.5, 0.5, (4, N, 1))
     res = tuning.tune(net, q0, v0, params=("Pi", "Gamma"), t_final=1.0, dt=1e-2, steps=3, progress=False,
-                      refine=False)
+                      rollout=tuning.Rollout(refine=False))
     assert res.final_cost <= res.initial_cost and set(res.gains) == {"Pi", "Gamma"}
     assert res.tau0 > 0  # from PassiveOutputSync.reference_gains
     samples = npc.sampling.product(npc.sampling.grid(Gamma=[1.0, 4.0]), npc.sampling.initial_conditions(net, num=3, seed=2))

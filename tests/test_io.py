@@ -87,7 +87,7 @@ def test_save_several_laws_with_settings_and_rerun(tmp_path):
 
 def test_tuning_result_round_trip_without_pickle(tmp_path):
     from tuning import load
-    from tuning.tuner import History, TuneResult
+    from tuning import History, TuneResult
 
     sc = load_scenario(EXAMPLES / "paper_section5.toml")
     net = sc.network("artificial_spring")

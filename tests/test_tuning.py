@@ -10,6 +10,7 @@ which compile those rollouts anyway; Cor. 1 and Arcak's law are checked on a sma
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -24,7 +25,7 @@ import tuning
 from netpbc.controllers import LAWS
 from netpbc.scenario import ScenarioError
 from netpbc.scenario import load as load_scenario
-from tuning import cost, load, tune
+from tuning import Bounds, Checkpoint, Multistart, Optimizer, Rollout, Warmup, cost, load, tune
 from tuning.bounds import default_upper, fastest_rate_estimate, gain_to_theta, theta_to_gain, theta_to_gain_np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -49,14 +50,16 @@ def paper(**kw):
 # other Prop. 1 tests, which reuse the same compiled rollouts, follow the first.
 
 # ---------------------------------------------------------------------- helpers: gradient checks
-def _interrupted_run(net, q0, v0, step, **kw):
-    """``tune(..., callback=...)`` stopped by Ctrl-C once step ``step`` is done (its checkpoint is left behind)."""
+def _interrupted_run(net, q0, v0, step, optimizer=None, **kw):
+    """``tune(..., optimizer=Optimizer(callback=...))`` stopped by Ctrl-C once step ``step`` is done (its
+    checkpoint is left behind)."""
     def interrupt(info):
         if info["step"] == step:
             raise KeyboardInterrupt
 
+    opt = optimizer if isinstance(optimizer, Optimizer) else Optimizer(optimizer)
     with pytest.raises(KeyboardInterrupt):
-        tune(net, q0, v0, callback=interrupt, **kw)
+        tune(net, q0, v0, optimizer=dataclasses.replace(opt, callback=interrupt), **kw)
 
 
 def _random_log_gains(net, rng, k=10):
@@ -242,7 +245,7 @@ def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
     same 8 steps to 0.5%: both near the interior minimum), every iterate inside its box, and an
     interrupted run resumes bit-identically."""
     net = SC.network("artificial_spring")
-    kw = paper(steps=8, refine=False, optimizer="lbfgs")
+    kw = paper(steps=8, rollout=Rollout(refine=False), optimizer="lbfgs")
     ref = tune(net, QP, VP, **kw)
     rprop = tune(net, QP, VP, **dict(kw, optimizer=None))
     assert ref.final_cost < 0.7 * ref.initial_cost, (ref.initial_cost, ref.final_cost)
@@ -252,7 +255,7 @@ def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
         assert np.all(ref.history.gains[k] > lo) and np.all(ref.history.gains[k] <= hi)
     path = tmp_path / "lbfgs.ckpt.npz"
 
-    _interrupted_run(net, QP, VP, 5, checkpoint=path, checkpoint_every=2, **kw)
+    _interrupted_run(net, QP, VP, 5, checkpoint=Checkpoint(path, every=2), **kw)
     res = tune(net, QP, VP, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 5
     assert np.array_equal(res.history.cost, ref.history.cost)
@@ -268,7 +271,7 @@ def test_forward_and_reverse_mode_gradients_agree_and_auto_picks_by_size():
     """grad_mode: forward mode (jax.jacfwd, what "auto" uses for <= 4 scalar gains: cheaper to
     compile) and reverse mode give the same gradient to round-off; per-agent gains (6 x 3) go to
     reverse mode under "auto"; an unknown mode is refused before any rollout."""
-    from tuning.tuner import use_forward
+    from tuning.compiled import use_forward
 
     net = SC.network("slotine_li_sync")
     kw = dict(SMALL, effort_weight=0.05, tau0=10.0)
@@ -281,17 +284,17 @@ def test_forward_and_reverse_mode_gradients_agree_and_auto_picks_by_size():
     assert use_forward("auto", gains)
     assert not use_forward("auto", {k: np.full(6, float(np.mean(v))) for k, v in gains.items()})
     with pytest.raises(ValueError, match="grad_mode must be one of"):
-        tune(net, Q0, V0, **SMALL, grad_mode="adjoint", progress=False)
+        tune(net, Q0, V0, **SMALL, optimizer=Optimizer(grad_mode="adjoint"), progress=False)
 
 
 def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identically(tmp_path):
-    """tune(starts=S): the design (point 0 the network's gains, the rest inside [g0/R, g0 R] and the
+    """tune(multistart=Multistart(S)): the design (point 0 the network's gains, the rest inside [g0/R, g0 R] and the
     box) costs what tuning.cost gives each point alone, the optimiser starts from the cheapest
     (history row 0), the initial cost stays the network's, and an interrupted run resumes
     bit-identically with its design."""
     net = SC.network("slotine_li_sync")
-    kw = dict(SMALL, effort_weight=0.05, tau0=10.0, progress=False, refine=False, optimizer="lbfgs", starts=6,
-              start_range=5.0, steps=3)
+    kw = dict(SMALL, effort_weight=0.05, rollout=Rollout(tau0=10.0, refine=False), progress=False, optimizer="lbfgs",
+              multistart=Multistart(6, start_range=5.0), steps=3)
     ref = tune(net, Q0, V0, **kw)
     d, b = ref.starts, ref.starts["best"]
     assert d["cost"].shape == (6,) and b == int(np.argmin(d["cost"])) and b > 0
@@ -310,7 +313,7 @@ def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identical
     assert set(ref.at_bound) == set(ref.gains)
     path = tmp_path / "starts.ckpt.npz"
 
-    _interrupted_run(net, Q0, V0, 1, checkpoint=path, checkpoint_every=1, **kw)
+    _interrupted_run(net, Q0, V0, 1, checkpoint=Checkpoint(path, every=1), **kw)
     res = tune(net, Q0, V0, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 1 and res.options["starts"] == 6
     assert np.array_equal(res.history.cost, ref.history.cost) and np.array_equal(res.starts["cost"], d["cost"])
@@ -318,17 +321,18 @@ def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identical
     assert np.array_equal(back.starts["cost"], d["cost"]) and back.starts["best"] == b and back.warmup is None
     assert all(np.array_equal(back.starts["gains"][k], d["gains"][k]) for k in d["gains"])
     with pytest.raises(ValueError, match="different problem: the options"):
-        tune(net, Q0, V0, checkpoint=path, **dict(kw, starts=5))
+        tune(net, Q0, V0, checkpoint=path, **dict(kw, multistart=Multistart(5, start_range=5.0)))
 
 
 def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
-    """tune(warmup_horizon=, warmup_steps=): the warm-up is a tune run on the short horizon (its row 0
+    """tune(warmup=Warmup(horizon, steps)): the warm-up is a tune run on the short horizon (its row 0
     costs tuning.cost there), the main run starts from its best gains (row 0 costs tuning.cost of
     those on t_final), the initial cost stays the network's on t_final, and an interrupted run
-    resumes bit-identically from its two checkpoint files; warmup_batch runs the warm-up on a subset."""
+    resumes bit-identically from its two checkpoint files; Warmup(batch=) runs the warm-up on a subset."""
     net = SC.network("slotine_li_sync")
     base = dict(SMALL, effort_weight=0.05, tau0=10.0)
-    kw = dict(base, progress=False, refine=False, optimizer="lbfgs", warmup_horizon=0.25, warmup_steps=3, steps=2)
+    kw = dict(SMALL, effort_weight=0.05, rollout=Rollout(tau0=10.0, refine=False), progress=False, optimizer="lbfgs",
+              warmup=Warmup(horizon=0.25, steps=3), steps=2)
     ref = tune(net, Q0, V0, **kw)
     warm = ref.warmup
     assert warm.options["t_final"] == 0.25 and warm.num_steps == 3 and ref.options["warmup_steps"] == 3
@@ -338,18 +342,18 @@ def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
         assert np.array_equal(ref.history.gains[k][0], warm.gains[k])
     assert ref.history.cost[0] == pytest.approx(float(cost(warm.network, Q0, V0, **base)), rel=1e-12)
     assert warm.final_cost < warm.initial_cost and ref.final_cost <= ref.history.cost[0]
-    # warmup_batch: the warm-up on a seeded subset of the training batch, the main run on all of it
-    sub = tune(net, Q0, V0, **dict(kw, warmup_batch=2, steps=1))
+    # Warmup(batch=): the warm-up on a seeded subset of the training batch, the main run on all of it
+    sub = tune(net, Q0, V0, **dict(kw, warmup=Warmup(horizon=0.25, steps=3, batch=2), steps=1))
     pick = np.sort(np.random.default_rng(0).choice(len(Q0), 2, replace=False))
     assert sub.warmup.history.cost[0] == pytest.approx(float(cost(net, Q0[pick], V0[pick], **dict(base, t_final=0.25))), rel=1e-12)
     assert sub.options["warmup_batch"] == 2 and sub.initial_cost == pytest.approx(ref.initial_cost, rel=1e-12)
-    for bad, what in (({"warmup_batch": 5}, "warmup_batch must be an integer in 1..4"),
-                      ({"warmup_batch": 2, "warmup_steps": 0}, "warmup_batch = 2 needs warmup_steps > 0")):
+    for bad, what in (({"batch": 5}, r"batch must be an integer in 1..4"),
+                      ({"batch": 2, "steps": 0}, r"Warmup\(steps=...\): steps must be an integer >= 1")):
         with pytest.raises(ValueError, match=what):
-            tune(net, Q0, V0, **dict(kw, **bad))
+            tune(net, Q0, V0, **dict(kw, warmup=Warmup(**dict(dict(horizon=0.25, steps=3), **bad))))
     path = tmp_path / "warm.ckpt.npz"
 
-    _interrupted_run(net, Q0, V0, 1, checkpoint=path, checkpoint_every=1, **kw)
+    _interrupted_run(net, Q0, V0, 1, checkpoint=Checkpoint(path, every=1), **kw)
     assert Path(str(path) + ".warmup").exists()
     res = tune(net, Q0, V0, checkpoint=path, **kw)
     assert res.options["resumed_from"] == 1 and np.array_equal(res.history.cost, ref.history.cost)
@@ -363,7 +367,7 @@ def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
 def test_bounds_respected_and_nonfinite_steps_rejected_halved_recorded_and_stopped():
     net = SC.network("artificial_spring")
     opt = optax.chain(optax.scale_by_sign(), optax.scale(-0.5))  # big steps
-    res = tune(net, QP, VP, steps=8, optimizer=opt, bounds={"K": (8.0, 14.0), "K_zeta": (1.0, None)}, **paper())
+    res = tune(net, QP, VP, steps=8, optimizer=opt, bounds=Bounds({"K": (8.0, 14.0), "K_zeta": (1.0, None)}), **paper())
     hi = default_upper(net, PAPER_SHAPE["dt"], QP)
     g = res.history.gains
     assert np.all(g["K"] >= 8.0) and np.all(g["K"] <= 14.0)
@@ -390,7 +394,7 @@ def test_bounds_respected_and_nonfinite_steps_rejected_halved_recorded_and_stopp
     assert res.final_cost == np.min(h.cost[h.accepted])
     # too many consecutive failures: stop with a clear message and the best gains so far
     with pytest.warns(RuntimeWarning, match="consecutive steps gave a non-finite cost"):
-        res2 = tune(net, QP, VP, steps=10, optimizer=opt, bounds=(None, np.inf), max_failures=1, **paper())
+        res2 = tune(net, QP, VP, steps=10, optimizer=Optimizer(opt, max_failures=1), bounds=(None, np.inf), **paper())
     assert res2.stop_reason == "non-finite" and len(res2.history) == 2
     assert all(np.array_equal(res2.gains[k], res2.initial_gains[k]) for k in res2.gains)
 
@@ -421,12 +425,12 @@ def test_public_cost_is_differentiable_with_traced_controller_construction():
 
 def test_checkpoint_resume_is_bit_identical_and_other_problems_are_refused(tmp_path, capsys):
     net = SC.network("artificial_spring")
-    kw = paper(steps=10, refine=False)
+    kw = paper(steps=10, rollout=Rollout(refine=False))
     ref = tune(net, QP, VP, **kw)
 
     path = tmp_path / "run.ckpt.npz"
 
-    _interrupted_run(net, QP, VP, 7, checkpoint=path, checkpoint_every=5, **kw)
+    _interrupted_run(net, QP, VP, 7, checkpoint=Checkpoint(path, every=5), **kw)
     assert path.exists() and not Path(str(path) + ".tmp").exists()
     assert "state saved to" in capsys.readouterr().err
     with np.load(path) as z:
@@ -553,24 +557,25 @@ def test_errors_are_raised_before_tracing():
         (dict(params=("zeta_d",)), "a set point"),
         (dict(objective="energy"), "objective = 'energy' is not available"),
         (dict(effort_weight=-1.0), "effort_weight must be finite and >= 0"),
-        (dict(tau0=0.0), "tau0 must be a positive"),
+        (dict(rollout=lambda: Rollout(tau0=0.0)), "tau0 must be a positive"),
         (dict(steps=-3), "steps must be an integer >= 0"),
         (dict(t_final=0.5, dt=0.3), "not a whole number of steps"),
-        (dict(optimizer="adam"), "optimizer must be an optax GradientTransformation"),
-        (dict(optimizer="lbfgs", minibatch=2), "optimizer='lbfgs' needs exact full-batch costs"),
-        (dict(minibatch=99), "minibatch must be an integer in 1..4"),
+        (dict(optimizer="adam"), "method must be an optax GradientTransformation"),
+        (dict(optimizer=lambda: Optimizer("lbfgs", minibatch=2)), "optimizer='lbfgs' needs exact full-batch costs"),
+        (dict(optimizer=lambda: Optimizer(minibatch=99)), "minibatch must be an integer in 1..4"),
         (dict(heldout=Q0), "heldout must be a pair"),
-        (dict(starts=0), "starts must be an integer >= 1"),
-        (dict(start_range=1.0), "start_range must be a finite number > 1"),
-        (dict(warmup_steps=5), "warmup_horizon must be a horizon in"),
-        (dict(warmup_steps=5, warmup_horizon=0.5), "warmup_horizon must be a horizon in"),
-        (dict(warmup_steps=5, warmup_horizon=0.0123), "not a whole number of steps"),
-        (dict(warmup_steps=-1), "warmup_steps must be an integer >= 0"),
+        (dict(multistart=lambda: Multistart(0)), "starts must be an integer >= 1"),
+        (dict(multistart=lambda: Multistart(4, start_range=1.0)), "start_range must be a finite number > 1"),
+        (dict(warmup=lambda: Warmup(None, 5)), "horizon must be a time in"),
+        (dict(warmup=lambda: Warmup(0.5, 5)), "horizon must be a time in"),
+        (dict(warmup=lambda: Warmup(0.0123, 5)), "not a whole number of steps"),
+        (dict(warmup=lambda: Warmup(0.25, -1)), "steps must be an integer >= 1"),
+        (dict(multistart=(4, 2.0)), r"multistart must be a tuning.Multistart\(...\) or None"),
     ]
     for kw, msg in cases:
         opts = dict(SMALL, progress=False)
-        opts.update(kw)
-        with pytest.raises(ValueError, match=msg):
+        with pytest.raises(ValueError, match=msg):  # the option objects are built (and checked) inside
+            opts.update({k: v() if callable(v) else v for k, v in kw.items()})
             tune(net, Q0, V0, **opts)
     with pytest.raises(ValueError, match=r"q0 has shape \(4, 6\); expected \(B, N, n\).*trailing axis"):
         tune(net, Q0[..., 0], V0[..., 0], **SMALL)
@@ -587,6 +592,44 @@ def test_errors_are_raised_before_tracing():
     with pytest.raises(ValueError, match=r"NoReference.reference_gains gives no value for .*objective='storage_own'"):
         cost(net.replace(controller=NoReference()), Q0, V0, **SMALL, tau0=1.0)
     assert tuning.trace_count() == before  # errors are raised before the compiled rollout is traced
+
+
+@pytest.mark.parametrize("build, msg", [
+    (lambda: Optimizer("adam"), r"Optimizer\(method=...\): method must be an optax GradientTransformation.*'adam'"),
+    (lambda: Optimizer(object()), r"Optimizer\(method=...\).*got object"),
+    (lambda: Optimizer(learning_rate=0.0), r"Optimizer\(learning_rate=...\): learning_rate must be a positive finite number.*got 0.0"),
+    (lambda: Optimizer(minibatch=0), r"Optimizer\(minibatch=...\): minibatch must be an integer >= 1.*got 0"),
+    (lambda: Optimizer(max_failures=0), r"Optimizer\(max_failures=...\): max_failures must be an integer >= 1, got 0"),
+    (lambda: Optimizer(grad_mode="adjoint"), r"Optimizer\(grad_mode=...\): grad_mode must be one of .*'adjoint'"),
+    (lambda: Optimizer(seed=1.5), r"Optimizer\(seed=...\): seed must be an integer, got 1.5"),
+    (lambda: Optimizer(callback=3), r"Optimizer\(callback=...\): callback must be callable.*got 3"),
+    (lambda: Bounds([1.0, 2.0, 3.0]), r"Bounds\(limits=...\): limits must be None, a pair.*got \[1.0, 2.0, 3.0\]"),
+    (lambda: Bounds(margin=3.0), r"Bounds\(margin=...\): margin must be in \(0, 2.785\).*got 3.0"),
+    (lambda: Checkpoint(""), r"Checkpoint\(path=...\): path must be a file path.*got ''"),
+    (lambda: Checkpoint("c.npz", every=0), r"Checkpoint\(every=...\): every must be an integer >= 1.*got 0"),
+    (lambda: Rollout(save_every=0), r"Rollout\(save_every=...\): save_every must be an integer >= 1, got 0"),
+    (lambda: Rollout(tau0=-1.0), r"Rollout\(tau0=...\): tau0 must be a positive finite number.*got -1.0"),
+    (lambda: Rollout(tau0=np.ones(2)), r"Rollout\(tau0=...\): tau0 must be a positive finite number"),
+    (lambda: Rollout(refine="yes"), r"Rollout\(refine=...\): refine must be True or False, got 'yes'"),
+    (lambda: Rollout(refine_rtol=0.0), r"Rollout\(refine_rtol=...\): refine_rtol must be a positive finite number.*got 0.0"),
+    (lambda: tuning.Robust(None), r"Robust\(draws=...\): draws is None"),
+    (lambda: tuning.Robust({"m": np.ones(3)}, risk="median"), r"Robust\(risk=...\): risk = 'median' is not available"),
+    (lambda: tuning.Robust({"m": np.ones(3)}, risk="cvar", alpha=1.5), r"Robust\(alpha=...\): alpha = 1.5"),
+    (lambda: tuning.Robust({"m": np.ones(3)}, apply_draw=1), r"Robust\(apply_draw=...\): apply_draw must be a callable"),
+    (lambda: Multistart(0), r"Multistart\(starts=...\): starts must be an integer >= 1.*got 0"),
+    (lambda: Multistart(True), r"Multistart\(starts=...\): starts must be an integer >= 1.*got True"),
+    (lambda: Multistart(4, start_range=np.inf), r"Multistart\(start_range=...\): start_range must be a finite number > 1.*got inf"),
+    (lambda: Warmup(-0.5, 3), r"Warmup\(horizon=...\): the horizon must be a time in \(0, t_final\) s, got -0.5"),
+    (lambda: Warmup(0.25, 0), r"Warmup\(steps=...\): steps must be an integer >= 1 \(pass warmup=None.*got 0"),
+    (lambda: Warmup(0.25, 3, batch=0), r"Warmup\(batch=...\): batch must be an integer >= 1.*got 0"),
+])
+def test_option_objects_reject_bad_values_when_built(build, msg):
+    """Every option object of tune checks its values when built (the message names the object, the
+    argument, the value and the fix), so a bad option never reaches a rollout."""
+    before = tuning.trace_count()
+    with pytest.raises(ValueError, match=msg):
+        build()
+    assert tuning.trace_count() == before
 
 
 def test_tuning_table_in_scenarios(tmp_path):

@@ -30,6 +30,7 @@ from netpbc.scenario import load as load_scenario
 ROOT = Path(__file__).resolve().parent.parent
 SC = load_scenario(ROOT / "examples" / "paper_section5.toml")
 SHAPE = dict(t_final=0.5, dt=5e-3)
+NO_REFINE = tuning.Rollout(refine=False)
 Q0, V0 = SC.initial_state(num=4, seed=11)
 QH, VH = SC.initial_state(num=4, seed=1011)
 QD = 0.36
@@ -52,7 +53,7 @@ def tuned():
             net = network(law)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", tuning.IntegrationAccuracyWarning)
-                res = tuning.tune(net, Q0, V0, **SHAPE, steps=20, progress=False, refine=False, heldout=(QH, VH))
+                res = tuning.tune(net, Q0, V0, **SHAPE, steps=20, progress=False, rollout=NO_REFINE, heldout=(QH, VH))
             cache[law] = (net, res)
         return cache[law]
 
@@ -158,9 +159,9 @@ def test_at_bound_and_message(tuned):
 def test_bound_flags_lower_and_per_agent():
     g = {"K": np.array([1.0, 2.0, 5.0]), "Pi": np.asarray(3.0)}
     box = {"K": (np.array([1.0, 0.5, 0.0]), np.array([10.0, 10.0, 5.0])), "Pi": (np.asarray(0.0), np.asarray(np.inf))}
-    f = tuning.tuner.bound_flags(g, box)
+    f = tuning.result.bound_flags(g, box)
     assert list(f["K"]) == ["lower", "", "upper"] and str(f["Pi"]) == ""
-    assert tuning.tuner.describe_bounds(f) == "K (lower, 1 of 3 entries), K (upper, 1 of 3 entries)"
+    assert tuning.result.describe_bounds(f) == "K (lower, 1 of 3 entries), K (upper, 1 of 3 entries)"
 
 
 def test_no_minimiser_refused_before_tracing_and_box_minimum_warned(tuned):
@@ -170,11 +171,11 @@ def test_no_minimiser_refused_before_tracing_and_box_minimum_warned(tuned):
         tuning.tune(net, Q0, V0, **SHAPE, effort_weight=0.0, bounds={"K": (None, np.inf)}, steps=5, progress=False)
     assert (tuning.trace_count(), npc.trace_count()) == before
     with pytest.warns(tuning.BoundWarning, match="upper bounds"):
-        r = tuning.tune(net, Q0, V0, **SHAPE, effort_weight=0.0, steps=0, progress=False, refine=False)
+        r = tuning.tune(net, Q0, V0, **SHAPE, effort_weight=0.0, steps=0, progress=False, rollout=NO_REFINE)
     assert r.num_steps == 0
     with warnings.catch_warnings():  # a positive weight or a user objective: no warning
         warnings.simplefilter("error", tuning.BoundWarning)
-        tuning.tune(net, Q0, V0, **SHAPE, steps=0, progress=False, refine=False)
+        tuning.tune(net, Q0, V0, **SHAPE, steps=0, progress=False, rollout=NO_REFINE)
 
 
 def test_tuning_figure(tuned, tmp_path):
@@ -228,8 +229,8 @@ def test_robust_cost_gradient_risk_and_heldout_draws(tuned, tmp_path):
         assert float(gk) == pytest.approx(fd, rel=1e-6, abs=1e-9 * J), (k, gk, fd)
     drh = tuning.sample_models(net.model, N, 4, seed=1, scale={"m": 0.3}, add={"m": (0.0, 0.5)})
     ck = tmp_path / "robust.ckpt.npz"
-    r = tuning.tune(net, Q0, V0, **SHAPE, steps=8, progress=False, refine=False, heldout=(QH, VH), draws=dr,
-                    heldout_draws=drh, risk="cvar", alpha=0.5, checkpoint=ck)
+    r = tuning.tune(net, Q0, V0, **SHAPE, steps=8, progress=False, rollout=NO_REFINE, heldout=(QH, VH),
+                    robust=tuning.Robust(dr, risk="cvar", alpha=0.5, heldout_draws=drh), checkpoint=ck)
     hd = r.robust["heldout"]
     print("\nrobust:", r.message)
     assert r.robust["risk"] == "cvar" and r.robust["k"] == 2 and len(r.robust["train"]["final"]) == 4
@@ -238,8 +239,8 @@ def test_robust_cost_gradient_risk_and_heldout_draws(tuned, tmp_path):
     assert "CVaR_0.5 over 4 model draws" in r.message and "held-out model draws" in r.message
     assert r.final_cost == pytest.approx(np.mean(np.sort(r.robust["train"]["final"])[-2:]), rel=1e-12)
     with pytest.raises(ValueError, match="different problem"):
-        tuning.tune(net, Q0, V0, **SHAPE, steps=8, progress=False, refine=False, draws=drh, risk="cvar", alpha=0.5,
-                    checkpoint=ck)
+        tuning.tune(net, Q0, V0, **SHAPE, steps=8, progress=False, rollout=NO_REFINE,
+                    robust=tuning.Robust(drh, risk="cvar", alpha=0.5), checkpoint=ck)
     with pytest.raises(ValueError, match="risk = 'median'"):
         tuning.cost_and_grad(net, Q0, V0, **SHAPE, draws=dr, risk="median")
     with pytest.raises(ValueError, match="alpha"):
@@ -274,7 +275,8 @@ def test_two_link_arm_ring_gradient_and_tuning():
     kw = dict(**ARM_SHAPE, effort_weight=0.05, tau0=10.0)
     for factor in (1.0, 1.5):
         _fd_log_gains(net.replace(**{k: factor * v for k, v in net.controller.gains.items()}), q0, v0, kw)
-    r = tuning.tune(net, q0, v0, **kw, steps=4, progress=False, refine=False)
+    r = tuning.tune(net, q0, v0, t_final=kw["t_final"], dt=kw["dt"], effort_weight=kw["effort_weight"], steps=4,
+                    progress=False, rollout=tuning.Rollout(tau0=kw["tau0"], refine=False))
     assert r.final_cost < r.initial_cost
 
 
@@ -300,7 +302,7 @@ def test_per_agent_gains_do_not_collapse_in_the_reference_metric():
     tracks the held-out initial conditions over 5T at least as well as under the file's gains."""
     base = network("slotine_li_sync").replace(model=PointMass(mass=jnp.asarray([0.5, 0.8, 1.0, 1.3, 1.7, 2.2]), dim=1))
     net = base.replace(**{k: np.full(6, float(base.controller.gains[k])) for k in ("Pi", "K", "Delta")})
-    kw = dict(SHAPE, steps=20, optimizer="lbfgs", progress=False, refine=False, heldout=(QH, VH))
+    kw = dict(SHAPE, steps=20, optimizer="lbfgs", progress=False, rollout=NO_REFINE, heldout=(QH, VH))
     shrink = {}
     for objective in ("storage", "storage_own"):
         with warnings.catch_warnings(record=True) as caught:

@@ -11,9 +11,13 @@ checks it on trajectories).
     >>> from tuning import tune, cost, load
     >>> J = cost(net, q0, v0, t_final=5.0, dt=1e-3, objective="storage", effort_weight=1e-3)
     >>> result = tune(net, q0, v0, params=("Pi", "K"), t_final=5.0, dt=1e-3, steps=200)
+    >>> result = tune(net, q0, v0, steps=200, optimizer=Optimizer("lbfgs"), multistart=Multistart(8),
+    ...               warmup=Warmup(horizon=1.0, steps=20), rollout=Rollout(refine=False))
     >>> result.network, result.gains, result.history, result.initial_cost, result.final_cost
     >>> result.save("tuned.npz", scenario=sc); load("tuned.npz")   # or load(path, net=net)
 
+The options beyond the problem come as small frozen objects (:mod:`tuning.options`: ``Optimizer``,
+``Bounds``, ``Checkpoint``, ``Rollout``, ``Robust``, ``Multistart``, ``Warmup``), validated when built.
 See docs/TUNING.md for the objective formulas, the torque normaliser, the bounds rule and the
 checkpoint format. tuning never changes JAX's global configuration.
 """
@@ -24,14 +28,17 @@ import importlib
 # does not import JAX; the first use of a name imports its module.
 _EXPORTS = {
     "bounds": ("default_upper", "fastest_rate_estimate", "resolve_bounds"),
+    "compiled": ("cost_and_grad", "default_optimizer", "trace_count"),
+    "loop": ("tune",),
     "objectives": ("OBJECTIVES", "Evaluation", "cost", "effort_scale", "evaluate", "reference_gains"),
     "optim": ("irprop_minus",),
+    "options": ("Bounds", "Checkpoint", "Multistart", "Optimizer", "Robust", "Rollout", "Warmup"),
+    "result": ("BoundWarning", "History", "IntegrationAccuracyWarning", "TuneResult", "load"),
     "robust": ("RISKS", "replace_model", "sample_models"),
-    "tuner": ("BoundWarning", "History", "IntegrationAccuracyWarning", "TuneResult", "cost_and_grad", "default_optimizer", "load",
-              "trace_count", "tune"),
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
-_SUBMODULES = ("bounds", "checkpoint", "cli", "objectives", "optim", "paper", "plotting", "robust", "run", "tuner")
+_SUBMODULES = ("bounds", "checkpoint", "cli", "compiled", "loop", "multistart", "objectives", "optim", "options", "paper",
+               "plotting", "report", "result", "resume", "robust", "run", "warmup")
 
 
 def __getattr__(name: str):
@@ -50,6 +57,13 @@ def __dir__():
 
 __all__ = [
     "BoundWarning",
+    "Bounds",
+    "Checkpoint",
+    "Multistart",
+    "Optimizer",
+    "Robust",
+    "Rollout",
+    "Warmup",
     "OBJECTIVES",
     "RISKS",
     "Evaluation",

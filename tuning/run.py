@@ -17,11 +17,15 @@ A scenario may carry defaults for ``netpbc tune`` (every key optional; command-l
     heldout_seed = 1000             # default: seed + 1000
     save_every = 1
     checkpoint = "tuning.ckpt.npz"  # relative to the output directory
-    optimizer = "irprop"            # or "lbfgs" (tuning.tuner.OPTIMIZERS)
-    starts = 1                      # > 1: a start design first (tune(starts=...))
+    optimizer = "irprop"            # or "lbfgs" (tuning.options.OPTIMIZERS)
+    starts = 1                      # > 1: a start design first (tune(multistart=Multistart(starts)))
     warmup_horizon = 0.5            # with warmup_steps > 0: tune on this shorter horizon first (s)
     warmup_steps = 0
     warmup_batch = 16               # optional: the warm-up on this many of the training initial conditions
+
+The keys map onto :func:`tuning.tune`'s option objects: ``optimizer``, ``learning_rate`` and ``seed``
+to :class:`~tuning.Optimizer`, ``save_every`` to :class:`~tuning.Rollout`, ``starts`` (and
+``seed``) to :class:`~tuning.Multistart`, ``warmup_*`` (and ``seed``) to :class:`~tuning.Warmup`.
 """
 
 from __future__ import annotations
@@ -60,7 +64,7 @@ def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
     if "seed" not in opts:
         opts["seed"] = int(sc.initial.get("seed", 0))
     opts.setdefault("heldout_seed", int(opts["seed"]) + 1000)
-    from .tuner import OPTIMIZERS
+    from .options import OPTIMIZERS
 
     if opts["optimizer"] not in OPTIMIZERS:
         src = "--optimizer" if "optimizer" in overrides and overrides["optimizer"] is not None else "[tuning].optimizer"
@@ -68,6 +72,9 @@ def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
     if int(opts["warmup_steps"]) > 0 and opts["warmup_horizon"] is None:
         raise ScenarioError(f"{sc.path}: warmup_steps = {opts['warmup_steps']} needs warmup_horizon (s), e.g. "
                             f"a quarter of t_final = {float(opts['t_final']) / 4:g}")
+    if opts["warmup_batch"] is not None and int(opts["warmup_steps"]) <= 0:
+        raise ScenarioError(f"{sc.path}: warmup_batch = {opts['warmup_batch']} needs warmup_steps > 0 (it sizes the "
+                            "warm-up's batch); drop it or set warmup_steps and warmup_horizon")
     for key in ("batch", "heldout", "steps"):
         if int(opts[key]) < 1:
             src = f"--{key}" if key in overrides else f"[tuning].{key}"
@@ -99,7 +106,9 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     from netpbc.scenario import replace_law_gains
     from .objectives import evaluate
     from .plotting import plot_tuning
-    from .tuner import describe_bounds, tune
+    from .loop import tune
+    from .options import Multistart, Optimizer, Rollout, Warmup
+    from .result import describe_bounds
 
     opts = options(sc, **overrides)
     out = Path(out)
@@ -113,14 +122,18 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     if ckpt is not None:
         ckpt = Path(ckpt)
         ckpt = ckpt if ckpt.is_absolute() else out / ckpt
+    seed = int(opts["seed"])
+    warmup = None
+    if int(opts["warmup_steps"]) > 0:
+        warmup = Warmup(horizon=float(opts["warmup_horizon"]), steps=int(opts["warmup_steps"]),
+                        batch=None if opts["warmup_batch"] is None else int(opts["warmup_batch"]), seed=seed)
     result = tune(
         net, q0, v0, params=params, t_final=float(opts["t_final"]), dt=float(opts["dt"]), objective=opts["objective"],
-        effort_weight=float(opts["effort_weight"]), steps=int(opts["steps"]), learning_rate=float(opts["learning_rate"]),
-        checkpoint=ckpt, progress=(not quiet) if progress is None else progress, seed=int(opts["seed"]),
-        heldout=(qh, vh), save_every=int(opts["save_every"]), optimizer=opts["optimizer"],
-        starts=int(opts["starts"]), warmup_steps=int(opts["warmup_steps"]),
-        warmup_batch=None if opts["warmup_batch"] is None else int(opts["warmup_batch"]),
-        warmup_horizon=None if opts["warmup_horizon"] is None else float(opts["warmup_horizon"]),
+        effort_weight=float(opts["effort_weight"]), steps=int(opts["steps"]),
+        optimizer=Optimizer(opts["optimizer"], learning_rate=float(opts["learning_rate"]), seed=seed),
+        checkpoint=ckpt, progress=(not quiet) if progress is None else progress, heldout=(qh, vh),
+        rollout=Rollout(save_every=int(opts["save_every"])),
+        multistart=Multistart(int(opts["starts"]), seed=seed) if int(opts["starts"]) > 1 else None, warmup=warmup,
     )
     # held-out trajectories at dt/4: the rollout of tune's dt/4 check (same shapes, no new compilation)
     sim = dict(t_final=float(opts["t_final"]), dt=float(opts["dt"]) / 4, objective=opts["objective"],

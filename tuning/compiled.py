@@ -1,0 +1,248 @@
+"""The compiled pieces of :func:`tuning.tune`: the jitted ``value_and_grad`` rollout, the vmapped
+design costs, the optimiser's proposal step, and :func:`cost_and_grad` (the gradient ``tune`` steps with).
+
+Gains are traced (one compilation per problem shape, whatever the gain values); sizes, the
+objective and the risk level are static. :func:`trace_count` counts the compilations.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from netpbc._checks import float_dtype
+from netpbc.network import Network
+from . import robust as _robust
+from .objectives import (
+    _effort_scale,
+    check_effort_weight,
+    check_objective,
+    check_save_every,
+    horizon_steps,
+    flatten_batch,
+    reference_network,
+    rollout_terms,
+    combine,
+)
+from .optim import irprop_minus, lbfgs
+from .options import GRAD_MODES, OPTIMIZERS, robust_args
+
+__all__ = ["FORWARD_MAX_PARAMS", "GRAD_MODES", "OPTIMIZERS", "cost_and_grad", "default_optimizer", "trace_count",
+           "use_forward"]
+
+_TRACES = {"value_and_grad": 0}
+
+
+def trace_count() -> int:
+    """How many times tuning's ``value_and_grad`` rollout has been traced (compiled) in this process."""
+    return _TRACES["value_and_grad"]
+
+
+FORWARD_MAX_PARAMS = 4  # "auto": forward mode up to this many scalar gains (cheaper to compile, and to run)
+
+
+def use_forward(grad_mode: str, gains: dict) -> bool:
+    """Whether ``grad_mode`` (``"auto"``, ``"forward"``, ``"reverse"``) means forward mode for these gains.
+
+    ``"auto"``: forward mode (one JVP per scalar gain, pushed together) for at most
+    :data:`FORWARD_MAX_PARAMS` scalar gains, where it compiles about 2x faster than reverse mode
+    and runs faster too (no checkpointed backward pass); reverse mode above (its cost does not grow
+    with the number of gains: per-agent gains).
+
+    Raises:
+        ValueError: an unknown ``grad_mode``.
+    """
+    if grad_mode not in GRAD_MODES:
+        raise ValueError(f"grad_mode must be one of {GRAD_MODES}, got {grad_mode!r}.")
+    if grad_mode != "auto":
+        return grad_mode == "forward"
+    return sum(int(np.size(v)) for v in gains.values()) <= FORWARD_MAX_PARAMS
+
+
+def _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk):
+    """``J(gains) -> (cost, (effort, S0, status, J_d))``: what :func:`_value_and_grad` differentiates."""
+    def one(g, nw):
+        obj, eff, S0, status = rollout_terms(nw.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
+        return combine(obj, eff, tau0, effort_weight), (eff, S0, status)
+
+    def J(g):
+        if draws is None:
+            val, (eff, S0, status) = one(g, net)
+            return val, (eff, S0, status, val[None])
+        Jd, (eff, S0, status) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
+        return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd)
+
+    return J
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk"))
+def _design_costs(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
+                  draws=None, apply_draw=None, k_risk=None):
+    """``(S,)`` costs of ``S`` gain sets ``{name: (S, *shape)}``: one program, vmapped over the sets (no gradient)."""
+    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk)
+    return jax.vmap(lambda g: J(g)[0])(gains)
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward"))
+def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
+                    draws=None, apply_draw=None, k_risk=None, forward=False):
+    """``(J, dJ/dgains, (effort, S0, status, J_d))`` for gains ``{name: array}``; everything but sizes traced.
+
+    ``forward``: the gradient by forward mode (``jax.jacfwd``: every scalar gain's tangent in one
+    batched JVP of the rollout) instead of reverse mode; the same numbers to round-off.
+
+    With ``draws`` (a PyTree with a leading draw axis D) the cost is the risk measure
+    (:func:`tuning.robust.risk_measure`, the mean of the ``k_risk`` largest) of the per-draw costs
+    ``J_d``, all draws vmapped in this one program; the aux values then carry the draw axis first.
+    """
+    _TRACES["value_and_grad"] += 1
+    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk)
+    if forward:
+        def J_and_aux(g):  # jacfwd's aux must also carry the value, which jacfwd does not return
+            val, aux = J(g)
+            return val, (val, aux)
+
+        grad, (val, aux) = jax.jacfwd(J_and_aux, has_aux=True)(gains)
+        return val, grad, aux
+    (val, aux), grad = jax.value_and_grad(J, has_aux=True)(gains)
+    return val, grad, aux
+
+
+_PROPOSERS: dict[int, tuple[Any, Callable]] = {}
+
+
+def _proposer(optimizer):
+    """A jitted ``(grad, opt_state, theta, scale) -> (theta', opt_state')`` per optimizer object."""
+    hit = _PROPOSERS.get(id(optimizer))
+    if hit is not None and hit[0] is optimizer:
+        return hit[1]
+
+    tx = optax.with_extra_args_support(optimizer)
+
+    @jax.jit
+    def propose(grad, opt_state, theta, scale, value):
+        updates, new_state = tx.update(grad, opt_state, theta, value=value)  # value: the cost at theta (line searches)
+        new = jax.tree_util.tree_map(lambda t, u: t + scale * u.astype(t.dtype), theta, updates)
+        return new, new_state
+
+    if len(_PROPOSERS) > 32:
+        _PROPOSERS.clear()
+    _PROPOSERS[id(optimizer)] = (optimizer, propose)
+    return propose
+
+
+_DEFAULT_OPTIMIZERS: dict[tuple, Any] = {}
+
+
+def default_optimizer(learning_rate: float = 0.2, stochastic: bool = False, kind: str = "irprop"):
+    """The default optimiser on the unconstrained log-gains (cached per settings and precision).
+
+    Full batch (exact, deterministic gradients): :func:`tuning.optim.irprop_minus` (resilient
+    propagation: a step size per parameter, starting at ``learning_rate``, x1.2 while the
+    gradient's sign holds, x0.5 when it flips, clipped to [1e-6, 1]), which converges fast and to
+    full precision on these smooth few-parameter costs. With ``minibatch`` (noisy gradients): ``optax.adam(learning_rate / 4)``.
+    Both wrapped in ``optax.inject_hyperparams`` so the learning rate lives in the optimiser state
+    (and in the checkpoint's problem hash). ``kind="lbfgs"`` (``tune(optimizer="lbfgs")``, full
+    batch only): :func:`tuning.optim.lbfgs`, L-BFGS with a backtracking line search whose every
+    trial point is one step of the loop; its first step moves the largest log-gain by ``learning_rate``.
+    """
+    dtype = np.dtype(float_dtype())
+    key = (float(learning_rate), bool(stochastic), dtype.str, kind)
+    if key not in _DEFAULT_OPTIMIZERS:
+        if kind == "lbfgs":
+            opt = lbfgs(learning_rate=float(learning_rate))
+        elif stochastic:
+            opt = optax.inject_hyperparams(optax.adam, hyperparam_dtype=dtype)(learning_rate=0.25 * float(learning_rate))
+        else:
+            opt = optax.inject_hyperparams(irprop_minus, hyperparam_dtype=dtype)(
+                learning_rate=float(learning_rate), eta_minus=0.5, eta_plus=1.2, min_step_size=1e-6, max_step_size=1.0)
+        _DEFAULT_OPTIMIZERS[key] = opt
+    return _DEFAULT_OPTIMIZERS[key]
+
+
+def reference_tau0(net, params, q0, v0, zeta0, dt, num_steps: int, save_every: int, objective, forward: bool) -> float:
+    """The default effort normaliser (:func:`tuning.effort_scale`) through the compiled rollout
+    (the reference gains' effort, one ``value_and_grad`` program of the problem's shape)."""
+    dtype = q0.dtype
+    ref = reference_network(net)
+    ref_gains = {k: jnp.asarray(ref.controller.gains[k], dtype) for k in params}
+
+    def ref_effort():
+        return _value_and_grad(ref_gains, ref, q0, v0, zeta0, jnp.asarray(dt, dtype), jnp.asarray(1.0, dtype),
+                               jnp.asarray(0.0, dtype), num_steps=num_steps, save_every=save_every,
+                               objective=objective, forward=forward)[2][0]
+
+    return float(_effort_scale(ref, q0, v0, zeta0, dt, num_steps, save_every, evaluate=ref_effort))
+
+
+def _check_problem(net, params, objective, effort_weight, t_final, dt, save_every):
+    """Validate what :func:`cost_and_grad` and :func:`tune` share (before tracing);
+    returns ``(params, objective, effort weight, num_steps, save_every)``."""
+    if not isinstance(net, Network):
+        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
+    params = _check_params(net, params)
+    objective = check_objective(objective)
+    w = check_effort_weight(effort_weight)
+    num_steps = horizon_steps(t_final, dt)
+    return params, objective, w, num_steps, check_save_every(save_every, num_steps)
+
+
+def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None = None, t_final: float = 5.0,
+                  dt: float = 1e-3, objective: str | Callable = "storage", effort_weight: float = 1e-3, *,
+                  tau0: Any = None, zeta0: Any = None, save_every: int = 1, draws: Any = None, risk: str = "mean",
+                  alpha: float = 0.2, apply_draw: Callable | None = None,
+                  grad_mode: str = "auto") -> tuple[float, dict[str, np.ndarray]]:
+    """``(J, {gain: dJ/d log gain})``: :func:`tuning.cost` and its gradient w.r.t. the log-gains.
+
+    The compiled ``jax.value_and_grad`` rollout that :func:`tune` steps with (gains traced: one
+    compilation per problem shape, whatever the gain values). Same arguments as :func:`tuning.cost`;
+    ``params`` (default all gains) selects the gradient's entries. With ``draws`` (model draws,
+    :func:`tuning.sample_models`): the robust cost, ``risk`` of the per-draw costs
+    (:mod:`tuning.robust`), as :func:`tune` minimises it. ``grad_mode``: ``"auto"``, ``"forward"``
+    or ``"reverse"`` (:func:`use_forward`).
+    """
+    params, objective, w, num_steps, save_every = _check_problem(net, params, objective, effort_weight, t_final, dt,
+                                                                 save_every)
+    rob = robust_args(draws, risk, alpha, apply_draw)
+    q0, v0, zeta0 = flatten_batch(net, q0, v0, zeta0)
+    dtype = q0.dtype
+    gains = {k: jnp.asarray(net.controller.gains[k], dtype) for k in params}
+    rob["forward"] = use_forward(grad_mode, gains)
+    dt_arr = jnp.asarray(dt, dtype)
+    if tau0 is None:
+        tau0 = reference_tau0(net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, rob["forward"])
+    J, g, _ = _value_and_grad(gains, net, q0, v0, zeta0, dt_arr, jnp.asarray(tau0, dtype), jnp.asarray(w, dtype),
+                              num_steps=num_steps, save_every=save_every, objective=objective, **rob)
+    return float(J), {k: np.asarray(g[k]) * np.asarray(gains[k]) for k in params}
+
+
+def _check_params(net: Network, params) -> tuple[str, ...]:
+    c = net.controller
+    tunable = c.tunable_gains
+    if params is None:
+        return tuple(tunable)
+    if isinstance(params, str):
+        params = (params,)
+    params = tuple(params)
+    if not params:
+        raise ValueError(f"params is empty; name at least one gain of {type(c).__name__}: {list(tunable)}.")
+    for p in params:
+        if p in c.setpoints:
+            raise ValueError(f"params names {p!r}, a set point of {type(c).__name__}, not a gain; tunable gains are {list(tunable)}.")
+        if p not in tunable:
+            raise ValueError(f"params names {p!r}, but {type(c).__name__} has no such gain; tunable gains are {list(tunable)}.")
+    if len(set(params)) != len(params):
+        raise ValueError(f"params {list(params)} names a gain twice.")
+    for p in params:
+        if np.ndim(getattr(c, p)) == 3:
+            raise ValueError(
+                f"params names {p!r}, a matrix gain {tuple(np.shape(getattr(c, p)))}: tuning keeps every entry positive, "
+                "which does not keep a matrix positive definite; tune a diagonal gain (N, n) instead."
+            )
+    return params
+
