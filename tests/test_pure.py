@@ -169,7 +169,7 @@ def test_what_recompiles():
     run(net.replace(model=npc.models.Pendulum(mass=np.array([1.0, 2.0, 1.5, 0.5]))))
     run(dt=2e-3)
     run(q=-q0)
-    run(method="tsit5", rtol=1e-6, atol=1e-6)
+    run(method=npc.steppers.Tsit5(rtol=1e-6, atol=1e-6))  # tolerances are traced leaves of the stepper
     assert npc.trace_count() == count
     changes = [
         lambda: run(steps=20),  # step count
@@ -238,6 +238,8 @@ def test_sub_batches_give_the_one_call_numbers():
     with pytest.raises(ValueError, match="sub_batch must be None or an integer"):
         Execution(sub_batch=-1)
     with pytest.raises(ValueError, match="unknown option"):
+        simulate_with(Execution(), net, q0, 0 * q0, sub_batch=3, **kw)
+    with pytest.raises(TypeError, match="sub_batch"):
         npc.simulate(net, q0, 0 * q0, sub_batch=3, **kw)
 
 
