@@ -251,7 +251,9 @@ def netpbc_features(probe: bool = True) -> dict:
                 if m not in str(err) and "method" not in str(err):
                     raise
     # the general sparse path: how to force it
-    if "linear" in params:
+    if hasattr(npc.steppers, "Tsit5"):  # the layered core: a stepper object
+        feats["sparse"] = {"method": npc.steppers.RK4()}
+    elif "linear" in params:
         feats["sparse"] = {"linear": False}
     elif "rk4-sparse" in src:
         feats["sparse"] = {"method": "rk4-sparse"}

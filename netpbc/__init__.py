@@ -25,12 +25,16 @@ __all__ = [
     "Trajectory",
     "certify",
     "controllers",
+    "executors",
     "io",
     "effects",
     "models",
+    "parallel",
     "reference",
     "sampling",
     "simulate",
+    "simulate_with",
+    "steppers",
     "sweep",
     "trace_count",
 ]
@@ -49,11 +53,12 @@ def _import_all() -> None:
     from .certify import Certificate, certify  # the function replaces the submodule's name here
     from .graph import Graph
     from .network import Network, State
-    from .simulation import Status, Trajectory, simulate, trace_count
+    from .simulation import Status, Trajectory, simulate, simulate_with, trace_count
     from .sweeps import sweep
 
-    effects = import_module(f"{__name__}.effects")  # after Network: effects build on it
+    effects, executors, parallel = (import_module(f"{__name__}.{m}") for m in ("effects", "executors", "parallel"))
     globals().update(
+        executors=executors, parallel=parallel, simulate_with=simulate_with,
         controllers=controllers, effects=effects, io=io, models=models, reference=reference, sampling=sampling, steppers=steppers,
         PrecisionWarning=PrecisionWarning, Certificate=Certificate, certify=certify, Graph=Graph, Network=Network,
         State=State, Status=Status, Trajectory=Trajectory, simulate=simulate, trace_count=trace_count, sweep=sweep,
@@ -62,7 +67,7 @@ def _import_all() -> None:
 
 def __getattr__(name: str):
     """The lazy case: the first public name used imports them all."""
-    if name in __all__ or name == "steppers":
+    if name in __all__:
         _import_all()
         return globals()[name]
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

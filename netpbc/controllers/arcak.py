@@ -96,6 +96,9 @@ class ArcakDiffusive(Controller):
     def is_affine(self) -> bool:
         return True
 
+    def relative_position_offset(self, net, q, zeta):
+        return zeta - net.graph.apply_BT(q)
+
     def storage(self, net, t, q, v, zeta):
         _, dqd, _ = reference_terms(net, t)
         dz = zeta - edge_setpoint(self.z_d)

@@ -230,6 +230,13 @@ class Controller(eqx.Module):
         :data:`NON_INCREASING`. Default exponential."""
         return EXPONENTIAL
 
+    def relative_position_offset(self, net: "Network", q, zeta) -> jax.Array | None:
+        """For a law whose edge state integrates the relative positions (Arcak's ``z' = B^T v``):
+        ``zeta - B^T q``, ``(E, n, B)``, constant along its nominal closed loop, so that its edge
+        state's set point is a formation of the agents; a change of it (an edge switched off while
+        the agents move) offsets the formation. None (default) for laws without one."""
+        return None
+
     def equilibrium_edge_state(self, net: "Network", q: jax.Array) -> jax.Array | None:
         """The edge state ``(E, n, B)`` at the equilibrium with positions ``q``; None without one."""
         return None
