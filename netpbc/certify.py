@@ -42,6 +42,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 from functools import partial
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -49,20 +50,30 @@ import numpy as np
 
 from . import certificate_math as cm
 from ._checks import warn_float32_once
-from .controllers.base import EXPONENTIAL, agent_map, mass_bounds
-from .models.base import lambda_max_upper
+from .controllers.base import EXPONENTIAL, NON_INCREASING, agent_map, mass_bounds
+from .effects import certificate as fxc
 from .models.mass_bound import mass_upper_bound
 from .network import Network, State
 from .simulation import Status, Trajectory
 
 
 MIN_SAVED_POINTS = 5  #: fewest saved points (t0 included) from which certify checks the bound
-MAX_HOST_MASS = 50_000_000  #: most entries of M at saved points copied to the host when a bound exists
+MAX_HOST_MASS = 50_000_000  #: kept for compatibility: ``lambda_max(M)`` is now taken inside the pass, no host copy
+
+EXPONENTIAL_CLAIM = "S <= S(0) exp(-beta* t)"  #: what ``checked`` says of a sample certified with its rate
+NON_INCREASING_CLAIM = "S non-increasing"  #: what ``checked`` says of a sample certified "S never increases"
 
 
 @dataclass(frozen=True)
 class Certificate:
-    """Per-sample certificate arrays (shape = the trajectory's batch shape). See module docstring."""
+    """Per-sample certificate arrays (shape = the trajectory's batch shape). See module docstring.
+
+    Guarantees checked against the theorem: ``holds`` with ``checked`` (what was tested, per
+    sample), ``max_violation``, ``rate_residual``, ``storage_mismatch``. Measurements (numbers
+    read off the trajectory, claimed by no theorem; listed in :attr:`MEASUREMENTS`):
+    ``measured_rate``, ``lambda_max_M``, ``min_decay_rate`` and, with effects,
+    ``ultimate_storage``.
+    """
 
     law: str
     beta_paper: np.ndarray
@@ -83,28 +94,61 @@ class Certificate:
     covered: np.ndarray | None = None
     ultimate_storage: np.ndarray | None = None
 
+    MEASUREMENTS: ClassVar[tuple[str, ...]] = ("measured_rate", "lambda_max_M", "min_decay_rate", "ultimate_storage")
+
     @property
     def all_hold(self) -> bool:
         """Every sample's certificate holds."""
         return bool(np.all(self.holds))
 
+    @property
+    def checked(self) -> np.ndarray:
+        """Per sample, what was checked: :data:`EXPONENTIAL_CLAIM` where the law's rate is claimed
+        (an exponential guarantee, covered by the theorem), else :data:`NON_INCREASING_CLAIM`."""
+        rate = self.guarantee == EXPONENTIAL
+        cov = np.ones(np.shape(self.holds), bool) if self.covered is None else np.asarray(self.covered, bool)
+        return np.where(cov & rate, EXPONENTIAL_CLAIM, NON_INCREASING_CLAIM)
+
     def summary(self) -> str:
-        """A short multi-line text summary (worst case over samples)."""
-        def f(x, worst=np.nanmin, fmt=".4g"):  # "-" where there is no finite value, as in netpbc paper's table
-            x = np.asarray(x, dtype=float)
+        """A short multi-line text summary (worst case over samples): what was checked, how many
+        samples hold it, and the measurements, named as such."""
+        def f(x, worst=np.nanmin, fmt=".4g", where=None):  # "-" where there is no finite value
+            x = np.asarray(x, dtype=float).ravel()
+            if where is not None:
+                x = x[np.asarray(where, bool).ravel()]
             x = x[~np.isnan(x)]
             return "-" if x.size == 0 else f"{worst(x):{fmt}}"
 
-        what = "S <= S(0) exp(-beta* t)" if self.guarantee == EXPONENTIAL else "S non-increasing"
+        checked = self.checked.ravel()
+        rate = checked == EXPONENTIAL_CLAIM
+        B, k = checked.size, int(np.sum(self.holds))
+        if rate.all():
+            what = EXPONENTIAL_CLAIM
+        elif not rate.any():
+            what = NON_INCREASING_CLAIM
+        else:
+            what = f"{EXPONENTIAL_CLAIM} on {int(rate.sum())} samples, {NON_INCREASING_CLAIM} on {B - int(rate.sum())}"
+        # the residual is part of the test where the theorem covers the sample
+        resid_checked = np.ones(B, bool) if self.covered is None else np.asarray(self.covered, bool).ravel()
         lines = [
             f"certificate for {self.law} ({what}): {'holds' if self.all_hold else 'FAILS'} "
-            f"({int(np.sum(self.holds))}/{np.size(self.holds)} samples)",
+            f"({k} of {B} samples hold)",
             f"  beta_paper    = {f(self.beta_paper)} 1/s",
-            f"  beta_tight    = {f(self.beta_tight)} 1/s",
-            f"  measured rate = {f(self.measured_rate)} 1/s (slowest sample)",
-            f"  max violation = {f(self.max_violation, np.max, '.3g')} (relative to S(0); <= {self.rtol:g} required)",
-            f"  dS/dt residual= {f(self.rate_residual, np.max, '.3g')} (<= {self.rate_rtol:g} required)",
+            f"  beta_tight    = {f(self.beta_tight)} 1/s" + ("" if rate.any() else " (no rate claimed)"),
         ]
+        viol = np.asarray(self.max_violation, dtype=float).ravel()
+        rows = (  # (samples it applies to, name, values, what it is)
+            (rate, "max violation ", viol, f"(of {EXPONENTIAL_CLAIM}, relative to S(0); <= {self.rtol:g} required)"),
+            (~rate, "max increase  ", viol, f"(of S between saved points, relative to S(0); <= {self.rtol:g} required)"),
+            (resid_checked, "dS/dt residual", self.rate_residual, f"(<= {self.rate_rtol:g} required)"),
+            (~resid_checked, "dS/dt residual", self.rate_residual,
+             f"on the {int((~resid_checked).sum())} samples no theorem covers (measured, not checked)"),
+        )
+        lines += [f"  {name}= {f(x, np.max, '.3g', mask)} {what}" for mask, name, x, what in rows if mask.any()]
+        lines.append(f"  measured rate = {f(self.measured_rate)} 1/s (a measurement, slowest sample)")
+        if self.ultimate_storage is not None:
+            lines.append(f"  ultimate S/S(0) = {f(self.ultimate_storage, np.max, '.3g')} (a measurement: max over the "
+                         "last quarter of the run, not a bound)")
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -112,40 +156,91 @@ class Certificate:
         return self.summary()
 
 
-def _mass_lambda(m, q):
-    """``lambda_max(M(q))`` exactly in jnp for ``n <= 2``; the matrix itself (flattened) above."""
-    M = m.mass(q)
-    return lambda_max_upper(M)[None] if M.shape[-1] <= 2 else M.reshape(-1)
+def _shape_error(what: str, got, want: str, hint: str = "") -> ValueError:
+    return ValueError(f"traj.{what} has shape {tuple(got)}; this network's trajectory has {want}: "
+                      f"{hint or 'certify a trajectory with the network that produced it'}.")
 
 
-@partial(jax.jit, static_argnames=("want_mass",))
-def _along(net: Network, t, q, v, zeta, want_mass: bool):
-    """At saved states (``(T, N, n, B)`` etc.), one saved point per loop step: ``dS/dt`` by JVP,
-    the law's closed form, ``S``, and (``want_mass``) ``lambda_max(M)`` or ``M`` per agent."""
+def check_trajectory(net: Network, traj: Trajectory) -> None:
+    """Refuse, before any JAX transform, a ``traj`` that is not a trajectory of ``net``'s shapes
+    (agents, dofs, edge state, storage, torques) or has too few saved points: a one-line
+    ValueError naming the mismatch."""
+    if not isinstance(net, Network):
+        raise ValueError(f"net must be a netpbc.Network, got {type(net).__name__}.")
+    if not isinstance(traj, Trajectory):
+        raise ValueError(f"traj must be a netpbc.Trajectory (from netpbc.simulate), got {type(traj).__name__}.")
+    t = np.shape(traj.t)
+    if len(t) != 1:
+        raise ValueError(f"traj.t has shape {tuple(t)}; expected (T,) saved times.")
+    T = t[0]
+    if T < MIN_SAVED_POINTS:
+        raise ValueError(
+            f"traj has {T} saved point(s) (t = {np.asarray(traj.t).round(6).tolist()}); certify needs at least "
+            f"{MIN_SAVED_POINTS} to check the bound S(t) <= S(0) exp(-beta t) between t0 and the end: save more "
+            "often (a smaller save_every or dt, or a longer t_final)."
+        )
+    batch = tuple(np.shape(traj.status))
+    N, n, E = net.num_agents, net.dim, net.num_edges
+    want = batch + (T, N, n)
+    for name in ("q", "v", "tau"):
+        got = np.shape(getattr(traj, name))
+        if tuple(got) != want:
+            raise _shape_error(name, got, f"(..., T, N, n) = {want} ({N} agents of {n} dofs, batch {batch}, {T} saved "
+                                          "points)")
+    got = np.shape(traj.storage)
+    if tuple(got) != batch + (T,):
+        raise _shape_error("storage", got, f"(..., T) = {batch + (T,)}")
+    has_edge = net.controller.has_edge_state
+    if has_edge and traj.zeta is None:
+        raise ValueError(f"traj.zeta is None but {type(net.controller).__name__} has an edge state: certify a "
+                         "trajectory with the network that produced it.")
+    if not has_edge and traj.zeta is not None:
+        raise ValueError(f"traj.zeta has shape {tuple(np.shape(traj.zeta))} but {type(net.controller).__name__} has no "
+                         "edge state: certify a trajectory with the network that produced it.")
+    if has_edge:
+        rows = fxc.edge_state_rows(net)
+        zw = batch + (T, rows, n)
+        got = np.shape(traj.zeta)
+        if tuple(got) != zw:
+            what = f"{rows} = 2E edge-state copies" if rows != E else f"E = {E} edges"
+            raise _shape_error("zeta", got, f"(..., T, rows, n) = {zw} ({what})")
 
-    def one(args):
-        t, q, v, zeta = args
-        x = State(q, v, zeta)
-        dx, _ = net.vector_field(t, x)
-        dSdt = jax.jvp(lambda tt, xx: net.storage(tt, xx), (t, x), (jnp.ones_like(t), dx))[1]
-        closed = net.storage_rate(t, x)
-        mass = agent_map(net, _mass_lambda, q) if want_mass else jnp.zeros((0,), q.dtype)  # (N, k, B)
-        return dSdt, closed, net.storage(t, x), mass
 
-    return jax.lax.map(one, (t, q, v, zeta))
+@partial(jax.jit, static_argnames=("rtol", "floor"))
+def _scan(net: Network, t, q, v, zeta, tau, S, rtol: float, floor: float):
+    """One pass over the saved points (``(T, N, n, B)`` etc., ``S: (T, B)``): the shared
+    accumulators of :mod:`netpbc.certificate_math` (``dS/dt`` by JVP against the law's closed
+    form, the decay rate, the measured-rate fit), the effects' monitor, ``lambda_max(M)`` per
+    agent (exact) and the storage mismatch ``max |S - S_net|``."""
+    e = t - t[0]
 
+    def at(k):
+        x = State(q[k], v[k], None if zeta is None else zeta[k])
+        dx, _ = net.vector_field(t[k], x)
+        dSdt = jax.jvp(lambda tt, xx: net.storage(tt, xx), (t[k], x), (jnp.ones_like(t[k]), dx))[1]
+        lam = agent_map(net, lambda m, qq: cm.mass_lambda(m, qq, exact=True), x.q)  # (N, B)
+        return x, dSdt, net.storage_rate(t[k], x), net.storage(t[k], x), lam
 
-@partial(jax.jit, static_argnames=("rtol",))
-def _accumulate(elapsed, S, dSdt, closed, rtol: float):
-    """:mod:`netpbc.certificate_math`'s accumulator over the saved points (``(T, B)`` arrays)."""
+    x0, _, _, Sn0, lam0 = at(0)
+    c0 = (cm.accumulate_init(S[0]), cm.rate_fit_init(S[0]), fxc.monitor_init(net, t[0], x0, tau[0], S[0]),
+          jnp.full_like(lam0, -jnp.inf), jnp.zeros_like(Sn0), Sn0)
 
-    def step(c, xs):
-        k, e, s, d, cl = xs
-        return cm.accumulate_update(c, k, e, s, d, cl, rtol), None
+    def step(c, k):
+        acc, fit, mon, lmax, mism, Sn0 = c
+        x, dSdt, closed, Sn, lam = at(k)
+        acc = cm.accumulate_update(acc, k, e[k], S[k], dSdt, closed, rtol)
+        fit = cm.rate_fit_update(fit, e[k], S[k], floor)
+        mon = fxc.monitor_update(mon, net, t[k], x, tau[k])
+        lmax = jnp.maximum(lmax, jnp.where(jnp.isfinite(lam), lam, -jnp.inf))
+        return (acc, fit, mon, lmax, jnp.maximum(mism, jnp.abs(S[k] - Sn)), Sn0), None
 
-    ks = jnp.arange(S.shape[0], dtype=jnp.int32)
-    c, _ = jax.lax.scan(step, cm.accumulate_init(S[0]), (ks, elapsed, S, dSdt, closed))
-    return cm.accumulate_final(c)
+    (acc, fit, mon, lmax, mism, Sn0), _ = jax.lax.scan(step, c0, jnp.arange(t.shape[0], dtype=jnp.int32))
+    out = dict(cm.accumulate_final(acc))
+    out.update(fxc.monitor_final(mon))
+    out["measured_rate"] = cm.rate_fit_final(fit)
+    out["lambda_agents"] = lmax
+    out["storage_mismatch"] = mism / cm.storage_ref(Sn0)
+    return out
 
 
 def _to_internal(traj: Trajectory):
@@ -159,34 +254,7 @@ def _to_internal(traj: Trajectory):
         x = jnp.reshape(x, (B,) + x.shape[len(batch):])
         return jnp.moveaxis(x, 0, -1)
 
-    return conv(traj.q), conv(traj.v), conv(traj.zeta), conv(traj.storage), batch, B
-
-
-def _decay_rate(t: np.ndarray, rel: np.ndarray, floor: float) -> np.ndarray:
-    """Least-squares slope of ``-log rel`` against ``t`` per column, over entries above ``floor``."""
-    w = (np.isfinite(rel) & (rel > floor)).astype(float)
-    y = np.log(np.where(w > 0, rel, 1.0))
-    x = t[:, None]
-    sw, sx, sy = w.sum(0), (w * x).sum(0), (w * y).sum(0)
-    sxx, sxy = (w * x * x).sum(0), (w * x * y).sum(0)
-    den = sxx - sx * sx / np.maximum(sw, 1)
-    slope = (sxy - sx * sy / np.maximum(sw, 1)) / np.where(den > 0, den, np.nan)
-    return np.where(sw >= 2, -slope, np.nan)
-
-
-def _observed_lambda(mass: np.ndarray, n: int) -> np.ndarray:
-    """``(B, N)``: the largest ``lambda_max(M_i)`` over the saved points, from ``_along``'s output
-    ``(T, N, k, B)`` (``k = 1``: the eigenvalue; ``k = n^2``: the matrix, eigenvalues on the host)."""
-    T, N, k, B = mass.shape
-    if k == 1:
-        lam = mass[:, :, 0, :]
-    else:
-        M = np.moveaxis(mass, 2, -1).reshape(T, N, B, n, n)
-        lam = np.linalg.eigvalsh(0.5 * (M + np.swapaxes(M, -1, -2)))[..., -1]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        lam = np.nanmax(np.where(np.isfinite(lam), lam, np.nan), axis=0)  # (N, B)
-    return lam.T
+    return conv(traj.q), conv(traj.v), conv(traj.zeta), conv(traj.tau), conv(traj.storage), batch, B
 
 
 def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol: float | None = None,
@@ -205,19 +273,14 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
 
     Raises:
         ValueError: ``traj`` has fewer than :data:`MIN_SAVED_POINTS` saved points (the bound is
-            checked at the saved points only).
+            checked at the saved points only), or its shapes (agents, dofs, edge state, storage)
+            are not those of a trajectory of ``net`` (:func:`check_trajectory`).
 
     Warns:
         PrecisionWarning: once per process, for a float32 trajectory.
     """
-    T = int(np.shape(traj.t)[0])
-    if T < MIN_SAVED_POINTS:
-        raise ValueError(
-            f"traj has {T} saved point(s) (t = {np.asarray(traj.t).round(6).tolist()}); certify needs at least "
-            f"{MIN_SAVED_POINTS} to check the bound S(t) <= S(0) exp(-beta t) between t0 and the end: save more "
-            "often (a smaller save_every or dt, or a longer t_final)."
-        )
-    q, v, zeta, S, batch, B = _to_internal(traj)
+    check_trajectory(net, traj)
+    q, v, zeta, tau, S, batch, B = _to_internal(traj)
     f64 = q.dtype == jnp.float64
     warn_float32_once(q.dtype, "certify")
     rtol = (1e-6 if f64 else 1e-4) if rtol is None else rtol
@@ -225,49 +288,37 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
     floor = (1e-20 if f64 else 1e-8) if floor is None else floor
     law = net.controller
     guarantee = law.guarantee()
-    t = jnp.asarray(traj.t)
+    t = jnp.asarray(traj.t, dtype=q.dtype)
     has_bound = mass_upper_bound(net.model, net.num_agents) is not None
-    T, n = t.shape[0], net.dim
-    # M at the saved points: its eigenvalue in jnp for n <= 2; above, the matrices go to the host
-    # (skipped for very long runs when the model's bound makes them unnecessary)
-    want_mass = n <= 2 or not has_bound or T * net.num_agents * n * n * B <= MAX_HOST_MASS
-    dSdt, closed, S_net, mass = _along(net, t, q, v, zeta, want_mass=want_mass)
-    S = jnp.asarray(S, dtype=dSdt.dtype)
-    elapsed = t - t[0]
-    acc = {k: np.asarray(a, dtype=float) for k, a in _accumulate(elapsed, S, dSdt, closed, float(rtol)).items()}
-    S, S_net, tt = np.asarray(S, dtype=float), np.asarray(S_net, dtype=float), np.asarray(elapsed, dtype=float)
+    S = jnp.asarray(S, dtype=q.dtype)
+    out = {k: np.asarray(a) for k, a in _scan(net, t, q, v, zeta, jnp.asarray(tau, q.dtype), S, float(rtol),
+                                                float(floor)).items()}
+    acc = {k: np.asarray(out[k], dtype=float) for k in ("min_decay_rate", "max_increase", "rate_residual")}
+    S, tt = np.asarray(S, dtype=float), np.asarray(t - t[0], dtype=float)
     ok = np.asarray(traj.status).reshape(B) == Status.OK
     notes = []
-    if want_mass:
-        lam_obs = _observed_lambda(np.asarray(mass, dtype=float), n)  # (B, N)
-    else:
-        lam_obs = np.full((B, net.num_agents), np.nan)
-        notes.append("lambda_max_M at the saved points not computed (a long run; the rate uses the model's bound).")
+    lam_obs = np.asarray(out["lambda_agents"], dtype=float).T  # (B, N)
+    lam_obs = np.where(np.isfinite(lam_obs), lam_obs, np.nan)
     with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         lam_max = np.nanmax(lam_obs, axis=1)
         rates = law.rates(net, lam_obs)
-        beta_paper = np.broadcast_to(np.asarray(rates["beta_paper"], dtype=float), (B,))
-        beta_tight = np.broadcast_to(np.asarray(rates["beta_tight"], dtype=float), (B,))
         lam_used = np.nanmax(mass_bounds(net, lam_obs), axis=1)
+        covered, fx_notes = fxc.coverage(net, out["saturated"], out["storage_jump"], acc["rate_residual"], rtol,
+                                         rate_rtol)
+        v_ = cm.sample_verdict(guarantee, ok, covered, rates["beta_paper"], rates["beta_tight"], acc, rtol, rate_rtol)
+        beta_paper, beta_tight = v_["beta_paper"], v_["beta_tight"]
         viol = cm.bound_violation(guarantee, tt, S, beta_tight)
         viol_p = cm.bound_violation(guarantee, tt, S, beta_paper)
-        S0 = S[0]
-        ref = np.where(S0 > 0, S0, 1.0)
-        measured = _decay_rate(tt, S / ref, floor)
-        mismatch = np.nanmax(np.abs(S - S_net), axis=0) / np.where(S_net[0] > 0, S_net[0], 1.0)
+        if covered is not None:
+            inc = cm.bound_violation(NON_INCREASING, tt, S, np.nan)
+            viol, viol_p = np.where(covered, viol, inc), np.where(covered, viol_p, inc)
+        mismatch = np.asarray(out["storage_mismatch"], dtype=float)
     viol = np.where(np.isfinite(viol), viol, np.inf)
     mismatch = np.where(np.isfinite(mismatch), mismatch, np.inf)
-    holds = cm.verdict(guarantee, ok, beta_tight, acc["min_decay_rate"], acc["max_increase"], acc["rate_residual"],
-                       rtol, rate_rtol) & (mismatch <= rtol)
-    covered = ultimate = None
-    if net.effects:  # where an effect voids the theorem: no rate, and what still applies (netpbc.effects)
-        from .effects.certificate import review
-
-        covered, beta_paper, beta_tight, viol, viol_p, holds, ultimate, fx_notes = review(
-            net, traj, S, tt, ok, mismatch, acc["rate_residual"], rate_rtol, rtol, beta_paper, beta_tight, viol,
-            viol_p, holds)
-        notes += fx_notes
+    holds = v_["holds"] & (mismatch <= rtol)
+    ultimate = None if covered is None else cm.ultimate_storage(S)
+    notes += fx_notes
     if guarantee != EXPONENTIAL:
         notes.append(f"{type(law).__name__} certifies no exponential rate: the certificate is that S never increases.")
     elif not has_bound:
@@ -278,7 +329,7 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
     if np.any(ok & (mismatch > rtol)):
         notes.append("the trajectory's storage is not this network's S at its states (another network's "
                      "trajectory, or an edited one): not certified.")
-    if np.any(S0 <= 0):
+    if np.any(S[0] <= 0):
         notes.append("some samples start at the equilibrium (S(0) = 0): they hold when S stays below rtol (absolute).")
     bad = ok & ~holds & (mismatch <= rtol) & (True if covered is None else covered)
     if np.any(bad & (acc["rate_residual"] > rate_rtol)):
@@ -293,7 +344,7 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
         law=type(law).__name__,
         beta_paper=shape(beta_paper),
         beta_tight=shape(beta_tight),
-        measured_rate=shape(measured),
+        measured_rate=shape(np.asarray(out["measured_rate"], dtype=float)),
         max_violation=shape(viol),
         max_violation_paper=shape(viol_p),
         rate_residual=shape(acc["rate_residual"]),
@@ -309,4 +360,3 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
         covered=None if covered is None else shape(covered),
         ultimate_storage=None if ultimate is None else shape(ultimate),
     )
-

@@ -160,7 +160,7 @@ def run(args) -> str:
                 print(f"{law}:")
             df = sweep(net, samples, t_final=st["t_final"], dt=st["dt"], chunk_size=st["chunk_size"], executor=client,
                        out=out / law, progress=not args.quiet, num_workers=args.workers, plant=sc.plant,
-                       key=sc.effects_seed if net.effects else None)
+                       key=sc.effects_seed)  # used only by a network with random effects
             if not args.quiet:
                 print(summary_text(df))
             df.insert(0, "law", law)

@@ -78,3 +78,54 @@ def test_accumulator_is_jittable_and_matches_eager():
         return cm.accumulate_final(c)["min_decay_rate"]
 
     assert float(f(S)[0]) == pytest.approx(2.0, rel=1e-12)
+
+
+def test_storage_ref_rate_fit_and_mass_lambda_against_references():
+    """S_ref (numpy and JAX alike), the streaming measured-rate fit against numpy's polyfit (with a
+    point below the floor left out, and a run that starts at S(0) = 0 fitted in absolute terms),
+    and lambda_max(M) exact against eigvalsh, bounded within n^(1/16) above it."""
+    S0 = np.array([2.0, 0.0, -1e-30])
+    np.testing.assert_array_equal(cm.storage_ref(S0), [2.0, 1.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(cm.storage_ref(jnp.asarray(S0))), [2.0, 1.0, 1.0])
+
+    t = np.linspace(0.0, 1.5, 31)
+    rng = np.random.default_rng(0)
+    y = -3.0 * t + 0.01 * rng.normal(size=t.size)
+    S = np.stack([2.0 * np.exp(y), np.r_[0.0, 0.5 * np.exp(y[1:])]], axis=1)  # (T, 2); sample 1 has S(0) = 0
+    S[7, 0] = 1e-40  # below the floor: left out of the fit
+    c = cm.rate_fit_init(jnp.asarray(S[0]))
+    for k in range(t.size):
+        c = cm.rate_fit_update(c, jnp.asarray(t[k]), jnp.asarray(S[k]), 1e-20)
+    got = np.asarray(cm.rate_fit_final(c))
+    keep = np.arange(t.size) != 7
+    want0 = -np.polyfit(t[keep], np.log(S[keep, 0] / 2.0), 1)[0]
+    want1 = -np.polyfit(t[1:], np.log(S[1:, 1]), 1)[0]  # S_ref = 1: S(0) = 0 is below the floor
+    np.testing.assert_allclose(got, [want0, want1], rtol=1e-10)
+
+    A = rng.normal(size=(3, 3))
+    M = A @ A.T + np.eye(3)
+
+    class Model:
+        def mass(self, q):
+            return jnp.asarray(M) * (1.0 + 0.0 * q[0])
+
+    lam = np.linalg.eigvalsh(M)[-1]
+    q = jnp.zeros(3)
+    assert float(cm.mass_lambda(Model(), q, exact=True)) == pytest.approx(lam, rel=1e-12)
+    bound = float(cm.mass_lambda(Model(), q, exact=False))
+    assert lam * (1 - 1e-12) <= bound <= lam * 3 ** (1 / 16) * (1 + 1e-12)
+
+
+def test_sample_verdict_claims_no_rate_where_not_covered():
+    """Covered samples keep the law's rates and verdict; the others get NaN rates and the
+    non-increasing test, whatever their residual."""
+    acc = {"min_decay_rate": np.array([5.0, 1.0, 1.0]), "max_increase": np.array([-1.0, -1.0, 0.1]),
+           "rate_residual": np.array([0.0, 0.5, 0.5])}
+    v = cm.sample_verdict(EXPONENTIAL, [True, True, True], np.array([True, False, False]), 2.0, 4.0, acc, 1e-6, 1e-8)
+    assert v["holds"].tolist() == [True, True, False]
+    np.testing.assert_array_equal(v["beta_tight"], [4.0, np.nan, np.nan])
+    np.testing.assert_array_equal(v["beta_paper"], [2.0, np.nan, np.nan])
+    nominal = cm.sample_verdict(EXPONENTIAL, [True, True, True], None, 2.0, 4.0, acc, 1e-6, 1e-8)
+    assert nominal["holds"].tolist() == [True, False, False] and np.all(nominal["beta_tight"] == 4.0)
+    np.testing.assert_allclose(cm.ultimate_storage(np.array([[2.0], [1.0], [0.5], [0.4], [0.3], [0.2], [0.1], [0.3]])),
+                               [0.15])

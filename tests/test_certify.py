@@ -194,3 +194,81 @@ def test_certificate_fails_for_a_tampered_storage(runs):
         assert not np.any(cert.holds), law  # caught by the storage consistency check
         assert np.all(cert.storage_mismatch > 1e-3) and any("not this network's S" in n for n in cert.notes)
         assert npc.certify(net, traj).all_hold
+
+
+# ---------------------------------------------------------------------- certify says only what it checked
+def _ring3(law=None, effects=()):
+    law = C.ArtificialSpring() if law is None else law
+    return npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), law, effects=effects)
+
+
+Q3 = np.array([[[1.0], [0.0], [-0.5]], [[0.01], [0.0], [-0.005]]])  # the first saturates at 1 N, the second not
+
+
+def test_summary_says_what_was_checked_and_how_many_samples_hold():
+    """Under Saturation on one sample of two: the header names both checks and "k of B samples
+    hold"; the violation and the dS/dt residual of the voided sample are printed as the
+    non-increasing check and as a measurement, never next to the rate's requirement."""
+    from netpbc import effects as fx
+
+    net = _ring3(effects=(fx.Saturation(1.0),))
+    cert = npc.certify(net, npc.simulate(net, Q3, np.zeros_like(Q3), t_final=2.0, dt=1e-2))
+    assert cert.covered.tolist() == [False, True]
+    assert cert.checked.tolist() == ["S non-increasing", "S <= S(0) exp(-beta* t)"]
+    text = cert.summary()
+    head = text.splitlines()[0]
+    k = int(np.sum(cert.holds))
+    assert f"({k} of 2 samples hold)" in head
+    assert "S <= S(0) exp(-beta* t) on 1 samples, S non-increasing on 1" in head
+    lines = {ln.split("=")[0].strip(): ln for ln in text.splitlines()[1:] if "=" in ln}
+    # the checked residual is the covered sample's (round-off), the voided one is "not checked"
+    resid = [ln for ln in text.splitlines() if ln.strip().startswith("dS/dt residual")]
+    assert len(resid) == 2 and "required" in resid[0] and "not checked" in resid[1]
+    assert float(resid[0].split("=")[1].split()[0]) == pytest.approx(cert.rate_residual[1], rel=1e-2)
+    assert float(resid[1].split("=")[1].split()[0]) == pytest.approx(cert.rate_residual[0], rel=1e-2)
+    assert "max increase" in lines and "max violation" in lines
+    assert "a measurement" in lines["ultimate S/S(0)"] and "not a bound" in lines["ultimate S/S(0)"]
+    from netpbc.certify import Certificate
+
+    assert "ultimate_storage" in Certificate.MEASUREMENTS
+
+
+def test_summary_without_a_rate_never_prints_the_exponential_bound():
+    """A delay voids every rate: the summary says "S non-increasing" only, "(no rate claimed)",
+    and no residual next to a requirement."""
+    from netpbc import effects as fx
+
+    net = _ring3(effects=(fx.Delay(0.05),))
+    cert = npc.certify(net, npc.simulate(net, Q3, np.zeros_like(Q3), t_final=2.0, dt=1e-2))
+    text = cert.summary()
+    assert "exp(-beta" not in text and "S non-increasing" in text.splitlines()[0]
+    assert f"({int(cert.holds.sum())} of 2 samples hold)" in text.splitlines()[0]
+    assert "(no rate claimed)" in text
+    assert all("required" not in ln for ln in text.splitlines() if "dS/dt residual" in ln)
+    assert set(cert.checked.tolist()) == {"S non-increasing"}
+
+
+def test_certify_refuses_another_networks_trajectory_with_one_line():
+    """A trajectory whose agents, dofs or edge state are not the network's: a one-line ValueError
+    naming the field, before any JAX transform (no jvp TypeError)."""
+    from netpbc import effects as fx
+
+    net = _ring3()
+    traj = npc.simulate(net, Q3, np.zeros_like(Q3), t_final=0.1, dt=1e-2)
+    others = {
+        "traj.q": npc.Network(npc.Graph.ring(4), npc.models.PointMass(1.0, dim=1), C.ArtificialSpring()),
+        "traj.q ": npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=2), C.ArtificialSpring()),
+        "traj.zeta is None": None,
+        "no edge state": _ring3(C.SlotineLiSync()),
+        "traj.zeta has shape": _ring3(effects=(fx.Delay(0.05),)),  # 2E copies expected
+    }
+    sync = _ring3(C.SlotineLiSync())
+    others["traj.zeta is None"] = (net, npc.simulate(sync, Q3, np.zeros_like(Q3), t_final=0.1, dt=1e-2))
+    for want, other in others.items():
+        other, tr = other if isinstance(other, tuple) else (other, traj)
+        with pytest.raises(ValueError) as err:
+            npc.certify(other, tr)
+        msg = str(err.value)
+        assert want.strip() in msg and "\n" not in msg, msg
+    with pytest.raises(ValueError, match="netpbc.Trajectory"):
+        npc.certify(net, {"q": traj.q})

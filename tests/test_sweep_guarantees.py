@@ -25,3 +25,36 @@ def test_sweep_certifies_custom_potential_and_equilibrium_like_certify():
     # the decreasing sample really decreased: S(T) < S(0) in both
     S = np.asarray(npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=1000).storage)
     assert S[1, -1] < S[1, 0] and S[0, 0] == 0.0
+
+
+def test_certify_and_the_sweep_agree_on_an_arm_with_saturation():
+    """One certificate maths (netpbc.certificate_math, netpbc.effects.certificate): on two-link
+    arms (n = 2) under Saturation, certify on simulate(save_every=1) and the sweep's streaming
+    metrics give the same measured rate, decay rate, residual, violation, lambda bound, coverage
+    and verdict to round-off. Sample 0 hits the torque limit (no rate claimed, S rises: fails
+    the non-increasing check), sample 1 stays inside (certified with the nominal rate)."""
+    from netpbc import effects as fx
+
+    arm = npc.Network(npc.Graph.ring(3), npc.models.TwoLinkArm(), npc.controllers.ArtificialSpring(),
+                      npc.reference.Constant(0.2), effects=(fx.Saturation(20.0),))
+    d = np.array([[1.0, -0.5], [0.0, 0.3], [-0.6, 0.2]])
+    q0 = np.stack([0.2 + 0.8 * d, 0.2 + 0.01 * d])
+    v0 = np.zeros_like(q0)
+    T, dt = 1.0, 1e-3
+    cert = npc.certify(arm, npc.simulate(arm, q0, v0, t_final=T, dt=dt, save_every=1))
+    df = npc.sweep(arm, npc.sampling.from_arrays(q0=q0, v0=v0), t_final=T, dt=dt, num_workers=1, progress=False,
+                   metrics=[*npc.sweeps.DEFAULT_METRICS, "max_increase", "lambda_bound_M"])
+    assert cert.covered.tolist() == df.covered.tolist() == [False, True]
+    assert cert.holds.tolist() == df.certificate_holds.tolist() == [False, True]
+    close = dict(rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(df.measured_rate, cert.measured_rate, **close)
+    np.testing.assert_allclose(df.min_decay_rate, cert.min_decay_rate, **close)
+    np.testing.assert_allclose(df.rate_residual, cert.rate_residual, **close)
+    np.testing.assert_allclose(df.lambda_max_M, cert.lambda_max_M, **close)
+    np.testing.assert_allclose(df.lambda_bound_M, cert.lambda_bound_M, **close)
+    np.testing.assert_allclose(df.beta_tight, cert.beta_tight, **close)  # NaN where not covered, in both
+    np.testing.assert_allclose(df.beta_paper, cert.beta_paper, **close)
+    # the violation: of "S non-increasing" where not covered (the same number), of the rate where covered
+    assert cert.max_violation[0] > 1e-6
+    np.testing.assert_allclose(df.max_increase[0], cert.max_violation[0], **close)
+    assert cert.max_violation[1] <= 0 and df.min_decay_rate[1] >= df.beta_tight[1]

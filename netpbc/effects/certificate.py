@@ -1,95 +1,159 @@
-"""What a certificate of a network with effects claims (docs/THEORY.md#effects).
+"""What certify and the sweeps ask of a network's effects (docs/THEORY.md#effects).
 
-The theorems are about the nominal closed loop. :func:`review` decides per sample whether the
-trajectory is still covered, and where it is not, replaces the claim by what still applies:
+Code outside :mod:`netpbc.effects` does not read ``net.effects``; it asks here:
 
-* Saturation: covered on the samples whose torque stayed inside the limits at every saved point
-  (the closed loop is then the theorem's); on the others ``dS/dt`` gains ``s^T (tau_sat - tau)``,
-  no rate is claimed and ``S`` non-increasing is checked instead.
-* Switching: covered when the law's storage does not depend on which edges are on (checked at the
-  saved states for every scheduled graph, e.g. Arcak, Prop. 1, whose edge terms cancel in
-  ``dS/dt`` for any weight) and ``dS/dt`` matches the closed form; otherwise ``S`` jumps at a switch
-  and only ``S`` non-increasing is checked.
-* SampledData, MeasurementNoise, Delay, PacketLoss: never covered (the law sees held, noisy, old or
-  missing values); ``S`` non-increasing at the saved points is checked, and the ultimate bound
-  ``max S / S(0)`` over the last quarter of the run is reported (noise: ``S`` does not reach 0).
+* :func:`names` (the effects' names, empty without any), :func:`edge_state_rows` (the edge state's
+  rows a trajectory of this network holds), :func:`parameter` / :func:`parameter_value` /
+  :func:`with_parameter` (an effect's number sampled by a sweep like a gain);
+* the monitor (:func:`monitor_init` / :func:`monitor_update` / :func:`monitor_final`, JAX,
+  ``(B,)`` arrays): what the certificate must know about each visited state, folded in at every
+  point that the caller sees (every saved point in :func:`netpbc.certify`, every step in a sweep):
+  whether the applied torque touched a :class:`Saturation` limit, and how far the law's storage
+  differs between the graphs a :class:`Switching` schedules;
+* :func:`coverage`: per sample, whether the theorems still cover the trajectory, and notes that
+  say which effect voids what. Where they do not, :func:`netpbc.certificate_math.sample_verdict`
+  claims no rate and checks ``S`` non-increasing instead:
+
+  - Saturation: covered on the samples whose torque stayed inside the limits at every monitored
+    point (the closed loop is then the theorem's); on the others ``dS/dt`` gains
+    ``s^T (tau_sat - tau)``.
+  - Switching: covered when the law's storage does not depend on which edges are on (e.g. Arcak,
+    Prop. 1, whose edge terms cancel in ``dS/dt`` for any weight) and ``dS/dt`` matches the
+    closed form; otherwise ``S`` jumps at a switch.
+  - SampledData, MeasurementNoise, Delay, PacketLoss: never covered (the law sees held, noisy,
+    old or missing values). What certify reports there beyond ``S`` non-increasing
+    (``ultimate_storage``) is a measurement, not a bound.
 """
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ..controllers.base import NON_INCREASING
-from .base import Saturation, Switching, find
+from ..certificate_math import storage_ref
+from . import field
+from .base import Saturation, Switching, find, node_value
 
 
-def _saturated(net, traj, B: int) -> np.ndarray:
+def names(net) -> tuple[str, ...]:
+    """The names of the network's effects, ``()`` without any."""
+    return tuple(e.name for e in net.effects)
+
+
+def edge_state_rows(net) -> int:
+    """Rows of the edge state a trajectory of ``net`` holds: ``E``, or ``2E`` (one copy per
+    endpoint) under Delay / PacketLoss."""
+    return 2 * net.num_edges if net.effects and field.communicates(net) else net.num_edges
+
+
+ALIASES = {"delay": ("Delay", "seconds"), "loss": ("PacketLoss", "p"), "q_std": ("MeasurementNoise", "q_std"),
+           "v_std": ("MeasurementNoise", "v_std"), "sample_period": ("SampledData", "period")}
+
+
+def parameter(net, name: str):
+    """``(index, field)`` of a sample name ``<Effect>_<field>`` (or an alias of :data:`ALIASES`)
+    among the network's effects; None when it names none."""
+    cls, _, fld = name.partition("_")
+    cls, fld = ALIASES.get(name, (cls, fld))
+    for i, e in enumerate(net.effects):
+        if type(e).__name__ == cls and fld and isinstance(getattr(e, fld, None), jax.Array):
+            return i, fld
+    return None
+
+
+def parameter_value(net, index: int, fld: str):
+    """``(effect name, value)`` of the network's effect ``index``'s field ``fld``."""
+    e = net.effects[index]
+    return type(e).__name__, getattr(e, fld)
+
+
+def with_parameter(net, index: int, fld: str, value):
+    """``net`` with its effect ``index``'s field ``fld`` set to ``value``."""
+    import equinox as eqx
+
+    return eqx.tree_at(lambda n: getattr(n.effects[index], fld), net, value)
+
+
+def _hit(net, tau):
+    """``(B,)`` bool: the applied torque ``tau (N, n, B)`` sits at a Saturation limit."""
     sat = find(net.effects, Saturation)
     if sat is None:
-        return np.zeros(B, bool)
-    N, n = net.num_agents, net.dim
-    tau = np.asarray(traj.tau, float).reshape((B, -1, N, n))
-    lo = np.broadcast_to(np.asarray(sat.low, float), (N, n))
-    hi = np.broadcast_to(np.asarray(sat.high, float), (N, n))
-    tol = 1e-9 * np.maximum(np.abs(hi - lo), 1.0)
-    with np.errstate(invalid="ignore"):
-        hit = (tau <= lo + tol) | (tau >= hi - tol)
-    return hit.reshape(B, -1).any(axis=1)
+        return jnp.zeros(tau.shape[-1], bool)
+    lo, hi = (jnp.broadcast_to(node_value(a), tau.shape[:2] + (1,)) for a in (sat.low, sat.high))
+    span = hi - lo
+    tol = jnp.where(jnp.isfinite(span), 1e-9 * jnp.maximum(jnp.abs(span), 1.0), 0.0)
+    hit = (tau <= lo + tol) | (tau >= hi - tol)
+    return hit.reshape(-1, tau.shape[-1]).any(axis=0)
 
 
-def _graph_dependent_storage(net, traj, B: int, rtol: float) -> np.ndarray:
-    """``(B,)``: the law's storage at the saved states changes with the scheduled edge weights."""
-    import jax
-    import jax.numpy as jnp
-
-    from ..network import State
-    from . import field
-
+def _jump(net, t, x):
+    """``(B,)``: ``max_g |S_g(t, x) - S_0(t, x)|`` over the graphs ``g`` a Switching schedules (the
+    law's storage on each); zeros without Switching."""
     sw = find(net.effects, Switching)
-    q, v = (jnp.moveaxis(jnp.reshape(a, (B,) + a.shape[len(traj.batch_shape):]), 0, -1) for a in (traj.q, traj.v))
-    zeta = None if traj.zeta is None else jnp.moveaxis(jnp.reshape(traj.zeta, (B,) + traj.zeta.shape[len(traj.batch_shape):]), 0, -1)
+    if sw is None:
+        return jnp.zeros(x.q.shape[-1], x.q.dtype)
 
-    @jax.jit
-    def storages(net, t, q, v, zeta):
-        def one(gate):
-            def at(args):
-                tt, qq, vv, zz = args
-                lnet, x = field.storage_parts(net, tt, State(qq, vv, zz), gate)
-                return lnet.controller.storage(lnet, tt, x.q, x.v, x.zeta)
-            return jax.lax.map(at, (t, q, v, zeta))
-        return jax.vmap(one)(sw.on)  # (S, T, B)
+    def on(gate):
+        lnet, xx = field.storage_parts(net, t, x, gate)
+        return lnet.controller.storage(lnet, t, xx.q, xx.v, xx.zeta)
 
-    Ss = np.asarray(storages(net, jnp.asarray(traj.t), q, v, zeta), float)
-    ref = np.where(Ss[0, 0] > 0, Ss[0, 0], 1.0)
-    with np.errstate(invalid="ignore"):
-        return np.nanmax(np.abs(Ss - Ss[:1]), axis=(0, 1)) / ref > rtol
+    Ss = jax.vmap(on)(sw.on)  # (G, B)
+    return jnp.max(jnp.abs(Ss - Ss[:1]), axis=0)
 
 
-def review(net, traj, S, elapsed, ok, mismatch, rate_residual, rate_rtol, rtol, beta_paper, beta_tight, viol, viol_p,
-           holds):
-    """``(covered, beta_paper, beta_tight, viol, viol_p, holds, ultimate, notes)`` for the effects of
-    ``net`` (module docstring); all arrays ``(B,)``."""
-    B = S.shape[1]
+def monitor_init(net, t, x, tau, S0):
+    """The monitor at ``t_0``: ``x`` batch-last (``q: (N, n, B)``), ``tau (N, n, B)`` the applied
+    torque, ``S0 (B,)`` the storage; point ``t_0`` is folded in."""
+    return _hit(net, tau), _jump(net, t, x), storage_ref(S0)
+
+
+def monitor_update(c, net, t, x, tau):
+    """Fold in one more point ``(t, x, tau)``."""
+    hit, jump, ref = c
+    return hit | _hit(net, tau), jnp.maximum(jump, _jump(net, t, x)), ref
+
+
+def monitor_final(c) -> dict:
+    """``{"saturated": (B,) bool, "storage_jump": (B,) relative to S_ref}``."""
+    hit, jump, ref = c
+    return {"saturated": hit, "storage_jump": jump / ref}
+
+
+def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol: float):
+    """``(covered (B,) bool or None, notes)``: where the theorems still cover each sample.
+
+    Args:
+        net: the network (None covered is returned without effects).
+        saturated: ``(B,)`` bool, :func:`monitor_final`'s ``saturated``.
+        storage_jump: ``(B,)``, :func:`monitor_final`'s ``storage_jump``.
+        rate_residual: ``(B,)``, the certificate's ``rate_residual``.
+        rtol, rate_rtol: the certificate's tolerances.
+    """
+    if not net.effects:
+        return None, []
+    saturated = np.asarray(saturated, dtype=bool)
+    B = saturated.shape[0]
     covered = np.ones(B, bool)
     notes = []
     carried = [e.name for e in net.effects if e.stepper_level and not isinstance(e, Switching)]
     if carried:
         covered[:] = False
         notes.append(f"{', '.join(carried)}: the law acts on held, noisy, old or missing values, which the theorems do "
-                     "not cover; no rate is claimed; checked instead: S non-increasing at the saved points "
-                     "(and the ultimate bound max S/S(0) over the last quarter, ultimate_storage).")
-    sat = _saturated(net, traj, B)
+                     "not cover; no rate is claimed; checked instead: S non-increasing at the saved points. "
+                     "ultimate_storage (max S/S(0) over the last quarter) is a measurement, not a bound.")
     if find(net.effects, Saturation) is not None:
-        if np.any(sat):
-            notes.append(f"Saturation was active on {int(sat.sum())} of {B} samples: there dS/dt = closed form + "
+        if np.any(saturated):
+            notes.append(f"Saturation was active on {int(saturated.sum())} of {B} samples: there dS/dt = closed form + "
                          "s^T (tau_sat - tau), no rate is claimed and S non-increasing is checked instead; the other "
-                         "samples stayed inside the limits at the saved points and are certified as nominal.")
+                         "samples stayed inside the limits at the monitored points and are certified as nominal.")
         else:
-            notes.append("Saturation never acted at the saved points: the closed loop is the theorem's.")
-        covered &= ~sat
+            notes.append("Saturation never acted at the monitored points: the closed loop is the theorem's.")
+        covered &= ~saturated
     if find(net.effects, Switching) is not None:
-        dep = _graph_dependent_storage(net, traj, B, rtol)
-        resid = np.asarray(rate_residual) > rate_rtol
+        with np.errstate(invalid="ignore"):
+            dep = np.asarray(storage_jump, dtype=float) > rtol
+            resid = np.asarray(rate_residual, dtype=float) > rate_rtol
         if np.any(dep | resid):
             notes.append("Switching: the law's storage depends on the graph (it jumps at a switch) or dS/dt leaves the "
                          "closed form: the theorems hold between switches only; S non-increasing is checked instead.")
@@ -97,19 +161,4 @@ def review(net, traj, S, elapsed, ok, mismatch, rate_residual, rate_rtol, rtol, 
             notes.append("Switching: the storage and its closed-form rate do not depend on which edges are on, so the "
                          "theorem's bound holds across switches.")
         covered &= ~(dep | resid)
-    off = ~covered
-    nan = np.full(B, np.nan)
-    beta_paper = np.where(off, nan, beta_paper)
-    beta_tight = np.where(off, nan, beta_tight)
-    from ..certificate_math import bound_violation
-
-    inc = bound_violation(NON_INCREASING, elapsed, S, nan)
-    viol = np.where(off, inc, viol)
-    viol_p = np.where(off, inc, viol_p)
-    with np.errstate(invalid="ignore"):
-        holds = np.where(off, ok & (inc <= rtol) & (mismatch <= rtol), holds)
-    T = S.shape[0]
-    ref = np.where(S[0] > 0, S[0], 1.0)
-    with np.errstate(invalid="ignore"):
-        ultimate = np.nanmax(S[T - max(T // 4, 1):], axis=0) / ref
-    return covered, beta_paper, beta_tight, viol, viol_p, holds.astype(bool), ultimate, notes
+    return covered, notes

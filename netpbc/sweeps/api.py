@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import float_dtype
+from ..effects import certificate as fxc
 from ..network import Network
 from ..sampling import SampleSet
 from ..simulation import num_steps_for
@@ -50,8 +51,8 @@ def _sweep_stepper(net: Network, stepper: Any, plant: str):
         stepper = Plant("mjx")
     if stepper is None:
         return None
-    if net.effects:
-        names = ", ".join(e.name for e in net.effects)
+    if fxc.names(net):
+        names = ", ".join(fxc.names(net))
         raise ValueError(f"stepper = {getattr(stepper, 'name', stepper)!r}: a sweep of a network with effects ({names}) "
                          "runs on netpbc.effects' own RK4 stepper; drop stepper= (and plant=).")
     if not isinstance(stepper, Stepper):
@@ -151,7 +152,9 @@ def sweep(
         )
     columns, custom = _resolve_metrics(metrics)
     key_data = None
-    if net.effects:
+    if fxc.names(net):
+        if "certificate_holds" in columns and "covered" not in columns:
+            columns = columns + ("covered",)  # which samples the theorem still covers (netpbc.effects.certificate)
         from ..effects import configure, is_random
         from ..sampling import from_arrays, join
         from ..steppers import RK4

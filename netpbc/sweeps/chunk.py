@@ -23,7 +23,8 @@ from ..simulation import prepare_state
 from ..simulation import Status
 from ..steppers import RK4, Stepper
 from .certificate import _host_metrics
-from .metrics import _CACHE_LOCK, Metric, Observation, _builtin_metrics, _NEEDS
+from ..effects import certificate as fxc
+from .metrics import _CACHE_LOCK, _EFFECT_COLUMNS, _NEEDS, _NEEDS_EFFECTS, Metric, Observation, _builtin_metrics
 from .problem import _Problem, _pad, _replace_fields, _to_jax
 
 def _observe(net: Network, t0, dt, metrics: tuple[Metric, ...], cs, k, t, x, tau, status):
@@ -194,8 +195,9 @@ def _effect_plan(problem: _Problem, net: Network):
 def _metric_objects(problem: _Problem) -> tuple[Metric, ...]:
     builtin = _builtin_metrics(problem.rtol, problem.floor)
     needed = []
+    effects = bool(fxc.names(problem.net))
     for col in problem.columns:
-        for acc in _NEEDS[col]:
+        for acc in _NEEDS[col] + (_NEEDS_EFFECTS if effects and col in _EFFECT_COLUMNS else ()):
             if builtin[acc] not in needed:
                 needed.append(builtin[acc])
     return tuple(needed) + tuple(problem.custom)

@@ -2,8 +2,12 @@
 
 A :class:`Metric` is ``init / update / finalize`` on :class:`Observation` objects (one time point
 of every sample of a chunk, batch axis last); the built-in ones (:data:`DEFAULT_METRICS`) are
-built by :func:`_builtin_metrics`, the certificate's streaming accumulator comes from
-:mod:`netpbc.sweeps.certificate`. Definitions of every column: :mod:`netpbc.sweeps`.
+built by :func:`_builtin_metrics` from :mod:`netpbc.certificate_math` (the accumulators
+:func:`netpbc.certify` runs over saved points) and :mod:`netpbc.sweeps.certificate` (their
+streaming wrappers and the effects' monitor). Definitions of every column: :mod:`netpbc.sweeps`.
+
+Imports (data flow): :mod:`~netpbc.sweeps.fields` -> :mod:`~netpbc.sweeps.certificate` -> this
+module -> :mod:`~netpbc.sweeps.problem` -> :mod:`~netpbc.sweeps.chunk`.
 """
 
 from __future__ import annotations
@@ -16,9 +20,10 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from ..models.base import lambda_max_upper
+from .. import certificate_math as cm
+from ..controllers.base import agent_map
 from ..network import Network, State
-from .certificate import _cert_final, _cert_init, _cert_update
+from .certificate import _cert_final, _cert_init, _cert_update, _effects_final, _effects_init, _effects_update
 
 SETTLING_BAND = 0.02  #: settling-time band, relative to max |q~(t0)|
 
@@ -36,6 +41,12 @@ DEFAULT_METRICS = (
     "lambda_max_M",
     "certificate_holds",
 )
+
+#: columns computed on request only (``metrics=[*DEFAULT_METRICS, "covered"]``): ``covered`` (the
+#: theorem still covers the sample under the network's effects; added by default with effects),
+#: ``max_increase`` (``max_k [S(t_{k+1}) - S(t_k)] / S_ref``, certify's ``max_violation`` of a
+#: non-increasing check) and ``lambda_bound_M`` (the ``lambda_max(M)`` the rate used, certify's field)
+OPTIONAL_METRICS = ("covered", "max_increase", "lambda_bound_M")
 
 class Observation:
     """One time point ``t_k`` of every sample of a chunk, as a metric sees it (batch axis last).
@@ -85,14 +96,9 @@ class Observation:
     @cached_property
     def lambda_max_M(self) -> jax.Array:
         """``max_i lambda_max(M_i(q_i))`` (``n <= 2``: exact) or a rigorous upper bound of it
-        (``n >= 3``: ``tr(M) tr(A^16)^(1/16)`` with ``A = M / tr(M)``, at most ``n^(1/16)`` times
-        ``lambda_max``, from four matrix squarings: no LAPACK call inside the rollout), ``(B,)``."""
-        from ..controllers.base import agent_map
-
-        def lam(m, q):
-            return lambda_max_upper(m.mass(q))
-
-        return agent_map(self.net, lam, self.x.q).max(0)
+        (``n >= 3``: :func:`netpbc.certificate_math.mass_lambda` with ``exact=False``, no LAPACK
+        call inside the rollout), ``(B,)``."""
+        return agent_map(self.net, lambda m, q: cm.mass_lambda(m, q, exact=False), self.x.q).max(0)
 
     @cached_property
     def torque_sq(self) -> jax.Array:
@@ -142,26 +148,14 @@ def _effort_final(c, o):
     (s, comp), first = c
     return o.dt * ((s + comp) - 0.5 * (first + o.torque_sq))
 
-def _welford_init(o):
-    z = jnp.zeros_like(o.storage)
-    return o.storage, z, z, z, z, z
+def _rate_init(o):
+    return cm.rate_fit_init(o.storage)
 
-def _welford_update(c, o, floor):
-    S0, n, mx, my, cxx, cxy = c
-    rel = o.storage / S0
-    w = (jnp.isfinite(rel) & (rel > floor)).astype(rel.dtype)
-    x = jnp.broadcast_to(o.t - o.t0, rel.shape)
-    y = jnp.log(jnp.where(w > 0, rel, 1.0))
-    n1 = n + w
-    inv = jnp.where(n1 > 0, w / jnp.where(n1 > 0, n1, 1.0), 0.0)
-    dx, dy = x - mx, y - my
-    mx1, my1 = mx + inv * dx, my + inv * dy
-    return S0, n1, mx1, my1, cxx + w * dx * (x - mx1), cxy + w * dx * (y - my1)
+def _rate_update(c, o, floor):
+    return cm.rate_fit_update(c, o.t - o.t0, o.storage, floor)
 
-def _welford_final(c, o):
-    _, n, _, _, cxx, cxy = c
-    slope = cxy / jnp.where(cxx > 0, cxx, jnp.nan)
-    return jnp.where(n >= 2, -slope, jnp.nan)
+def _rate_final(c, o):
+    return cm.rate_fit_final(c)
 
 def _lam_update(c, o):
     return jnp.maximum(c, o.lambda_max_M)
@@ -191,11 +185,12 @@ def _builtin_metrics(rtol: float, floor: float) -> dict[str, Metric]:
             _effort_final,
         ),
         "storage_ratio": Metric("storage_ratio", lambda o: o.storage, lambda c, o: c, lambda c, o: o.storage / c),
-        "measured_rate": Metric("measured_rate", _welford_init, partial(_welford_update, floor=floor), _welford_final),
+        "measured_rate": Metric("measured_rate", _rate_init, partial(_rate_update, floor=floor), _rate_final),
         "lambda_max_M": Metric(
             "lambda_max_M", lambda o: jnp.full_like(o.storage, -jnp.inf), _lam_update, lambda c, o: c
         ),
         "certificate": Metric("certificate", _cert_init, partial(_cert_update, rtol=rtol), _cert_final),
+        "effects": Metric("effects", _effects_init, _effects_update, _effects_final),
     }
     with _CACHE_LOCK:
         return _BUILTIN_CACHE.setdefault(key, out)
@@ -218,4 +213,11 @@ _NEEDS = {
     "min_decay_rate": ("certificate",),
     "rate_residual": ("certificate",),
     "certificate_holds": ("certificate", "lambda_max_M"),
+    "covered": ("certificate", "lambda_max_M"),
+    "max_increase": ("certificate",),
+    "lambda_bound_M": ("lambda_max_M",),
 }
+
+# with effects, what the certified rates and the verdict need besides (netpbc.effects.certificate)
+_NEEDS_EFFECTS = ("certificate", "lambda_max_M", "effects")
+_EFFECT_COLUMNS = ("beta_paper", "beta_tight", "certificate_holds", "covered")

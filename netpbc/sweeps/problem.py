@@ -13,9 +13,11 @@ import numpy as np
 
 from .._checks import check_positive, float_dtype
 from ..controllers.base import check_spd
+from ..effects import certificate as fxc
 from ..network import Network
 from ..sampling import INITIAL_KEYS, SampleSet
-from .metrics import DEFAULT_METRICS, Metric
+from .fields import EFFECT_ALIASES, _effect_field, _replace_fields  # noqa: F401  (re-exported)
+from .metrics import DEFAULT_METRICS, OPTIONAL_METRICS, Metric
 
 STATUS_LABELS = ("ok", "diverged", "nonfinite")
 
@@ -54,32 +56,6 @@ def _to_jax(tree):
 
     return jax.tree_util.tree_map(conv, tree)
 
-def _replace_fields(net: Network, kinds: dict, values: dict) -> Network:
-    for name, (kind, field) in kinds.items():
-        if kind == "gain":
-            net = eqx.tree_at(lambda n, f=field: getattr(n.controller, f), net, values[name])
-        elif kind == "model":
-            net = eqx.tree_at(lambda n, f=field: getattr(n.model, f), net, values[name])
-        elif kind == "effect":
-            i, f = field
-            net = eqx.tree_at(lambda n, i=i, f=f: getattr(n.effects[i], f), net, values[name])
-    return net
-
-
-EFFECT_ALIASES = {"delay": ("Delay", "seconds"), "loss": ("PacketLoss", "p"), "q_std": ("MeasurementNoise", "q_std"),
-                  "v_std": ("MeasurementNoise", "v_std"), "sample_period": ("SampledData", "period")}
-
-
-def _effect_field(net: Network, name: str):
-    """``(index, field)`` of a sample name ``<Effect>_<field>`` (or an alias: ``delay``, ``loss``,
-    ``q_std``, ``v_std``, ``sample_period``) among the network's effects; None when it names none."""
-    cls, _, field = name.partition("_")
-    cls, field = EFFECT_ALIASES.get(name, (cls, field))
-    for i, e in enumerate(net.effects):
-        if type(e).__name__ == cls and field and isinstance(getattr(e, field, None), jax.Array):
-            return i, field
-    return None
-
 def _pad(a: np.ndarray, width: int) -> np.ndarray:
     if a.shape[0] == width:
         return a
@@ -96,20 +72,19 @@ def _resolve(net: Network, samples: SampleSet) -> dict:
     for name in samples.names:
         shape = samples.sample_shape(name)
         arr = samples.values[name]
-        if name in _RESERVED or name in DEFAULT_METRICS:
+        if name in _RESERVED or name in DEFAULT_METRICS or name in OPTIONAL_METRICS:
             raise ValueError(f"sample name {name!r} clashes with a column of the sweep table; rename it.")
         if name == "stream":  # the random effects' stream index of each sample (added by sweep)
             kinds[name] = ("stream", name)
             continue
         fx = _effect_field(net, name)
         if fx is not None:
-            i, field = fx
-            old = getattr(net.effects[i], field)
+            effect, old = fxc.parameter_value(net, *fx)
             if shape != tuple(old.shape):
-                raise ValueError(f"samples[{name!r}] has per-sample shape {shape}; {type(net.effects[i]).__name__}.{field} "
+                raise ValueError(f"samples[{name!r}] has per-sample shape {shape}; {effect}.{fx[1]} "
                                  f"has shape {tuple(old.shape)} in this network (set its shape there, e.g. per edge).")
             if np.any(arr < 0):
-                raise ValueError(f"samples[{name!r}] must be >= 0 ({type(net.effects[i]).__name__}.{field}).")
+                raise ValueError(f"samples[{name!r}] must be >= 0 ({effect}.{fx[1]}).")
             kinds[name] = ("effect", fx)
             continue
         if name in INITIAL_KEYS:
@@ -161,12 +136,12 @@ def _resolve_metrics(metrics) -> tuple[tuple[str, ...], tuple[Metric, ...]]:
     cols, custom = [], []
     for m in metrics:
         if isinstance(m, Metric):
-            if m.name in DEFAULT_METRICS or m.name in _RESERVED or any(c.name == m.name for c in custom):
+            if m.name in DEFAULT_METRICS or m.name in OPTIONAL_METRICS or m.name in _RESERVED or any(c.name == m.name for c in custom):
                 raise ValueError(f"custom metric name {m.name!r} is taken; give it another name.")
             custom.append(m)
-        elif isinstance(m, str) and m in DEFAULT_METRICS:
+        elif isinstance(m, str) and (m in DEFAULT_METRICS or m in OPTIONAL_METRICS):
             if m not in cols:
                 cols.append(m)
         else:
-            raise ValueError(f"unknown metric {m!r}; choose from {DEFAULT_METRICS} or pass netpbc.montecarlo.Metric objects.")
+            raise ValueError(f"unknown metric {m!r}; choose from {DEFAULT_METRICS + OPTIONAL_METRICS} or pass netpbc.montecarlo.Metric objects.")
     return tuple(cols), tuple(custom)
