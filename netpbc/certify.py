@@ -11,10 +11,13 @@ For each sample of a :class:`~netpbc.Trajectory` (docs/THEORY.md, "Certificates 
   (:meth:`Model.mass_upper_bound`: point masses, pendulums, the two-link arm, MuJoCo trees) so
   the rate holds along the whole trajectory; a model without one (``from_lagrangian``) uses the
   largest value at the saved points, and the certificate notes it.
-* ``lambda_max_M``: the largest ``lambda_max(M_i(q_i(t)))`` met at the saved points (over agents);
-  ``lambda_bound_M`` the value the rate used (the largest over agents).
-* ``measured_rate`` (1/s): least-squares slope of ``-log S(t)`` over the saved points where
-  ``S(t)/S(0) > floor`` (``1e-20`` in float64, ``1e-8`` in float32: above round-off).
+* ``lambda_max_M``: the largest ``lambda_max(M_i(q_i(t)))`` met at the saved points (over agents;
+  exact: :func:`netpbc.certificate_math.mass_lambda` with ``exact=True``); ``lambda_bound_M`` the
+  value the rate used (the largest over agents).
+* ``measured_rate`` (1/s, a measurement): least-squares slope of ``-log(S(t)/S_ref)`` over the
+  saved points where ``S(t)/S_ref > floor`` (``1e-20`` in float64, ``1e-8`` in float32: above
+  round-off); ``S_ref = S(0)``, or 1 for a run that starts at the equilibrium
+  (:func:`netpbc.certificate_math.storage_ref`). The same streaming fit as the sweep's column.
 * ``max_violation``: ``max_t [S(t) - S(0) exp(-beta_tight t)] / S(0)`` (<= 0 when the bound holds;
   ``max_violation_paper`` likewise with ``beta_paper``); for a "non-increasing" guarantee the
   largest relative increase ``max_t [S(t_{j+1}) - S(t_j)] / S(0)``. A run that starts at the
@@ -25,16 +28,23 @@ For each sample of a :class:`~netpbc.Trajectory` (docs/THEORY.md, "Certificates 
   (skew-symmetry of ``Mdot - 2C`` included) at every saved state.
 * ``storage_mismatch``: ``max_t |traj.storage - S(x(t))| / S(x(0))`` with ``S`` the law's storage
   of *this* network at the saved states (a trajectory of another network is caught).
-* ``holds``: :func:`netpbc.certificate_math.verdict` (the same test as the sweep's
-  ``certificate_holds``) and ``storage_mismatch <= rtol``.
+* ``holds``: :func:`netpbc.certificate_math.sample_verdict` (the same test as the sweep's
+  ``certificate_holds``) and ``storage_mismatch <= rtol``; :attr:`Certificate.checked` says per
+  sample what was tested (``S <= S(0) exp(-beta* t)`` or ``S non-increasing``).
 * With effects (:mod:`netpbc.effects`): ``covered`` says per sample whether the theorem still
-  applies (:mod:`netpbc.effects.certificate`); where it does not, ``beta_*`` are NaN,
-  ``max_violation`` and ``holds`` are those of "S non-increasing", ``ultimate_storage`` is
-  ``max S / S(0)`` over the last quarter of the run, and the notes say which effect voids what.
+  applies (:func:`netpbc.effects.certificate.coverage`, from the effects' monitor folded over the
+  saved points, the one the sweep runs at every step); where it does not, ``beta_*`` are NaN,
+  ``max_violation`` and ``holds`` are those of "S non-increasing", and the notes say which effect
+  voids what. ``ultimate_storage`` (``max S / S_ref`` over the last quarter of the run) is a
+  measurement, not a bound; :attr:`Certificate.MEASUREMENTS` lists the fields that are.
 
-Cost: one jitted pass over the saved points (``lax.map``, no batched LAPACK: ``M`` solves are
-unrolled Cholesky factorisations, and eigenvalues of ``M`` at saved points, needed only without a
-model bound, are taken on the host), then host numpy.
+The trajectory is checked first (:func:`check_trajectory`): one of another network's shapes
+(agents, dofs, edge state, storage) is refused with a one-line ValueError before any JAX
+transform; one of another network with the same shapes is not certified (``storage_mismatch``).
+
+Cost: one jitted scan over the saved points (the accumulators of :mod:`netpbc.certificate_math`
+and the effects' monitor; ``M`` solves are unrolled Cholesky factorisations, ``lambda_max(M)``
+closed form for ``n <= 2``, ``eigvalsh`` above), then host numpy.
 """
 
 from __future__ import annotations
@@ -138,8 +148,8 @@ class Certificate:
         ]
         viol = np.asarray(self.max_violation, dtype=float).ravel()
         rows = (  # (samples it applies to, name, values, what it is)
-            (rate, "max violation ", viol, f"(of {EXPONENTIAL_CLAIM}, relative to S(0); <= {self.rtol:g} required)"),
-            (~rate, "max increase  ", viol, f"(of S between saved points, relative to S(0); <= {self.rtol:g} required)"),
+            (rate, "max violation ", viol, f"(relative to S(0), of {EXPONENTIAL_CLAIM}; <= {self.rtol:g} required)"),
+            (~rate, "max increase  ", viol, f"(relative to S(0), of S between saved points; <= {self.rtol:g} required)"),
             (resid_checked, "dS/dt residual", self.rate_residual, f"(<= {self.rate_rtol:g} required)"),
             (~resid_checked, "dS/dt residual", self.rate_residual,
              f"on the {int((~resid_checked).sum())} samples no theorem covers (measured, not checked)"),

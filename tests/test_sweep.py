@@ -25,7 +25,7 @@ import pytest
 
 import netpbc as npc
 from netpbc import sampling
-from netpbc.montecarlo import DEFAULT_METRICS, Metric
+from netpbc.sweeps import DEFAULT_METRICS, Metric
 
 T, DT = 1.0, 1e-2  # 100 RK4 steps: every test below shares this horizon
 RTOL = 1e-12

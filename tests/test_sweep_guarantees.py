@@ -58,3 +58,23 @@ def test_certify_and_the_sweep_agree_on_an_arm_with_saturation():
     assert cert.max_violation[0] > 1e-6
     np.testing.assert_allclose(df.max_increase[0], cert.max_violation[0], **close)
     assert cert.max_violation[1] <= 0 and df.min_decay_rate[1] >= df.beta_tight[1]
+
+
+def test_sweep_and_certify_agree_on_which_switched_networks_stay_covered():
+    """Switching: Prop. 1's storage does not depend on the graph (covered, the nominal rate),
+    Cor. 1's jumps at a switch (no rate, "S non-increasing"); the sweep's monitor at every step
+    and certify on save_every=1 say the same, sample by sample."""
+    from netpbc import effects as fx
+
+    sw = fx.Switching([0.0, 1.0], [[1.0, 1.0, 1.0], [1.0, 0.0, 1.0]])
+    q0 = np.array([[[1.0], [0.0], [-0.5]], [[0.01], [0.0], [-0.005]]])
+    v0 = np.zeros_like(q0)
+    for law, covered in ((npc.controllers.ArtificialSpring(), True), (npc.controllers.SlotineLiSync(K=4.0), False)):
+        net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), law, effects=(sw,))
+        cert = npc.certify(net, npc.simulate(net, q0, v0, t_final=2.0, dt=1e-2, save_every=1))
+        df = npc.sweep(net, npc.sampling.from_arrays(q0=q0, v0=v0), t_final=2.0, dt=1e-2, num_workers=1,
+                       progress=False)
+        assert cert.covered.tolist() == df.covered.tolist() == [covered, covered]
+        assert cert.holds.tolist() == df.certificate_holds.tolist()
+        np.testing.assert_allclose(df.beta_tight, cert.beta_tight, rtol=1e-12)
+        np.testing.assert_allclose(df.min_decay_rate, cert.min_decay_rate, rtol=1e-10)

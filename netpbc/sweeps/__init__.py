@@ -69,33 +69,44 @@ Time points ``t_k = t0 + k dt``, ``k = 0..K`` (``K = t_final / dt``), every RK4 
 * ``peak_torque``: ``max_{k,i,d} |tau|``; ``effort``: ``int_0^T |tau|^2 dt`` (trapezoid rule,
   compensated summation).
 * ``storage_ratio``: ``S(T) / S(0)`` of the law's storage function.
-* ``measured_rate``: least-squares slope of ``-log(S/S(0))`` against ``t`` over the points with
-  ``S/S(0) > floor`` (as :func:`~netpbc.certify`; running Welford sums).
+* ``measured_rate``: least-squares slope of ``-log(S/S_ref)`` against ``t`` over the points with
+  ``S/S_ref > floor`` (``S_ref = S(0)``, or 1 for a run that starts at the equilibrium; a
+  measurement; :func:`netpbc.certificate_math.rate_fit_update`, the fit certify runs).
 * ``beta_paper``, ``beta_tight``: the law's certified rates (``controller.rates``) with
-  ``lambda_max_M``, the largest ``lambda_max(M_i(q_i(t_k)))`` met (running max).
-* ``min_decay_rate``: ``min_{k >= 1} -log(S(t_k)/S(0)) / (t_k - t0)`` over the points with
-  ``S/S(0) > rtol``; ``S(t) <= S(0) exp(-beta t)`` for all ``t`` iff it is ``>= beta``.
+  ``lambda_max_M``, the largest ``lambda_max(M_i(q_i(t_k)))`` met (running max;
+  :func:`netpbc.certificate_math.mass_lambda` with ``exact=False``: exact for ``n <= 2``, a
+  rigorous upper bound above). NaN on the samples an effect voids (``covered`` False).
+* ``min_decay_rate``: ``min_{k >= 1} -log(S(t_k)/S_ref) / (t_k - t0)`` over the points with
+  ``S/S_ref > rtol``; ``S(t) <= S(0) exp(-beta t)`` for all ``t`` iff it is ``>= beta``.
 * ``rate_residual``: ``max |dS/dt - closed form| / max |closed form|`` with ``dS/dt`` by JVP
   along the vector field (as :func:`~netpbc.certify`).
-* ``certificate_holds``: ``ok``, ``S(0) > 0``, ``rate_residual <= rate_rtol`` and
-  ``min_decay_rate >= beta_tight (1 - rtol)`` (for Arcak's law, which has no rate, the largest
-  step increase of ``S`` is ``<= rtol S(0)``, exactly :func:`~netpbc.certify`'s test). The rate
-  test implies certify's ``max_violation <= rtol``; certify's ``storage_mismatch`` is zero by
-  construction here (``S`` is evaluated from this network at the simulated states).
+* ``certificate_holds``: :func:`netpbc.certificate_math.sample_verdict`, certify's test: ``ok``,
+  ``rate_residual <= rate_rtol`` and ``min_decay_rate >= beta_tight (1 - rtol)`` (for a law
+  without a rate, Arcak's, or where an effect voids the theorem: the largest step increase of
+  ``S`` is ``<= rtol S_ref``). The rate test implies certify's ``max_violation <= rtol``;
+  certify's ``storage_mismatch`` is zero by construction here (``S`` is evaluated from this
+  network at the simulated states).
+* ``covered`` (networks with effects; added to the table when ``certificate_holds`` is):
+  :func:`netpbc.effects.certificate.coverage` from the effects' monitor run at every step
+  (Saturation: the torque touched a limit; Switching: the storage depends on the graph).
+* On request (:data:`OPTIONAL_METRICS`): ``max_increase`` (certify's ``max_violation`` of the
+  non-increasing check), ``lambda_bound_M`` (certify's field), ``covered``.
 
 Samples that did not finish (``status`` not ``ok``) have NaN metrics and
 ``certificate_holds = False``: a sweep never refuses a step size; unstable samples are rows.
 Custom metrics: pass :class:`Metric` objects in ``metrics``.
 
-Modules (the data flow of a chunk): :mod:`~netpbc.sweeps.problem` (what a chunk solves, the
-validation of samples against the network) -> :mod:`~netpbc.sweeps.chunk` (the pure, jitted
-metrics rollout) -> :mod:`~netpbc.sweeps.metrics` and :mod:`~netpbc.sweeps.certificate` (the
-running accumulators and the verdict) -> :mod:`~netpbc.sweeps.executors` (who runs the chunks)
--> :mod:`~netpbc.sweeps.store` / :mod:`~netpbc.sweeps.hashing` (resumable output) ->
-:mod:`~netpbc.sweeps.api` (``sweep``, the table).
+Modules, in data-flow order (each imports only those before it): :mod:`~netpbc.sweeps.fields`
+(the network fields a sample sets) -> :mod:`~netpbc.sweeps.certificate` (the certificate's
+streaming accumulators and host verdict, from :mod:`netpbc.certificate_math` and
+:mod:`netpbc.effects.certificate`) -> :mod:`~netpbc.sweeps.metrics` (observations, running
+metrics) -> :mod:`~netpbc.sweeps.problem` (what a chunk solves, the validation of samples against
+the network) -> :mod:`~netpbc.sweeps.chunk` (the pure, jitted metrics rollout) ->
+:mod:`~netpbc.sweeps.executors` (who runs the chunks) -> :mod:`~netpbc.sweeps.store` /
+:mod:`~netpbc.sweeps.hashing` (resumable output) -> :mod:`~netpbc.sweeps.api` (``sweep``, the table).
 """
 
 from .api import sweep
-from .metrics import DEFAULT_METRICS, SETTLING_BAND, Metric, Observation
+from .metrics import DEFAULT_METRICS, OPTIONAL_METRICS, SETTLING_BAND, Metric, Observation
 
-__all__ = ["DEFAULT_METRICS", "Metric", "Observation", "SETTLING_BAND", "sweep"]
+__all__ = ["DEFAULT_METRICS", "Metric", "OPTIONAL_METRICS", "Observation", "SETTLING_BAND", "sweep"]

@@ -123,7 +123,7 @@ class Metric:
                           update=lambda c, o: c + o.error,
                           finalize=lambda c, o: c * o.dt / (o.t - o.t0 + o.dt))
 
-    Use it with ``sweep(..., metrics=[*DEFAULT_METRICS, mean_err])`` (``from netpbc.montecarlo import
+    Use it with ``sweep(..., metrics=[*DEFAULT_METRICS, mean_err])`` (``from netpbc.sweeps import
     DEFAULT_METRICS, Metric``). A Dask cluster receives it by ``cloudpickle``: define it in your
     script or notebook (sent by value) or in a module that the workers can import.
     """

@@ -143,5 +143,5 @@ def _resolve_metrics(metrics) -> tuple[tuple[str, ...], tuple[Metric, ...]]:
             if m not in cols:
                 cols.append(m)
         else:
-            raise ValueError(f"unknown metric {m!r}; choose from {DEFAULT_METRICS + OPTIONAL_METRICS} or pass netpbc.montecarlo.Metric objects.")
+            raise ValueError(f"unknown metric {m!r}; choose from {DEFAULT_METRICS + OPTIONAL_METRICS} or pass netpbc.sweeps.Metric objects.")
     return tuple(cols), tuple(custom)
