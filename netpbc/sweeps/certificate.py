@@ -60,7 +60,8 @@ def _host_metrics(problem, values: dict, status: np.ndarray, outs: dict) -> None
     if not cols & {"beta_paper", "beta_tight", "certificate_holds", "covered", "lambda_bound_M"}:
         return
     net = problem.net
-    lam = np.asarray(outs["lambda_max_M"], dtype=float)
+    N = net.num_agents
+    lam = np.stack([np.asarray(outs[f"_lambda_M{i}"], dtype=float) for i in range(N)], axis=1)  # (b, N), as certify
     b = lam.shape[0]
     beta_p, beta_t, lam_used = np.full(b, np.nan), np.full(b, np.nan), np.full(b, np.nan)
     net_keys = {k: kv for k, kv in problem.kinds.items() if kv[0] not in ("initial", "stream")}

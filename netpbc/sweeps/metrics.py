@@ -94,11 +94,16 @@ class Observation:
         return self.net.storage_rate(self.t, self.x)
 
     @cached_property
-    def lambda_max_M(self) -> jax.Array:
-        """``max_i lambda_max(M_i(q_i))`` (``n <= 2``: exact) or a rigorous upper bound of it
+    def lambda_agents(self) -> jax.Array:
+        """``lambda_max(M_i(q_i))`` per agent (``n <= 2``: exact) or a rigorous upper bound of it
         (``n >= 3``: :func:`netpbc.certificate_math.mass_lambda` with ``exact=False``, no LAPACK
-        call inside the rollout), ``(B,)``."""
-        return agent_map(self.net, lambda m, q: cm.mass_lambda(m, q, exact=False), self.x.q).max(0)
+        call inside the rollout), ``(N, B)``."""
+        return agent_map(self.net, lambda m, q: cm.mass_lambda(m, q, exact=False), self.x.q)
+
+    @cached_property
+    def lambda_max_M(self) -> jax.Array:
+        """``max_i lambda_max(M_i(q_i))`` (as :attr:`lambda_agents`), ``(B,)``."""
+        return self.lambda_agents.max(0)
 
     @cached_property
     def torque_sq(self) -> jax.Array:
@@ -158,7 +163,12 @@ def _rate_final(c, o):
     return cm.rate_fit_final(c)
 
 def _lam_update(c, o):
-    return jnp.maximum(c, o.lambda_max_M)
+    return jnp.maximum(c, o.lambda_agents)
+
+def _lam_final(c, o):
+    """The largest over agents, and per agent (``_lambda_M<i>``: what the certified rates use, as
+    in certify)."""
+    return {"lambda_max_M": c.max(0), **{f"_lambda_M{i}": c[i] for i in range(c.shape[0])}}
 
 def _builtin_metrics(rtol: float, floor: float) -> dict[str, Metric]:
     """The built-in accumulators (one object per tolerance pair, cached so jit reuses its trace)."""
@@ -187,7 +197,7 @@ def _builtin_metrics(rtol: float, floor: float) -> dict[str, Metric]:
         "storage_ratio": Metric("storage_ratio", lambda o: o.storage, lambda c, o: c, lambda c, o: o.storage / c),
         "measured_rate": Metric("measured_rate", _rate_init, partial(_rate_update, floor=floor), _rate_final),
         "lambda_max_M": Metric(
-            "lambda_max_M", lambda o: jnp.full_like(o.storage, -jnp.inf), _lam_update, lambda c, o: c
+            "lambda_max_M", lambda o: jnp.full_like(o.lambda_agents, -jnp.inf), _lam_update, _lam_final
         ),
         "certificate": Metric("certificate", _cert_init, partial(_cert_update, rtol=rtol), _cert_final),
         "effects": Metric("effects", _effects_init, _effects_update, _effects_final),
