@@ -140,9 +140,11 @@ class Certificate:
             what = f"{EXPONENTIAL_CLAIM} on {int(rate.sum())} samples, {NON_INCREASING_CLAIM} on {B - int(rate.sum())}"
         # the residual is part of the test where the theorem covers the sample
         resid_checked = np.ones(B, bool) if self.covered is None else np.asarray(self.covered, bool).ravel()
+        foreign = self.storage_mismatch is not None and np.any(~(np.asarray(self.storage_mismatch) <= self.rtol))
         lines = [
             f"certificate for {self.law} ({what}): {'holds' if self.all_hold else 'FAILS'} "
-            f"({k} of {B} samples hold)",
+            f"({k} of {B} samples hold)" + ("; the trajectory's storage is not this network's (storage_mismatch)"
+                                           if foreign else ""),
             f"  beta_paper    = {f(self.beta_paper)} 1/s",
             f"  beta_tight    = {f(self.beta_tight)} 1/s" + ("" if rate.any() else " (no rate claimed)"),
         ]

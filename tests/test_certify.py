@@ -272,3 +272,11 @@ def test_certify_refuses_another_networks_trajectory_with_one_line():
         assert want.strip() in msg and "\n" not in msg, msg
     with pytest.raises(ValueError, match="netpbc.Trajectory"):
         npc.certify(net, {"q": traj.q})
+
+
+def test_summary_header_names_another_networks_trajectory(runs):
+    """Same shapes, another network's gains: not refused, but the header says the storage is not
+    this network's, next to "FAILS (0 of 2 samples hold)"."""
+    _, traj = runs["artificial_spring"]
+    head = npc.certify(paper_net("artificial_spring", Pi=10.0, K=50.0, K_zeta=20.0), traj).summary().splitlines()[0]
+    assert "FAILS (0 of 2 samples hold)" in head and "not this network's" in head

@@ -78,3 +78,5 @@ def test_sweep_and_certify_agree_on_which_switched_networks_stay_covered():
         assert cert.holds.tolist() == df.certificate_holds.tolist()
         np.testing.assert_allclose(df.beta_tight, cert.beta_tight, rtol=1e-12)
         np.testing.assert_allclose(df.min_decay_rate, cert.min_decay_rate, rtol=1e-10)
+        # covered is the storage bound only: with an edge state the formation is not certified
+        assert any("formation" in n for n in cert.notes) == law.has_edge_state

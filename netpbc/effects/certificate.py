@@ -19,7 +19,8 @@ Code outside :mod:`netpbc.effects` does not read ``net.effects``; it asks here:
     ``s^T (tau_sat - tau)``.
   - Switching: covered when the law's storage does not depend on which edges are on (e.g. Arcak,
     Prop. 1, whose edge terms cancel in ``dS/dt`` for any weight) and ``dS/dt`` matches the
-    closed form; otherwise ``S`` jumps at a switch.
+    closed form; otherwise ``S`` jumps at a switch. Covered means the storage bound only: with an
+    edge state the formation is not certified (a note says so).
   - SampledData, MeasurementNoise, Delay, PacketLoss: never covered (the law sees held, noisy,
     old or missing values). What certify reports there beyond ``S`` non-increasing
     (``ultimate_storage``) is a measurement, not a bound.
@@ -160,5 +161,9 @@ def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol
         else:
             notes.append("Switching: the storage and its closed-form rate do not depend on which edges are on, so the "
                          "theorem's bound holds across switches.")
+        if net.controller.has_edge_state:
+            notes.append(f"Switching with an edge state ({type(net.controller).__name__}): the edge state of an edge "
+                         "that is off keeps its own dynamics and need not follow B^T q, so the formation (relative "
+                         "positions reaching their set-points) is not certified, only the storage bound.")
         covered &= ~(dep | resid)
     return covered, notes
