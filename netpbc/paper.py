@@ -19,7 +19,6 @@ import numpy as np
 
 from . import plotting
 from .certify import Certificate, certify
-from .controllers import EXPONENTIAL
 from .network import Network
 from .scenario import Scenario, load
 from .simulation import Trajectory
@@ -79,8 +78,10 @@ def table(results: dict[str, LawResult], t_final: float) -> str:
     f = lambda x: "-" if not np.isfinite(x) else f"{x:.3g}"  # noqa: E731
     for r in results.values():
         c = r.certificate
-        kind = "S <= S0 e^(-beta* t)" if c.guarantee == EXPONENTIAL else "S non-increasing"
-        verdict = f"{kind}: {'holds' if c.all_hold else 'FAILS'}"
+        # what was checked (no rate claimed where an effect voids the theorem), and k of B samples
+        kind = " / ".join(sorted({str(k).replace("S(0) exp(-beta* t)", "S0 e^(-beta* t)") for k in c.checked.ravel()}))
+        count = f" ({int(np.sum(c.holds))} of {np.size(c.holds)} samples)" if np.size(c.holds) > 1 else ""
+        verdict = f"{kind}: {'holds' if c.all_hold else 'FAILS'}{count}"
         lines.append(
             f"| {plotting.law_title(r.network)} | {r.final_error:.2e} | {r.final_spread:.2e} | "
             f"{f(float(np.min(c.beta_paper)))} | {f(float(np.min(c.beta_tight)))} | "
