@@ -17,15 +17,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import as_float, float_dtype
+from ..effects import certificate as fxc
 from ..network import Network, State
 from ..rollout import _TRACES, drive
-from ..simulation import prepare_state
-from ..simulation import Status
+from ..simulation import Status, prepare_state
 from ..steppers import RK4, Stepper
 from .certificate import _host_metrics
-from ..effects import certificate as fxc
+from .fields import _replace_fields
 from .metrics import _CACHE_LOCK, _EFFECT_COLUMNS, _NEEDS, _NEEDS_EFFECTS, Metric, Observation, _builtin_metrics
-from .problem import _Problem, _pad, _replace_fields, _to_jax
+from .problem import _Problem, _pad, _to_jax
 
 def _observe(net: Network, t0, dt, metrics: tuple[Metric, ...], cs, k, t, x, tau, status):
     obs = Observation(net, k, t, t0, dt, x, tau)

@@ -16,7 +16,7 @@ from ..controllers.base import check_spd
 from ..effects import certificate as fxc
 from ..network import Network
 from ..sampling import INITIAL_KEYS, SampleSet
-from .fields import EFFECT_ALIASES, _effect_field, _replace_fields  # noqa: F401  (re-exported)
+from .fields import _effect_field
 from .metrics import DEFAULT_METRICS, OPTIONAL_METRICS, Metric
 
 STATUS_LABELS = ("ok", "diverged", "nonfinite")
