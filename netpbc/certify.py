@@ -233,9 +233,10 @@ def _scan(net: Network, t, q, v, zeta, tau, S, rtol: float, floor: float):
         lam = agent_map(net, lambda m, qq: cm.mass_lambda(m, qq, exact=True), x.q)  # (N, B)
         return x, dSdt, net.storage_rate(t[k], x), net.storage(t[k], x), lam
 
-    x0, _, _, Sn0, lam0 = at(0)
+    x0 = State(q[0], v[0], None if zeta is None else zeta[0])
+    Sn0 = net.storage(t[0], x0)  # (the field and its JVP are traced once, in the scan's body)
     c0 = (cm.accumulate_init(S[0]), cm.rate_fit_init(S[0]), fxc.monitor_init(net, t[0], x0, tau[0], S[0]),
-          jnp.full_like(lam0, -jnp.inf), jnp.zeros_like(Sn0), Sn0)
+          jnp.full((q.shape[1], q.shape[-1]), -jnp.inf, q.dtype), jnp.zeros_like(Sn0), Sn0)
 
     def step(c, k):
         acc, fit, mon, lmax, mism, Sn0 = c
