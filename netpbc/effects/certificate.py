@@ -9,7 +9,8 @@ Code outside :mod:`netpbc.effects` does not read ``net.effects``; it asks here:
   ``(B,)`` arrays): what the certificate must know about each visited state, folded in at every
   point that the caller sees (every saved point in :func:`netpbc.certify`, every step in a sweep):
   whether the applied torque touched a :class:`Saturation` limit, and how far the law's storage
-  differs between the graphs a :class:`Switching` schedules;
+  differs between the graphs a :class:`Switching` schedules; between saved points certify adds
+  what the stepper recorded at every step (:func:`recorded_saturation`, ``Trajectory.monitors``);
 * :func:`coverage`: per sample, whether the theorems still cover the trajectory, and notes that
   say which effect voids what. Where they do not, :func:`netpbc.certificate_math.sample_verdict`
   claims no rate and checks ``S`` non-increasing instead:
@@ -121,6 +122,15 @@ def monitor_final(c) -> dict:
     return {"saturated": hit, "storage_jump": jump / ref}
 
 
+def recorded_saturation(traj, B: int) -> np.ndarray:
+    """``(B,)`` bool: the stepper recorded, at some step between the saved points, a law torque
+    beyond a Saturation limit (``Trajectory.monitors["saturated_steps"]``; all False without)."""
+    mon = getattr(traj, "monitors", None) or {}
+    if "saturated_steps" not in mon:
+        return np.zeros(B, bool)
+    return np.asarray(mon["saturated_steps"]).reshape(B) > 0
+
+
 def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol: float):
     """``(covered (B,) bool or None, notes)``: where the theorems still cover each sample.
 
@@ -137,7 +147,7 @@ def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol
     B = saturated.shape[0]
     covered = np.ones(B, bool)
     notes = []
-    carried = [e.name for e in net.effects if e.stepper_level and not isinstance(e, Switching)]
+    carried = [e.name for e in net.effects if e.carried]
     if carried:
         covered[:] = False
         notes.append(f"{', '.join(carried)}: the law acts on held, noisy, old or missing values, which the theorems do "
