@@ -55,7 +55,7 @@ def as_executor(ex, retries: int = 0):
 
 
 def map_shares(fn: Callable, items: Iterable, executor=None, num_workers: int | None = None,
-               retries: int = 0) -> Iterator[tuple[int, Any]]:
+               retries: int = 0, names: Callable[[int], str] | None = None) -> Iterator[tuple[int, Any]]:
     """``(k, fn(*items[k]))`` for every item, in the order they finish.
 
     Args:
@@ -65,6 +65,8 @@ def map_shares(fn: Callable, items: Iterable, executor=None, num_workers: int | 
             else any :class:`concurrent.futures.Executor` or a ``distributed.Client``.
         num_workers: threads when ``executor`` is None (default :func:`worker_count`).
         retries: a Dask client's retries of a failed share.
+        names: ``k -> name`` of share ``k``'s task on a Dask cluster (its key, as the dashboard
+            and ``client.processing()`` show it); ignored by other executors.
 
     On an error the shares not yet started are cancelled and the error is raised.
     """
@@ -79,7 +81,9 @@ def map_shares(fn: Callable, items: Iterable, executor=None, num_workers: int | 
             yield from map_shares(fn, items, pool)
         return
     ex = as_executor(executor, retries)
-    futs = {ex.submit(fn, *args): k for k, args in enumerate(items)}
+    dask = type(ex).__module__.split(".")[0] == "distributed"
+    futs = {(ex.submit(fn, *args, key=names(k)) if dask and names else ex.submit(fn, *args)): k
+            for k, args in enumerate(items)}
     try:
         for fut in cf.as_completed(futs):
             k = futs.pop(fut)

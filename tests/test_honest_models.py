@@ -251,8 +251,6 @@ def test_mjcf_joint_dampers_are_credited_and_fluid_forces_are_not():
     shown dissipative and nothing is credited."""
     from pathlib import Path
 
-    from netpbc.models.passive import known_damping
-
     xml = (Path(__file__).resolve().parent.parent / "examples" / "two_link_arm.xml").read_text()
     xml = xml.replace('damping="0" armature="0"', 'damping="0.8" stiffness="2" springref="0.3" armature="0"')
     q = jnp.array([0.1, 0.2])
@@ -266,4 +264,5 @@ def test_mjcf_joint_dampers_are_credited_and_fluid_forces_are_not():
         warnings.simplefilter("ignore")
         model = npc.models.from_mjcf(fluid, backend="mjx")
     np.testing.assert_array_equal(np.asarray(model.damping_matrix(q)), 0.0)
-    assert known_damping(TanhDamped(), jnp.zeros(1)) is None  # not MuJoCo's passive force
+    # a subclass with a passive force of its own inherits no claim of its parent's
+    assert not TanhDamped().declares("incremental_damping")

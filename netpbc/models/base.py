@@ -131,9 +131,8 @@ class Model(eqx.Module):
         """The damping ``D (n, n)`` the certificates' rates add to ``K`` (N s/m or N m s/rad): only
         what is proven. Zero without passive forces; for a passive force declared affine in ``v``
         with a constant ``D`` (``passive_linear_damper``, or ``is_linear``), ``-d passive / d v``
-        (exact); otherwise the model's :meth:`incremental_damping` where it states one, MuJoCo's joint
-        dampers for an :class:`~netpbc.models.MJCFModel` (:func:`~netpbc.models.passive.known_damping`),
-        else zero (the rate without damping credit: a nonlinear damper's slope at ``v = 0`` proves
+        (exact: an MJCF model's joint dampers on the tree backend); otherwise the model's
+        :meth:`incremental_damping` where it states one (the MJX backend's ``dof_damping``), else zero (the rate without damping credit: a nonlinear damper's slope at ``v = 0`` proves
         nothing about the closed loop away from it).
         """
         zero = jnp.zeros((self.dim, self.dim), q.dtype)
@@ -145,10 +144,7 @@ class Model(eqx.Module):
             D = self.incremental_damping(q)
             if D is not None:
                 return jnp.broadcast_to(jnp.asarray(D, q.dtype), zero.shape)
-        from .passive import known_damping
-
-        D = known_damping(self, q)
-        return zero if D is None else D
+        return zero
 
     def uncompensated_forces(self) -> tuple[str, ...]:
         """Forces the plant applies that are not in :meth:`passive` (so the laws cannot

@@ -105,6 +105,26 @@ class MJXMJCFModel(MJCFModel):
         m, d = self._position(q)
         return self._velocity(m, d, v).qfrc_passive
 
+    def incremental_damping(self, q):
+        """``diag(dof_damping)``: a lower bound of MuJoCo's passive damping (tendon dampers add
+        ``J^T b J >= 0``); None (no credit) with fluid forces or polynomial dampers, which are not
+        shown incrementally dissipative, or when the dampers are disabled."""
+        import mujoco
+        import numpy as np
+
+        mx = self.mjx_model.model
+        if mx is None:
+            return None
+        opt = mx.opt
+        if float(np.asarray(getattr(opt, "density", 0.0))) != 0 or float(np.asarray(getattr(opt, "viscosity", 0.0))) != 0:
+            return None
+        poly = getattr(mx, "dof_dampingpoly", None)
+        if poly is not None and np.any(np.asarray(poly) != 0):
+            return None
+        if int(np.asarray(opt.disableflags)) & int(mujoco.mjtDisableBit.mjDSBL_DAMPER):
+            return None
+        return jnp.asarray(np.diag(np.asarray(mx.dof_damping, dtype=float)), q.dtype)
+
     def inverse_dynamics(self, q, v, a, w):
         """``M(q) a + C(q, v) w + g(q)``, ``(n,)``: one kinematics pass."""
         from mujoco import mjx

@@ -32,6 +32,9 @@ class TreeMJCFModel(MJCFModel):
     """
 
     backend: ClassVar[str] = "tree"
+    # joint dampers and springs only: passive(q, v) = -k (q - q_s) - diag(damping) v, so the
+    # certificates credit diag(damping) exactly (Model.damping_matrix)
+    passive_linear_damper: ClassVar[bool] = True
 
     def _kin(self, q):
         """The recursive kernel's :class:`~netpbc.models.rigid_body.Kinematics` at ``q (n,)``."""

@@ -57,10 +57,11 @@ def _sweep_stepper(net: Network, stepper: Any, plant: str):
                          "runs on netpbc.effects' own RK4 stepper; drop stepper= (and plant=).")
     if not isinstance(stepper, Stepper):
         raise ValueError(f"stepper must be a netpbc.steppers.Stepper (e.g. netpbc.steppers.RK4()), got {type(stepper).__name__}.")
-    if plant == "mjx" and not isinstance(stepper, Plant):
-        raise ValueError("plant = 'mjx' steps the physics itself: drop plant= or pass stepper=netpbc.steppers.Plant('mjx').")
+    if plant == "mjx" and stepper.plant != "mjx":
+        raise ValueError(f"plant = {plant!r} but the stepper {stepper.name} steps plant = {stepper.plant!r}: drop plant= "
+                         "or pass stepper=netpbc.steppers.Plant('mjx').")
     stepper.check(net)
-    return None if type(stepper) is RK4 else stepper
+    return None if stepper == RK4() else stepper  # the compiled default
 
 
 def sweep(

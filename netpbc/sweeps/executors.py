@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import uuid
 from typing import Iterator
 
 import jax
@@ -66,7 +67,9 @@ def _width(chunk: int, parts: int = 1) -> int:
 def _run_executor(ex, problem, samples, todo, width, digest, retries: int = 0) -> Iterator[tuple[int, dict]]:
     """Any executor (a Dask client through ``get_executor``): one task per chunk."""
     items = [(problem, _slice(samples, lo, hi), width, digest) for _, lo, hi in todo]
-    for k, res in map_shares(_run_task, items, ex, retries=retries):
+    token = uuid.uuid4().hex[:8]  # a Dask task's key: netpbc-sweep-<problem>-<run>-<chunk>
+    names = lambda k: f"netpbc-sweep-{(digest or '')[:10]}-{token}-{todo[k][0]:06d}"  # noqa: E731
+    for k, res in map_shares(_run_task, items, ex, retries=retries, names=names):
         yield todo[k][0], res
 
 
