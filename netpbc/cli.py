@@ -1,9 +1,14 @@
 """The ``netpbc`` command line: ``paper``, ``simulate``, ``certify``, ``tune``, ``sweep``.
 
 Every subcommand takes the common flags ``--out DIR``, ``--seed N``, ``--float64/--float32``
-(float64 by default: JAX's precision is set here, never on import) and ``--quiet``; bad input
-exits with status 2 and a one-line error. Subcommands in other packages register themselves
-with :func:`register` (see ``SUBCOMMAND_MODULES``).
+(float64 by default: JAX's precision is set here, never on import), ``--quiet`` and
+``--no-compilation-cache``; bad input exits with status 2 and a one-line error. The scenario
+file, the flags and the paths are checked before JAX is imported (:func:`check_before_jax`), so
+such an error answers in well under a second. Compiled programs are kept in JAX's persistent
+compilation cache (:mod:`netpbc.compile_cache`: ``~/.cache/netpbc/jax`` or ``$NETPBC_CACHE_DIR``;
+off with ``--no-compilation-cache`` or ``NETPBC_COMPILATION_CACHE=0``), so a second run of a
+command loads what the first compiled. Subcommands in other packages register themselves with
+:func:`register` (see ``SUBCOMMAND_MODULES``).
 """
 
 from __future__ import annotations
@@ -59,6 +64,14 @@ def add_common(p: argparse.ArgumentParser, out_default: str = ".") -> None:
     prec.add_argument("--float32", dest="float64", action="store_false", help="single precision (faster, ~1e-6 accuracy)")
     g.add_argument("--quiet", action="store_true", help="print only the one-line summary")
     g.add_argument("--pdf", action="store_true", help="write vector PDF figures beside the PNGs")
+    add_cache_flag(g)
+
+
+def add_cache_flag(p) -> None:
+    """``--no-compilation-cache``: compile afresh and write nothing to the compilation cache."""
+    p.add_argument("--no-compilation-cache", action="store_true",
+                   help="do not load or store compiled programs (default: the cache in ~/.cache/netpbc/jax or "
+                        "$NETPBC_CACHE_DIR; NETPBC_COMPILATION_CACHE=0 turns it off too)")
 
 
 def add_figure_options(p: argparse.ArgumentParser) -> None:
@@ -174,6 +187,55 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_before_jax(args) -> None:
+    """Check what can be checked without JAX: the scenario file (syntax, tables, keys, types, plain
+    values: :func:`netpbc.scenario_check.check_file`), ``--law`` against its laws, a result file's
+    existence, and create ``--out``.
+
+    Raises:
+        ValueError, OSError: with the one-line message the command prints (exit status 2).
+    """
+    from .scenario_check import check_file, law_names
+
+    scenario = getattr(args, "scenario", None)
+    if scenario is not None:
+        _, data = check_file(scenario)
+        names = law_names(data)
+        law = getattr(args, "law", None)
+        if law is not None and names is not None and law not in names:
+            raise ValueError(f"--law {law!r}: {scenario} has no such law; it has {names}")
+    file = getattr(args, "file", None)
+    if isinstance(file, str) and not Path(file).is_file():
+        raise FileNotFoundError(f"{file}: no such result file")
+    out = getattr(args, "out", None)
+    if out:
+        try:
+            Path(out).mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise OSError(f"--out {out}: cannot create the output directory ({err.strerror or err})") from err
+
+
+def _start_jax(args) -> bool | None:
+    """Import JAX and the library, set the precision and the compilation cache (before the first
+    compilation). Returns the previous ``jax_enable_compilation_cache`` when this call turned
+    the cache off (:func:`main` restores it), else None."""
+    import jax
+
+    import netpbc
+
+    from .compile_cache import disabled_by_env, enable_compilation_cache
+
+    jax.config.update("jax_enable_x64", bool(getattr(args, "float64", True)))
+    previous = None
+    if getattr(args, "no_compilation_cache", False) or disabled_by_env():
+        previous = bool(jax.config.jax_enable_compilation_cache)
+        jax.config.update("jax_enable_compilation_cache", False)  # also a JAX_COMPILATION_CACHE_DIR of the user's
+    elif jax.config.jax_compilation_cache_dir is None:  # one set already (JAX_COMPILATION_CACHE_DIR, a caller) stays
+        enable_compilation_cache()
+    netpbc._import_all()  # the lazy start of `netpbc --help` ends here
+    return previous
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``netpbc`` and ``python -m netpbc``; returns the exit status."""
     parser = build_parser()
@@ -181,16 +243,14 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    try:
+        check_before_jax(args)  # a bad file, flag or path answers without importing JAX
+    except (ValueError, OSError) as err:
+        print(f"netpbc {args.command}: error: {one_line(err)}", file=sys.stderr)
+        return 2
     import warnings
 
-    import jax
-
-    import netpbc
-
-    jax.config.update("jax_enable_x64", bool(getattr(args, "float64", True)))
-    netpbc._import_all()  # the lazy start of `netpbc --help` ends here
-    if getattr(args, "out", None):
-        Path(args.out).mkdir(parents=True, exist_ok=True)
+    cache_was = _start_jax(args)
     formatwarning, warnings.formatwarning = warnings.formatwarning, _format_warning  # one line per warning
     try:
         summary = args.func(args)
@@ -208,6 +268,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         warnings.formatwarning = formatwarning
+        if cache_was is not None:
+            import jax
+
+            jax.config.update("jax_enable_compilation_cache", cache_was)
     if summary:
         print(summary)
     return 0

@@ -30,6 +30,9 @@ def register(subparsers, add_common) -> None:
     p.add_argument("--rtol", type=float, default=1e-12,
                    help="allowed difference relative to each array's largest magnitude (default 1e-12)")
     p.add_argument("--quiet", action="store_true", help="print only the one-line summary")
+    from .cli import add_cache_flag
+
+    add_cache_flag(p)
     p.set_defaults(func=run)
 
 

@@ -46,7 +46,8 @@ the built-in laws) with a :class:`ScenarioWarning` that names it.
 
 from __future__ import annotations
 
-import re
+import importlib
+import sys
 import tomllib
 import warnings
 from dataclasses import dataclass, field
@@ -55,111 +56,26 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .scenario_check import (  # noqa: F401  (the checks without JAX; these names are this module's contract)
+    EXTRA_SECTIONS,
+    NUM,
+    NUMS,
+    ScenarioError,
+    ScenarioWarning,
+    _Ctx,
+    _is_numeric,
+    _line_of,
+    check_file,
+    check_text,
+    law_tables,
+    register_section,
+)
+
 if TYPE_CHECKING:  # JAX is imported when a file is loaded, not with this module (a fast `netpbc --help`)
     from .controllers import Controller
     from .graph import Graph
     from .network import Network
     from .reference import Reference
-
-
-class ScenarioError(ValueError):
-    """A scenario file is malformed; the message names the file, key and line."""
-
-
-class ScenarioWarning(UserWarning):
-    """A scenario file leaves something to a default that the reader may not expect (a missing gain)."""
-
-
-NUM = (int, float)
-NUMS = "number or list of numbers"
-
-_GRAPH_KEYS = {"kind": str, "num_agents": int, "edges": list, "p": NUM, "seed": int, "weights": NUMS}
-_MODEL_KEYS = {
-    "point_mass": {"mass": NUMS, "dim": int},
-    "pendulum": {"mass": NUMS, "length": NUMS, "gravity": NUMS},
-    "two_link_arm": {k: NUMS for k in ("m1", "m2", "l1", "l2", "lc1", "lc2", "I1", "I2", "gravity")},
-    "mjcf": {"file": str},  # other keys go to from_mjcf
-}
-_REF_KEYS = {
-    "constant": {"value": NUMS},
-    "sinusoid": {"amplitude": NUMS, "omega": NUMS, "phase": NUMS, "offset": NUMS},
-}
-_SIM_KEYS = {"t_final": NUM, "dt": NUM, "save_every": int, "check_dt": str, "plant": str, "check_memory": str}
-_INIT_KEYS = {"seed": int, "num": int, "q_range": list, "v_range": list, "q0": list, "v0": list, "zeta0": list}
-_TOP_KEYS = {"title": str, "description": str, "graph": dict, "model": dict, "reference": dict, "law": dict,
-             "laws": dict, "simulation": dict, "initial": dict, "tuning": dict, "sweep": dict, "effects": dict}
-# Sections owned by other subcommands: their keys are validated there (extend with register_section).
-EXTRA_SECTIONS: dict[str, dict[str, Any]] = {"tuning": {}, "sweep": {}}
-
-
-def register_section(name: str, keys: dict[str, Any]) -> None:
-    """Declare the allowed keys (name -> type) of an optional top-level table such as ``[tuning]``."""
-    EXTRA_SECTIONS.setdefault(name, {}).update(keys)
-    _TOP_KEYS.setdefault(name, dict)
-
-
-# ---------------------------------------------------------------------- line lookup
-def _line_of(text: str, table: str, key: str | None) -> int | None:
-    """1-based line of ``key`` inside ``[table]`` (or of the table header when ``key`` is None)."""
-    current = ""
-    header = re.compile(r"^\s*\[+\s*([^\]]+?)\s*\]+\s*(#.*)?$")
-    for i, line in enumerate(text.splitlines(), 1):
-        m = header.match(line)
-        if m:
-            current = m.group(1).replace('"', "").replace(" ", "")
-            if key is None and current == table:
-                return i
-            continue
-        if key is not None and current == table and re.match(rf"^\s*\"?{re.escape(key)}\"?\s*=", line):
-            return i
-    return None
-
-
-@dataclass
-class _Ctx:
-    path: Path
-    text: str
-
-    def loc(self, table: str, key: str | None) -> str:
-        """``path:line`` of ``key`` in ``[table]`` (the path alone when the line is unknown)."""
-        line = _line_of(self.text, table, key)
-        return f"{self.path}:{line}" if line else str(self.path)
-
-    def fail(self, table: str, key: str | None, msg: str) -> ScenarioError:
-        where = f"{table}.{key}" if key and table else (key or table)
-        return ScenarioError(f"{self.loc(table, key)}: '{where}': {msg}")
-
-    def check(self, table: str, data: dict, allowed: dict, passthrough: bool = False) -> None:
-        for key, value in data.items():
-            if key not in allowed:
-                if passthrough:
-                    continue
-                raise self.fail(table, key, f"unknown key; allowed keys are {sorted(allowed)}")
-            self.check_type(table, key, value, allowed[key])
-
-    def check_type(self, table: str, key: str, value: Any, kind: Any) -> None:
-        want, test = _TYPE_TESTS.get(kind, (str(kind), lambda v: True))
-        if not test(value):
-            raise self.fail(table, key, f"expected {want}, got {value!r}")
-
-
-def _is_numeric(x: Any) -> bool:
-    if isinstance(x, bool):
-        return False
-    if isinstance(x, NUM):
-        return True
-    return isinstance(x, list) and len(x) > 0 and all(_is_numeric(e) for e in x)
-
-
-_TYPE_TESTS = {
-    NUMS: ("a number or a (nested) list of numbers", lambda v: _is_numeric(v)),
-    int: ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)),
-    NUM: ("a number", lambda v: isinstance(v, NUM) and not isinstance(v, bool)),
-    str: ("a string", lambda v: isinstance(v, str)),
-    list: ("a list", lambda v: isinstance(v, list)),
-    dict: ("a table", lambda v: isinstance(v, dict)),
-    bool: ("true or false", lambda v: isinstance(v, bool)),
-}
 
 
 # ---------------------------------------------------------------------- the scenario
@@ -271,60 +187,28 @@ def load(path: str | Path) -> Scenario:
         ScenarioError: missing file, TOML syntax error, unknown key, wrong type, or a value the
             library refuses (the library's message is kept, with the key's line).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"{path}: scenario file not found")
-    return loads(path.read_text(), path)
+    text, _ = check_file(path)  # without JAX (netpbc.scenario_check); loads checks again, cheaply
+    return loads(text, path)
 
 
 def loads(text: str, path: str | Path = "<scenario>") -> Scenario:
     """Load and validate a scenario from its TOML ``text``, as if read from ``path`` (files it
-    names, such as an MJCF model, are relative to ``path``'s folder; error messages name it).
-    :mod:`netpbc.io` rebuilds the scenario embedded in a saved result with it.
+    names, such as an MJCF model, are relative to ``path``'s folder, and so is a law's
+    ``class = "module:Class"``; error messages name it). :mod:`netpbc.io` rebuilds the scenario
+    embedded in a saved result with it.
 
     Raises:
         ScenarioError: as :func:`load`.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: TOML syntax error: {err}") from err
+    data = check_text(text, path)  # syntax, tables, keys, types, plain values: no JAX needed
     ctx = _Ctx(path, text)
-    ctx.check("", data, _TOP_KEYS)
-    for name, keys in EXTRA_SECTIONS.items():
-        if name in data and keys:
-            ctx.check(name, data[name], keys)
-    for name in ("graph", "model", "reference"):
-        if name not in data:
-            raise ScenarioError(f"{path}: missing table [{name}]")
-    if ("law" in data) == ("laws" in data):
-        raise ScenarioError(f"{path}: give exactly one of a [law] table or [laws.<name>] tables")
-
     graph = _graph(ctx, data["graph"])
     model = _model(ctx, data["model"])
     reference = _reference(ctx, data["reference"])
     laws = _laws(ctx, data)
     sim = data.get("simulation", {})
-    ctx.check("simulation", sim, _SIM_KEYS)
     init = data.get("initial", {})
-    ctx.check("initial", init, _INIT_KEYS)
-    if sim.get("check_dt", "raise") not in ("raise", "warn", "off"):
-        raise ctx.fail("simulation", "check_dt", f"expected 'raise', 'warn' or 'off', got {sim['check_dt']!r}")
-    if sim.get("plant", "model") not in ("model", "mjx"):
-        raise ctx.fail("simulation", "plant", f"expected 'model' or 'mjx', got {sim['plant']!r}")
-    if sim.get("check_memory", "raise") not in ("raise", "warn", "off"):
-        raise ctx.fail("simulation", "check_memory", f"expected 'raise', 'warn' or 'off', got {sim['check_memory']!r}")
-    for key in ("t_final", "dt"):
-        if key in sim and not sim[key] > 0:
-            raise ctx.fail("simulation", key, f"must be > 0 (s), got {sim[key]!r}")
-    for table, key, low in (("initial", "seed", 0), ("initial", "num", 1), ("simulation", "save_every", 1)):
-        value = (init if table == "initial" else sim).get(key)
-        if value is not None and value < low:
-            raise ctx.fail(table, key, f"must be an integer >= {low}, got {value!r}")
-    for key in ("q_range", "v_range"):
-        if key in init and not (len(init[key]) == 2 and all(isinstance(x, NUM) for x in init[key]) and init[key][0] <= init[key][1]):
-            raise ctx.fail("initial", key, f"expected [low, high] with low <= high, got {init[key]!r}")
     from .effects.scenario import from_table
 
     effects, seed = from_table(data.get("effects", {}), ctx.fail)
@@ -347,11 +231,12 @@ def loads(text: str, path: str | Path = "<scenario>") -> Scenario:
         effects_seed=seed,
     )
     _check_initial(ctx, init, graph.num_agents, graph.num_edges, model.dim)
+    tables = dict(zip(laws, law_tables(data)))
     for name in sc.laws:  # validates shapes, connectivity, reference dimension
         try:
             sc.network(name)
         except ValueError as err:
-            table = "law" if "law" in data else f"laws.{name}"
+            table = tables[name]
             if sc.effects and any(e.name in str(err) for e in sc.effects):
                 table = "effects"
             raise ctx.fail(table, None, str(err)) from err
@@ -400,18 +285,10 @@ def _check_initial(ctx: _Ctx, init: dict, N: int, E: int, n: int) -> None:
 def _graph(ctx: _Ctx, g: dict) -> Graph:
     from .graph import Graph
 
-    ctx.check("graph", g, _GRAPH_KEYS)
-    kind = g.get("kind", "edges" if "edges" in g else None)
-    kinds = ("ring", "path", "star", "complete", "random_connected", "edges")
-    if kind not in kinds:
-        raise ctx.fail("graph", "kind", f"expected one of {list(kinds)}, got {kind!r}")
+    kind = g.get("kind", "edges" if "edges" in g else None)  # keys and kind checked by check_text
     try:
         if kind == "edges":
-            if "edges" not in g or "num_agents" not in g:
-                raise ctx.fail("graph", None, "kind = 'edges' needs num_agents and edges = [[tail, head], ...]")
             return Graph(g["num_agents"], g["edges"], weights=g.get("weights"))
-        if "num_agents" not in g:
-            raise ctx.fail("graph", None, f"kind = {kind!r} needs num_agents")
         N = g["num_agents"]
         if kind == "random_connected":
             return Graph.random_connected(N, p=float(g.get("p", 0.3)), seed=int(g.get("seed", 0)))
@@ -419,8 +296,6 @@ def _graph(ctx: _Ctx, g: dict) -> Graph:
         if "weights" in g:
             built = Graph(N, built.edges, weights=g["weights"])
         return built
-    except ScenarioError:
-        raise
     except ValueError as err:
         raise ctx.fail("graph", None, str(err)) from err
 
@@ -428,11 +303,8 @@ def _graph(ctx: _Ctx, g: dict) -> Graph:
 def _model(ctx: _Ctx, m: dict):
     from . import models
 
-    kind = m.get("kind")
-    if kind not in _MODEL_KEYS:
-        raise ctx.fail("model", "kind", f"expected one of {list(_MODEL_KEYS)}, got {kind!r}")
+    kind = m["kind"]  # keys, kind and an MJCF file's existence checked by check_text
     params = {k: v for k, v in m.items() if k != "kind"}
-    ctx.check("model", params, _MODEL_KEYS[kind], passthrough=(kind == "mjcf"))
     try:
         if kind == "point_mass":
             return models.PointMass(mass=_arr(params.get("mass", 1.0)), dim=params.get("dim", 1))
@@ -440,8 +312,6 @@ def _model(ctx: _Ctx, m: dict):
             return models.Pendulum(**{k: _arr(v) for k, v in params.items()})
         if kind == "two_link_arm":
             return models.TwoLinkArm(**{k: _arr(v) for k, v in params.items()})
-        if "file" not in params:
-            raise ctx.fail("model", None, "kind = 'mjcf' needs file = 'path/to/model.xml'")
         file = (ctx.path.parent / params.pop("file")).resolve()
         from_mjcf = getattr(models, "from_mjcf", None)
         if from_mjcf is None:
@@ -456,11 +326,8 @@ def _model(ctx: _Ctx, m: dict):
 def _reference(ctx: _Ctx, r: dict) -> Reference:
     from .reference import Constant, Sinusoid
 
-    kind = r.get("kind", "constant")
-    if kind not in _REF_KEYS:
-        raise ctx.fail("reference", "kind", f"expected one of {list(_REF_KEYS)}, got {kind!r}")
+    kind = r.get("kind", "constant")  # keys and kind checked by check_text
     params = {k: v for k, v in r.items() if k != "kind"}
-    ctx.check("reference", params, _REF_KEYS[kind])
     try:
         if kind == "constant":
             return Constant(_arr(params.get("value", 0.0)))
@@ -469,25 +336,71 @@ def _reference(ctx: _Ctx, r: dict) -> Reference:
         raise ctx.fail("reference", None, str(err)) from err
 
 
+def law_from_path(spec: str, folder: str | Path | None = None) -> type:
+    """The law class named by ``"module:Class"`` (``class = ...`` in a scenario's law table).
+
+    The module is imported with ``folder`` (the scenario's folder) first on ``sys.path`` for the
+    import, then from ``PYTHONPATH`` and the installed packages.
+
+    Raises:
+        ValueError: the module cannot be imported, has no such class, or the class is not a
+            subclass of :class:`netpbc.controllers.Controller`.
+    """
+    from .controllers import Controller
+
+    module_name, _, qualname = spec.strip().partition(":")
+    added = folder is not None and str(folder) not in sys.path
+    if added:
+        sys.path.insert(0, str(folder))
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        where = f"the scenario's folder {folder} or " if folder is not None else ""
+        raise ValueError(f"cannot import module {module_name!r} ({err}); put {module_name.replace('.', '/')}.py in "
+                         f"{where}a folder on PYTHONPATH") from err
+    except Exception as err:  # the user's module raised while importing
+        raise ValueError(f"importing module {module_name!r} failed: {type(err).__name__}: {err}") from err
+    finally:
+        if added:
+            sys.path.remove(str(folder))
+    obj: Any = module
+    for part in qualname.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            laws = sorted(k for k, v in vars(module).items() if isinstance(v, type) and issubclass(v, Controller)
+                          and v is not Controller)
+            raise ValueError(f"module {module_name!r} has no {qualname!r}; its laws (Controller subclasses) are {laws}")
+    if not (isinstance(obj, type) and issubclass(obj, Controller)):
+        raise ValueError(f"{spec!r} is {obj!r}, not a law: derive it from netpbc.controllers.Controller "
+                         "(docs/EXTENDING.md, 'A law in your own module')")
+    return obj
+
+
 def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
     from .controllers import LAWS
 
-    if "law" in data:
-        tables = {"law": dict(data["law"])}
-    else:
-        tables = {f"laws.{name}": dict(t) | {"kind": t.get("kind", name)} for name, t in data["laws"].items()}
     out = {}  # keyed by the table's name ([laws.<name>]; kind for a single [law]), so two
-    for table, t in tables.items():  # tables of one kind with different options both stay
+    for table, t in law_tables(data).items():  # tables of one kind with different options both stay
+        spec = t.pop("class", None)
         kind = t.pop("kind", None)
-        if kind not in LAWS:
+        if spec is not None:
+            try:
+                cls = law_from_path(spec, ctx.path.parent.resolve())
+            except ValueError as err:
+                raise ctx.fail(table, "class", str(err)) from err
+        elif kind in LAWS:  # check_text refused unknown kinds
+            cls = LAWS[kind]
+        else:
             raise ctx.fail(table, "kind" if table == "law" else None, f"expected a law in {list(LAWS)}, got {kind!r}")
-        cls = LAWS[kind]
         allowed = {k: NUMS for k in cls.node_gains + cls.edge_gains + cls.setpoints} | dict(cls.options)
         ctx.check(table, t, allowed)
-        name = kind if table == "law" else table[len("laws."):]
+        if table != "law":
+            name = table[len("laws."):]
+        else:
+            name = kind or cls.name or cls.__name__
         try:
             out[name] = cls(**{k: (v if k in cls.options else _arr(v)) for k, v in t.items()})
-        except ValueError as err:
+        except (ValueError, TypeError) as err:
             raise ctx.fail(table, None, str(err)) from err
         missing = [k for k in cls.node_gains + cls.edge_gains if k not in t]
         if missing:  # the constructor's default (the paper's Section 5 value for the built-in laws)

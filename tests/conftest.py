@@ -1,6 +1,12 @@
 """Test configuration: float64 everywhere (the tests assert accuracy), headless matplotlib,
-and a persistent XLA compilation cache shared by the pytest-xdist workers (compile time
-dominates the suite; set NETPBC_TEST_NO_JAX_CACHE=1 to turn it off)."""
+and JAX's persistent compilation cache (:func:`netpbc.compile_cache.enable_compilation_cache`):
+compile time dominates the suite, so a second run loads what the first compiled.
+
+The cache lives in ``.pytest_cache/jax-compilation-cache/<worker>`` (one folder per
+pytest-xdist worker: JAX writes an entry without a lock, and a worker must never read another's
+half-written file; ``main`` without xdist), or under ``$NETPBC_CACHE_DIR`` when set.
+``NETPBC_COMPILATION_CACHE=0`` (or the older ``NETPBC_TEST_NO_JAX_CACHE=1``) turns it off.
+"""
 
 import os
 from pathlib import Path
@@ -9,10 +15,11 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_enable_x64", True)  # before netpbc is imported (just below)
 
-if not os.environ.get("NETPBC_TEST_NO_JAX_CACHE"):
-    _cache = Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compilation-cache"
-    _cache.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(_cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+from netpbc.compile_cache import ENV_DIR, disabled_by_env, enable_compilation_cache  # noqa: E402
+
+if not (disabled_by_env() or os.environ.get("NETPBC_TEST_NO_JAX_CACHE")):
+    _root = Path(os.environ[ENV_DIR]) if os.environ.get(ENV_DIR) else \
+        Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compilation-cache"
+    enable_compilation_cache(_root / os.environ.get("PYTEST_XDIST_WORKER", "main"))
