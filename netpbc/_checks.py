@@ -46,15 +46,42 @@ def as_float(x: Any, name: str) -> jax.Array:
     """``x`` as a JAX float array of the current default precision.
 
     Raises:
-        ValueError: naming ``name`` when ``x`` is not numeric.
+        ValueError: naming ``name`` when ``x`` is not numeric: a string (``"3.5"``, which NumPy
+            would convert), a bool, or anything else that is not a number or an array of numbers.
     """
     if isinstance(x, jax.core.Tracer):
         return x.astype(float_dtype()) if not jnp.issubdtype(x.dtype, jnp.floating) else x
+    _refuse_text_and_bools(x, name)
     try:
         arr = np.asarray(x, dtype=float) if not isinstance(x, jax.Array) else x
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name} must be a number or an array of numbers, got {x!r}") from err
     return jnp.asarray(arr, dtype=float_dtype())
+
+
+def _refuse_text_and_bools(x: Any, name: str) -> None:
+    """Refuse what ``np.asarray(x, dtype=float)`` would silently accept: strings and bools."""
+    if isinstance(x, (str, bytes)):
+        text = x.decode(errors="replace") if isinstance(x, bytes) else x
+        raise ValueError(f"{name} must be a number or an array of numbers, got the string {x!r}; pass the number "
+                         f"itself: {name}={text.strip()}, not {name}={x!r}")
+    if isinstance(x, jax.Array):
+        kind = "b" if x.dtype == jnp.bool_ else ""
+    elif isinstance(x, (bool, np.bool_)):
+        kind = "b"
+    elif isinstance(x, (list, tuple, np.ndarray)):
+        try:
+            kind = np.asarray(x).dtype.kind
+        except (TypeError, ValueError):  # ragged: the conversion below names it
+            return
+    else:
+        return
+    if kind in "US":
+        raise ValueError(f"{name} must be a number or an array of numbers, got strings in {x!r}; pass numbers, "
+                         "not their text")
+    if kind == "b":
+        raise ValueError(f"{name} must be a number or an array of numbers, got the bool{'s' if np.ndim(x) else ''} "
+                         f"{x!r}; pass numbers (1.0, not True)")
 
 
 def is_concrete(x: Any) -> bool:

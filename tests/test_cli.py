@@ -133,3 +133,89 @@ def test_lazy_start_then_subcommand(tmp_path):
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("netpbc simulate: error: this run needs at least ")
     assert "(NETPBC_MEMORY_LIMIT)" in err[0]
+
+
+# ---------------------------------------------------------------------- errors before JAX (issue 26, item 2)
+HEAVY = ("jax", "jaxlib", "equinox", "mujoco", "matplotlib")
+
+
+def _bad_file(tmp_path, case):
+    """A scenario file broken in one way, and the message its error must contain."""
+    text = (EXAMPLES / "paper_section5.toml").read_text()
+    p = tmp_path / "bad.toml"
+    if case == "missing":
+        return p, "bad.toml: scenario file not found"
+    edits = {
+        "syntax": (text + "\n[broken\n", "bad.toml: TOML syntax error"),
+        "unknown key": (text.replace("num_agents = 6", "num_agentz = 6"), "'graph.num_agentz': unknown key"),
+        "wrong type": (text.replace("Pi = 3.5", 'Pi = "3.5"', 1), "expected a number or a (nested) list of numbers, got '3.5'"),
+        "unknown law": (text.replace("[laws.arcak]", "[laws.arcakk]"), "'laws.arcakk': expected a law in ["),
+        "bad class path": (text.replace("[laws.arcak]", '[laws.arcak]\nclass = "not a path"'), "'laws.arcak.class': expected \"module:Class\""),
+        "bad dt": (text.replace("dt = 1e-3", "dt = 0.0"), "'simulation.dt': must be > 0 (s), got 0.0"),
+        "unknown effect key": (text + "\n[effects.delay]\nsecond = 0.1\n", "'effects.delay.second': unknown key 'second'; Delay takes"),
+    }
+    body, says = edits[case]
+    p.write_text(body)
+    return p, says
+
+
+@pytest.mark.parametrize("case", ["missing", "syntax", "unknown key", "wrong type", "unknown law", "bad class path",
+                                  "bad dt", "unknown effect key"])
+def test_bad_scenario_exits_2_before_importing_jax(tmp_path, case):
+    """A bad file answers with its one-line message and status 2 without importing JAX (the `-X importtime`
+    log lists every module imported; benchmarks/cli_startup.py times it)."""
+    p, says = _bad_file(tmp_path, case)
+    mods, r = _imported(["certify", str(p), "--out", str(tmp_path / "out")])
+    assert r.returncode == 2, r.stderr[-2000:]
+    err = [line for line in r.stderr.splitlines() if not line.startswith("import time:")]
+    assert len(err) == 1 and err[0].startswith("netpbc certify: error: ") and says in err[0], err
+    assert "netpbc.scenario_check" in mods
+    assert not {m for m in mods if m.split(".")[0] in HEAVY}
+
+
+@pytest.mark.parametrize("argv,says", [
+    (["simulate", str(EXAMPLES / "paper_section5.toml"), "--law", "nope"],
+     "--law 'nope': SC has no such law; it has ['arcak', 'artificial_spring', 'slotine_li_sync', 'backstepping_sync']"),
+    (["rerun", "no_such_result.npz"], "no_such_result.npz: no such result file"),
+    (["tune", str(EXAMPLES / "paper_section5.toml"), "--out", "OUT/sub"], "--out OUT/sub: cannot create the output directory"),
+])
+def test_bad_flags_and_paths_exit_2_before_importing_jax(tmp_path, argv, says):
+    (tmp_path / "file").write_text("")  # --out under a file cannot be created
+    argv = [a.replace("OUT", str(tmp_path / "file")) for a in argv]
+    says = says.replace("SC", argv[1]).replace("OUT", str(tmp_path / "file"))
+    mods, r = _imported(argv)
+    assert r.returncode == 2, r.stderr[-2000:]
+    err = [line for line in r.stderr.splitlines() if not line.startswith("import time:")]
+    assert len(err) == 1 and says in err[0], err
+    assert not {m for m in mods if m.split(".")[0] in HEAVY}
+
+
+# ---------------------------------------------------------------------- a user's law from the command line (item 7)
+def test_user_law_through_netpbc_simulate_and_the_cache_flag(tmp_path):
+    """`netpbc simulate` runs a law defined in a module beside the scenario file (not on PYTHONPATH):
+    the trajectory equals the one of the network built in Python. The run fills the compilation cache
+    ($NETPBC_CACHE_DIR); `netpbc certify --no-compilation-cache` writes nothing to its cache."""
+    from test_scenario import USER_Q0, USER_V0, python_built_user_network, user_law_files
+
+    from netpbc.compile_cache import cache_entries
+
+    p, module = user_law_files(tmp_path)
+    out = tmp_path / "out"
+    env = {**ENV, "NETPBC_CACHE_DIR": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-m", "netpbc", "simulate", str(p), "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path.parent)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "certificates hold" in r.stdout
+    data = np.load(out / "trajectory.npz")
+    import netpbc as npc
+
+    want = npc.simulate(python_built_user_network(tmp_path, module), USER_Q0, USER_V0, t_final=0.2, dt=1e-3, save_every=20)
+    np.testing.assert_array_equal(data["mine/q"], np.asarray(want.q))
+    np.testing.assert_array_equal(data["mine/tau"], np.asarray(want.tau))
+    assert cache_entries(tmp_path / "cache") > 0
+    env["NETPBC_CACHE_DIR"] = str(tmp_path / "cache2")
+    r = subprocess.run([sys.executable, "-m", "netpbc", "certify", str(p), "--no-compilation-cache"],
+                       capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path.parent)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "certify: 1/1 certificates hold" in r.stdout
+    assert cache_entries(tmp_path / "cache2") == 0
