@@ -66,7 +66,7 @@ def _refuse_text_and_bools(x: Any, name: str) -> None:
         raise ValueError(f"{name} must be a number or an array of numbers, got the string {x!r}; pass the number "
                          f"itself: {name}={text.strip()}, not {name}={x!r}")
     if isinstance(x, jax.Array):
-        kind = "b" if x.dtype == jnp.bool_ else ""
+        kind = "b" if x.dtype == jnp.bool_ else "f"
     elif isinstance(x, (bool, np.bool_)):
         kind = "b"
     elif isinstance(x, (list, tuple, np.ndarray)):
@@ -76,7 +76,7 @@ def _refuse_text_and_bools(x: Any, name: str) -> None:
             return
     else:
         return
-    if kind in "US":
+    if kind in ("U", "S"):
         raise ValueError(f"{name} must be a number or an array of numbers, got strings in {x!r}; pass numbers, "
                          "not their text")
     if kind == "b":
