@@ -145,7 +145,10 @@ def main(argv=None) -> int:
     ] + ([
         "",
         "**Compilation cache**: the same command twice in fresh processes with one empty `NETPBC_CACHE_DIR` "
-        "(the second loads the programs the first compiled), then with `--no-compilation-cache`; one run each.",
+        "(the second loads the programs the first compiled), then with `--no-compilation-cache`; one run each. "
+        "The cache saves XLA's compilation only: the second run still traces every program in Python and "
+        "draws and writes its figures (a cProfile of a second `netpbc paper --tune-steps 2`: about 10 s of "
+        "tracing and 13 s of matplotlib's `savefig`, no compilation).",
         "",
         bench.table(["command", "first (s)", "second (s)", "no cache (s)", "second / first", "programs cached",
                      f"<= {100 * CACHE_TARGET:.0f} %"], c_rows, "lrrrrrl"),

@@ -26,6 +26,10 @@ file. Example (``examples/paper_section5.toml``)::
     K_zeta = 5.0
     zeta_d = 0.0
 
+    [laws.mine]                # a law of your own: a Controller subclass by import path, from
+    class = "mylaws:MyLaw"     # the file's folder or PYTHONPATH (docs/EXTENDING.md); its gains
+    K = 4.0                    # are the other keys
+
     [simulation]
     t_final = 10.0
     dt = 1e-3
@@ -38,7 +42,8 @@ file. Example (``examples/paper_section5.toml``)::
     q_range = [-1.0, 1.0]      # or explicit q0: (N, n) = N rows of n numbers, (B, N, n) for
     v_range = [-0.5, 0.5]      # a batch, or N numbers when n = 1 (v0 alike; default: at rest)
 
-Any unknown key or wrong type raises :class:`ScenarioError` naming the key and its line, and so
+Any unknown key or wrong type raises :class:`ScenarioError` naming the key and its line (checked
+without JAX first, :mod:`netpbc.scenario_check`, so the ``netpbc`` command answers at once), and so
 does an explicit ``q0``/``v0``/``zeta0`` of another shape (it is never reshaped into a batch). A
 gain missing from a law's table takes the constructor's default (the paper's Section 5 value for
 the built-in laws) with a :class:`ScenarioWarning` that names it.
