@@ -25,6 +25,7 @@ __all__ = [
     "Trajectory",
     "certify",
     "controllers",
+    "enable_compilation_cache",
     "executors",
     "io",
     "effects",
@@ -50,6 +51,7 @@ def _import_all() -> None:
     controllers, io, models, reference, sampling, steppers = (
         import_module(f"{__name__}.{m}") for m in ("controllers", "io", "models", "reference", "sampling", "steppers"))
     from ._checks import PrecisionWarning
+    from .compile_cache import enable_compilation_cache
     from .certify import Certificate, certify  # the function replaces the submodule's name here
     from .graph import Graph
     from .network import Network, State
@@ -58,7 +60,7 @@ def _import_all() -> None:
 
     effects, executors, parallel = (import_module(f"{__name__}.{m}") for m in ("effects", "executors", "parallel"))
     globals().update(
-        executors=executors, parallel=parallel, simulate_with=simulate_with,
+        executors=executors, parallel=parallel, simulate_with=simulate_with, enable_compilation_cache=enable_compilation_cache,
         controllers=controllers, effects=effects, io=io, models=models, reference=reference, sampling=sampling, steppers=steppers,
         PrecisionWarning=PrecisionWarning, Certificate=Certificate, certify=certify, Graph=Graph, Network=Network,
         State=State, Status=Status, Trajectory=Trajectory, simulate=simulate, trace_count=trace_count, sweep=sweep,

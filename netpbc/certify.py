@@ -318,7 +318,8 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
         rates = law.rates(net, lam_obs)
         lam_used = np.nanmax(mass_bounds(net, lam_obs), axis=1)
         saturated = np.asarray(out["saturated"], bool) | fxc.recorded_saturation(traj, B)  # between saved points too
-        covered, fx_notes = fxc.coverage(net, saturated, out["storage_jump"], acc["rate_residual"], rtol, rate_rtol)
+        covered, fx_notes = fxc.coverage(net, saturated, out["storage_jump"], acc["rate_residual"], rtol, rate_rtol,
+                                         fxc.formation_drift(net, q, zeta))
         v_ = cm.sample_verdict(guarantee, ok, covered, rates["beta_paper"], rates["beta_tight"], acc, rtol, rate_rtol)
         beta_paper, beta_tight = v_["beta_paper"], v_["beta_tight"]
         viol = cm.bound_violation(guarantee, tt, S, beta_tight)

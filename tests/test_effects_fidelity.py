@@ -167,3 +167,30 @@ def test_certificate_sees_saturation_between_saved_points():
     assert int(tr.monitors["saturated_steps"]) > 0
     cert = npc.certify(net, tr)
     assert not bool(np.all(cert.covered))
+
+
+def test_switching_under_arcak_says_the_formation_is_lost():
+    """Three unit masses on a path under Arcak (K 1, K_z 5, z_d = 0), the second edge off from
+    0.5 s to 3 s while the agents move: ``z - B^T q`` of that edge moves (the integrated relative
+    velocity it missed, computed here from the saved trajectory), so the relative positions settle
+    off ``z_d``; the certificate does not cover the sample and says the formation is lost. With the
+    edge always on the offset stays put and the sample is covered."""
+    g = npc.Graph.path(3)
+    law = npc.controllers.ArcakDiffusive(K=1.0, K_z=5.0)
+    net = npc.Network(g, npc.models.PointMass(np.ones(3)), law, 0.0,
+                      effects=(fx.Switching([0.0, 0.5, 3.0], [[1.0, 1.0], [1.0, 0.0], [1.0, 1.0]]),))
+    q0, v0 = np.zeros((3, 1)), np.array([[0.0], [0.0], [1.0]])
+    tr = npc.simulate(net, q0, v0, t_final=8.0, dt=1e-3, save_every=10)
+    q, z = np.asarray(tr.q)[..., 0], np.asarray(tr.zeta)[..., 0]
+    rel = q[:, 2] - q[:, 1]  # B^T q of edge (1, 2)
+    offset = (z[-1, 1] - rel[-1]) - (z[0, 1] - rel[0])
+    # independently: while the edge was off, z stood still and the relative position moved on
+    off = (np.asarray(tr.t) >= 0.5) & (np.asarray(tr.t) < 3.0)
+    i0, i1 = np.flatnonzero(off)[[0, -1]]
+    np.testing.assert_allclose(offset, -(rel[i1 + 1] - rel[i0]), rtol=2e-2)
+    assert abs(offset) > 0.03
+    cert = npc.certify(net, tr)
+    assert not bool(cert.covered)
+    assert any("formation is lost" in n for n in cert.notes)
+    steady = net.replace(effects=(fx.Switching([0.0], [[1.0, 1.0]]),))
+    assert bool(npc.certify(steady, npc.simulate(steady, q0, v0, t_final=8.0, dt=1e-3, save_every=10)).covered)

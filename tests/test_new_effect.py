@@ -65,6 +65,10 @@ def test_a_new_effect_is_one_class():
     qt = np.linalg.solve(A, D / K)
     np.testing.assert_allclose(np.asarray(tr.q)[-1, :, 0] - QD, qt, rtol=0, atol=3e-5)
     assert np.abs(qt).max() > 1e-2  # the offset is real, not the nominal loop's zero
+    # the certificate claims no theorem under an effect it does not know (no rate; S checked instead)
+    cert = npc.certify(net, npc.simulate(net, q0[:, None], v0[:, None], t_final=2.0, dt=1e-3, save_every=10))
+    assert not bool(np.any(cert.covered)) and np.all(np.isnan(cert.beta_tight))
+    assert any("TorqueDisturbance" in n for n in cert.notes)
     # an adaptive stepper runs it too (the field is the one place it acts)
     ad = npc.simulate(net, q0[:, None], v0[:, None], t_final=6.0, dt=1e-3, save_every=100, method="tsit5")
     np.testing.assert_allclose(np.asarray(ad.q)[:, :, 0], sol.y[:N].T, rtol=0, atol=1e-8)

@@ -37,13 +37,18 @@ class Effect(eqx.Module):
     * ``carried``: it keeps a state between steps (sample-and-hold, a delay buffer, held messages),
       so an adaptive stepper cannot run it (a Switching schedule is not: an adaptive solver reads
       it at every evaluation);
-    * ``random``: it draws random numbers and needs ``simulate(..., key=...)``.
+    * ``random``: it draws random numbers and needs ``simulate(..., key=...)``;
+    * ``acts_on_torque``: it maps the law's torque to the plant's (:meth:`torque`);
+    * ``voids_theorem``: the certificate claims no theorem under it (default True).
     """
 
     stepper_level: ClassVar[bool] = False
     carried: ClassVar[bool] = False
     random: ClassVar[bool] = False
     acts_on_torque: ClassVar[bool] = False
+    # the certificate: True (default, and for any effect of a user's own) claims no theorem on any
+    # sample; False: netpbc.effects.certificate decides per sample (Saturation, Switching)
+    voids_theorem: ClassVar[bool] = True
 
     def resolve(self, graph, model) -> "Effect":
         """This effect checked against the network (shapes; defaults taken from the model)."""
@@ -130,6 +135,7 @@ class Saturation(Effect):
     # (Trajectory.monitors); an adaptive solver applies it in the field, unrecorded
     stepper_level: ClassVar[bool] = True
     carried: ClassVar[bool] = False
+    voids_theorem: ClassVar[bool] = False  # covered on the samples it never clipped
 
     def __init__(self, limit=None, low=None, high=None):
         if limit is not None and (low is not None or high is not None):
@@ -400,6 +406,7 @@ class Switching(Effect):
     on: jax.Array
     stepper_level: ClassVar[bool] = True  # under RK4 the schedule is held over each step
     carried: ClassVar[bool] = False
+    voids_theorem: ClassVar[bool] = False  # covered where the storage does not depend on the graph
 
     def __init__(self, times, on):
         self.times = as_float(times, "times")

@@ -131,7 +131,26 @@ def recorded_saturation(traj, B: int) -> np.ndarray:
     return np.asarray(mon["saturated_steps"]).reshape(B) > 0
 
 
-def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol: float):
+def formation_drift(net, q, zeta):
+    """``(B,)``: how far a law's relative-position offset (:meth:`Controller.relative_position_offset`,
+    ``zeta - B^T q`` for Arcak, constant along its nominal loop) moved between the first and the last
+    saved point, ``max |off(T) - off(0)|`` (rad or m); None for laws without one or no effects.
+    ``q (T, N, n, B)``, ``zeta (T, E or 2E, n, B)``."""
+    if not net.effects or zeta is None:
+        return None
+    bare = net.replace(effects=())
+    from .field import nominal_state
+    from ..state import State
+
+    ends = [nominal_state(net, State(q[i], q[i], zeta[i])) for i in (0, -1)]
+    offs = [bare.controller.relative_position_offset(bare, x.q, x.zeta) for x in ends]
+    if offs[0] is None:
+        return None
+    d = np.abs(np.asarray(offs[1]) - np.asarray(offs[0]))
+    return d.reshape(-1, d.shape[-1]).max(axis=0)
+
+
+def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol: float, drift=None):
     """``(covered (B,) bool or None, notes)``: where the theorems still cover each sample.
 
     Args:
@@ -140,6 +159,7 @@ def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol
         storage_jump: ``(B,)``, :func:`monitor_final`'s ``storage_jump``.
         rate_residual: ``(B,)``, the certificate's ``rate_residual``.
         rtol, rate_rtol: the certificate's tolerances.
+        drift: ``(B,)`` or None, :func:`formation_drift`.
     """
     if not net.effects:
         return None, []
@@ -147,12 +167,17 @@ def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol
     B = saturated.shape[0]
     covered = np.ones(B, bool)
     notes = []
-    carried = [e.name for e in net.effects if e.carried]
+    carried = [e.name for e in net.effects if e.carried and e.voids_theorem]
     if carried:
         covered[:] = False
         notes.append(f"{', '.join(carried)}: the law acts on held, noisy, old or missing values, which the theorems do "
                      "not cover; no rate is claimed; checked instead: S non-increasing at the saved points. "
                      "ultimate_storage (max S/S(0) over the last quarter) is a measurement, not a bound.")
+    other = [e.name for e in net.effects if e.voids_theorem and not e.carried]
+    if other:
+        covered[:] = False
+        notes.append(f"{', '.join(other)}: outside the theorems' assumptions; no rate is claimed; checked instead: S "
+                     "non-increasing at the saved points.")
     if find(net.effects, Saturation) is not None:
         if np.any(saturated):
             notes.append(f"Saturation was active on {int(saturated.sum())} of {B} samples: there dS/dt = closed form + "
@@ -175,5 +200,11 @@ def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol
             notes.append(f"Switching with an edge state ({type(net.controller).__name__}): the edge state of an edge "
                          "that is off keeps its own dynamics and need not follow B^T q, so the formation (relative "
                          "positions reaching their set-points) is not certified, only the storage bound.")
-        covered &= ~(dep | resid)
+        lost = np.zeros(B, bool) if drift is None else np.asarray(drift, float) > 1e-9
+        if np.any(lost):
+            notes.append(f"Switching: the formation is lost on {int(lost.sum())} of {B} samples: while an edge was off "
+                         f"its edge state stopped following the agents, so zeta - B^T q moved by up to "
+                         f"{float(np.nanmax(drift)):.3g} and the relative positions settle that far from their "
+                         "set-points; those samples are not covered.")
+        covered &= ~(dep | resid | lost)
     return covered, notes
