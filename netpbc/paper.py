@@ -2,7 +2,7 @@
 
 ``netpbc paper`` runs :func:`run_paper` on ``examples/paper_section5.toml``: prints a table
 (final tracking error, agreement, beta, beta*, measured rate, certificate), writes
-``positions.png``, ``storage.png`` and ``results.npz`` (trajectories, certificates and the
+``positions.png``, ``storage.png``, ``torques.png`` and ``results.npz`` (trajectories, certificates and the
 scenario, :mod:`netpbc.io`) to ``--out`` (default ``netpbc-paper/``; nothing is written to the
 current directory), and (unless ``--no-tune``) ends with a short gain-tuning run and its
 before/after line (``tuning.png``, ``tuning.npz`` and the tuned scenario, in the same folder).
@@ -99,7 +99,7 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT,
 
     Args:
         scenario: scenario file (default :func:`default_scenario`).
-        out: output directory for ``positions.png``, ``storage.png``, ``results.npz`` (and
+        out: output directory for ``positions.png``, ``storage.png``, ``torques.png``, ``results.npz`` (and
             ``tuning.png``, ``tuning.npz``, the tuned scenario); created when missing.
         pdf: also write vector PDFs.
         tune: end with a short tuning run (needs the ``tuning`` package).
@@ -107,7 +107,7 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT,
         quiet: print nothing.
         seed: overrides the scenario's initial-condition seed.
         sample: the sample the figures draw (when the scenario samples several).
-        dofs: the dofs ``positions.png`` draws (default: every dof).
+        dofs: the dofs ``positions.png`` and ``torques.png`` draw (0-based indices; default: every dof).
 
     Returns:
         ``{"results": {law: LawResult}, "table": str, "files": [paths], "tuning": result or None}``.
@@ -122,6 +122,7 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT,
     runs = {plotting.law_title(r.network): (r.network, r.trajectory, r.certificate) for r in results.values()}
     files = plotting.save(plotting.plot_positions(runs, sample=sample, dofs=dofs), out / "positions.png", pdf=pdf)
     files += plotting.save(plotting.plot_storage(runs, sample=sample), out / "storage.png", pdf=pdf)
+    files += plotting.save(plotting.plot_torques(runs, sample=sample, dofs=dofs), out / "torques.png", pdf=pdf)
     from . import io
 
     files.append(io.save(out / "results.npz", {k: r.trajectory for k, r in results.items()},

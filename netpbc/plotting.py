@@ -11,24 +11,21 @@ from typing import Mapping
 
 import numpy as np
 
-
-def _plt():
-    import matplotlib
-
-    if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg") and not _interactive():
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _interactive() -> bool:
-    try:
-        from IPython import get_ipython
-
-        return get_ipython() is not None
-    except Exception:  # noqa: BLE001
-        return False
+from .figure_base import (  # noqa: F401 (re-exported: the figures' public helpers)
+    MAX_LEGEND_AGENTS,
+    _interactive,
+    _plt,
+    _sample,
+    agent_colorbar,
+    agent_colors,
+    check_sample,
+    dof_units,
+    law_title,
+    num_samples,
+    reference_path,
+    sample_label,
+    torque_unit,
+)
 
 
 def _grid(k: int):
@@ -37,47 +34,12 @@ def _grid(k: int):
     return rows, cols
 
 
-def law_title(net) -> str:
-    """The paper's name for the network's law (its ``title``, else its class name)."""
-    return type(net.controller).title or type(net.controller).__name__
-
-
 def _first(traj, x):
     """The first sample of a batched field."""
     return _sample(traj, x, 0)
 
 
 # ---------------------------------------------------------------------- samples, dofs, units
-def num_samples(traj) -> int:
-    """Number of samples in a trajectory (1 for an unbatched run)."""
-    return int(np.prod(traj.batch_shape)) if traj.batch_shape else 1
-
-
-def check_sample(traj, sample: int) -> int:
-    """``sample`` as a flat index into the batch of ``traj`` (a trajectory, or the number of samples);
-    a ValueError names the argument, the value and the range."""
-    B = int(traj) if isinstance(traj, (int, np.integer)) else num_samples(traj)
-    if isinstance(sample, bool) or not isinstance(sample, (int, np.integer)) or not -B <= int(sample) < B:
-        raise ValueError(f"sample = {sample!r}: expected an integer in 0..{B - 1} (the trajectory has {B} "
-                         f"sample{'s' if B != 1 else ''}); pass --sample K / sample=K with K in that range.")
-    return int(sample) % B
-
-
-def _sample(traj, x, sample: int = 0):
-    """Sample ``sample`` (flat index over the batch axes) of a batched field ``(..., *rest)``."""
-    a = np.asarray(x)
-    nb = len(traj.batch_shape)
-    if nb == 0:
-        return a
-    return a.reshape((-1,) + a.shape[nb:])[check_sample(traj, sample)]
-
-
-def sample_label(traj, sample: int = 0) -> str:
-    """``"sample k of B"`` (``"single run"`` for an unbatched trajectory): what a figure shows."""
-    B = num_samples(traj)
-    return "single run" if not traj.batch_shape else f"sample {check_sample(traj, sample)} of {B}"
-
-
 def select_dofs(n: int, dofs=None) -> list[int]:
     """The dofs a figure draws: ``None`` is every dof ``0..n-1``; else a list of distinct indices
     (a ValueError names the argument, the bad value and the range)."""
@@ -107,31 +69,6 @@ def parse_dofs(text: str | None) -> list[int] | None:
         raise ValueError(f"--dofs {text!r}: expected comma-separated dof indices such as 0,2") from None
 
 
-def dof_units(model) -> list[str]:
-    """Position unit of each dof of an agent model: ``"m"`` (point masses, MJCF slides) or ``"rad"``
-    (pendulums, arms, MJCF hinges); ``"rad or m"`` where the model does not say."""
-    n = int(model.dim)
-    name = type(model).__name__
-    if name == "PointMass":
-        return ["m"] * n
-    if name in ("Pendulum", "TwoLinkArm"):
-        return ["rad"] * n
-    tree = getattr(model, "tree", None)
-    hinge = getattr(tree, "hinge", None)
-    if hinge is not None and len(hinge) == n:
-        return ["rad" if h else "m" for h in hinge]
-    mx = getattr(getattr(model, "mjx_model", None), "model", None)
-    jt = getattr(mx, "jnt_type", None)
-    if jt is not None and len(jt) == n:  # mjtJoint: 2 slide, 3 hinge
-        return ["m" if int(t) == 2 else "rad" for t in np.asarray(jt)]
-    return ["rad or m"] * n
-
-
-def torque_unit(position_unit: str) -> str:
-    """``"N m"`` for a rotational dof, ``"N"`` for a translational one."""
-    return {"rad": "N m", "m": "N"}.get(position_unit, "N m or N")
-
-
 def effort_unit(units) -> str:
     """Unit of ``int |tau|^2 dt`` over dofs with position ``units``: ``(N m)^2 s``, ``N^2 s`` or both."""
     tu = {torque_unit(u) for u in units}
@@ -142,83 +79,221 @@ def effort_unit(units) -> str:
     return "(N m)$^2$ s or N$^2$ s"
 
 
+#: what each built-in law's gain multiplies: a rate (1/s), torque per velocity, per position, or a torque
+_GAIN_KIND = {"Pi": "rate", "Delta": "rate", "K_zeta": "rate", "K": "damping", "K_z": "stiffness", "Gamma": "torque"}
+
+
+def gain_unit(name: str, model) -> str:
+    """SI unit of a built-in law's gain ``name`` for an agent ``model`` (the laws' docstrings):
+    ``Pi``, ``Delta``, ``K_zeta``: ``1/s``; ``K``: ``N m s/rad`` (hinges) or ``N s/m`` (slides);
+    ``K_z``: ``N m/rad`` or ``N/m``; ``Gamma``: ``N m`` or ``N``; ``""`` for a gain it does not know."""
+    kind = _GAIN_KIND.get(name)
+    if kind is None:
+        return ""
+    if kind == "rate":
+        return "1/s"
+    units = set(dof_units(model))
+    per = {"damping": {"rad": "N m s/rad", "m": "N s/m"}, "stiffness": {"rad": "N m/rad", "m": "N/m"},
+           "torque": {"rad": "N m", "m": "N"}}[kind]
+    return " or ".join(per[u] for u in ("rad", "m") if u in units) or " or ".join(per.values())
+
+
 def _dof_name(net, d: int) -> str:
+    """``"dof 1 (shoulder)"``: dof ``d`` (0-based index) numbered from 1, with its joint name."""
     names = getattr(net.model, "joint_names", ())
-    return f"dof {d}" + (f" ({names[d]})" if len(names) > d and not str(names[d]).startswith("#") else "")
+    return f"dof {d + 1}" + (f" ({names[d]})" if len(names) > d and not str(names[d]).startswith("#") else "")
+
+
+# ---------------------------------------------------------------------- colours, reference, crop
+def settling_time(net, traj, sample: int = 0, tol: float = 0.01) -> float:
+    """When sample ``sample`` settles (s): the last saved time at which the error ``q_i - q_d`` of
+    some agent and dof is farther than ``tol`` times its initial distance from its final value
+    (tracking laws: from 0; Arcak's law: from the offset it keeps). ``t[-1]`` when it never settles."""
+    t = np.asarray(traj.t)
+    e = _sample(traj, traj.q, sample) - reference_path(net, t)[:, None, :]  # (T, N, n)
+    d = np.abs(e - e[-1]).max(axis=(1, 2))
+    if not np.all(np.isfinite(d)) or d[0] == 0:
+        return float(t[-1])
+    out = np.nonzero(d > tol * d[0])[0]
+    return float(t[min(out[-1] + 1, len(t) - 1)]) if out.size else float(t[0])
+
+
+def crop_time(net, traj, sample: int = 0, t_max="auto", margin: float = 0.3) -> float:
+    """The x limit of a time panel (s): ``t_max`` when a number, the whole horizon for None, and
+    for ``"auto"`` the transient: :func:`settling_time` plus ``margin`` of it (at most the horizon)."""
+    t = np.asarray(traj.t)
+    if t_max is None:
+        return float(t[-1])
+    if isinstance(t_max, str):
+        if t_max != "auto":
+            raise ValueError(f"t_max = {t_max!r}: expected 'auto' (the transient), None (the whole horizon) or a time in s.")
+        ts = settling_time(net, traj, sample)
+        return float(min(t[-1], max(ts * (1 + margin), t[-1] * 0.05)))
+    t_max = float(t_max)
+    if not t_max > t[0]:
+        raise ValueError(f"t_max = {t_max!r}: expected a time after the first saved time {float(t[0]):g} s.")
+    return min(t_max, float(t[-1]))
+
+
+def _summarize_tail(ax, net, traj, sample: int, d: int, t_end: float, unit: str) -> None:
+    """Write on ``ax`` what the cropped part holds: the largest ``|q_i - q_d|`` after ``t_end``."""
+    t = np.asarray(traj.t)
+    if t_end >= t[-1]:
+        return
+    keep = t > t_end
+    e = _sample(traj, traj.q, sample)[keep, :, d] - reference_path(net, t[keep])[:, None, d]
+    ax.text(0.98, 0.03, f"$t$ = {t_end:.3g}..{t[-1]:.3g} s (not shown):\nmax $|q_i - q_d|$ = {np.abs(e).max():.2g} {unit}",
+            transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color="0.3",
+            bbox=dict(boxstyle="round", fc="white", ec="0.8", alpha=0.85))
 
 
 def plot_agent_positions(ax, traj, dof: int = 0, lw: float = 1.3, sample: int = 0) -> np.ndarray:
-    """Draw ``q_i(t)`` of every agent (sample ``sample`` of a batch, dof ``dof``) on ``ax``, one
-    viridis colour per agent (legend labels up to 10 agents); returns ``t (T,)`` (s)."""
+    """Draw ``q_i(t)`` of every agent (sample ``sample`` of a batch, dof ``dof``, 0-based) on
+    ``ax``: :func:`agent_colors` (legend labels ``q_1..q_N`` up to 10 agents), zorder 2; returns
+    ``t (T,)`` (s)."""
+    return _plot_agents(ax, traj, traj.q, dof, lw, sample, "q")
+
+
+def _plot_agents(ax, traj, x, dof, lw, sample, sym) -> np.ndarray:
     t = np.asarray(traj.t)
-    q = _sample(traj, traj.q, sample)[:, :, dof]
-    cmap = _plt().get_cmap("viridis")
-    N = q.shape[1]
-    for i in range(N):
-        ax.plot(t, q[:, i], color=cmap(i / max(N - 1, 1)), lw=lw, label=f"$q_{{{i + 1}}}$" if N <= 10 else None)
+    y = _sample(traj, x, sample)[:, :, dof]
+    N = y.shape[1]
+    for i, c in enumerate(agent_colors(N)):
+        ax.plot(t, y[:, i], color=c, lw=lw, zorder=2,
+                label=f"${sym}_{{{i + 1}}}$" if N <= MAX_LEGEND_AGENTS else None)
     return t
 
 
-def plot_positions(runs: Mapping, dof: int | None = None, units: str | None = None, reference: bool = True,
-                   sample: int = 0, dofs=None):
-    """``q_i(t)`` for every agent: one panel per law and per dof, of one sample of the batch.
+def plot_reference(ax, net, t, dof: int = 0) -> None:
+    """``q_d(t)`` of dof ``dof`` dashed black on top of the agents' curves (zorder 3)."""
+    tt = np.asarray(t)[:: max(1, len(t) // 400)]
+    ax.plot(tt, reference_path(net, tt)[:, dof], color="k", ls=(0, (5, 3)), lw=1.4, zorder=3, label="$q_d$")
 
-    With one dof, the laws share a grid of two columns; with several, a row per dof and a column
-    per law. The title names the sample shown (``sample k of B``).
 
-    Args:
-        runs: ``{label: (net, traj, ...)}`` (every trajectory with the same batch).
-        dof: draw this dof only (shorthand for ``dofs=[dof]``).
-        units: position unit for every y label (default: per dof from the model, :func:`dof_units`).
-        reference: overlay ``q_d(t)``.
-        sample: which sample of a batch to draw (flat index over the batch axes).
-        dofs: which dofs to draw (default: all ``0..n-1``).
-    """
+def _dofs_shown(n, chosen) -> str:
+    if n == 1:
+        return ""
+    return f"; all {n} dofs" if len(chosen) == n else f"; dofs {', '.join(str(d + 1) for d in chosen)} of {n}"
+
+
+def _time_panels(runs: Mapping, chosen: list[int], sample: int, draw, what: str) -> object:
+    """A panel per law and dof (one dof: the laws on a grid of two columns; several: a row per dof,
+    a column per law); ``draw(ax, label, net, traj, d, j)`` fills a panel, here the time labels,
+    grid, agents' legend (or colour bar beyond 10 agents) and the title ``what`` are added."""
     plt = _plt()
     net0, traj0 = next(iter(runs.values()))[:2]
-    n = int(net0.dim)
-    chosen = select_dofs(n, dof if dofs is None and dof is not None else dofs)
-    what = sample_label(traj0, sample)
-    unit = dof_units(net0.model) if units is None else [units] * n
-    L, D = len(runs), len(chosen)
+    n, L, D = int(net0.dim), len(runs), len(chosen)
     if D == 1:
         rows, cols = _grid(L)
         cells = [(k, 0) for k in range(L)]
     else:
         rows, cols = D, L
         cells = [(k, j) for j in range(D) for k in range(L)]
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, (3.2 if D == 1 else 2.5) * rows), sharex=True,
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, (3.2 if D == 1 else 2.5) * rows),
                              squeeze=False, constrained_layout=True)
-    items = list(runs.items())
-    flat = list(axes.flat)
+    items, flat = list(runs.items()), list(axes.flat)
     for ax, (k, j) in zip(flat, cells):
         label, (net, traj, *_) = items[k]
-        d = chosen[j]
+        draw(ax, law_title(net) if label is None else f"{label}", net, traj, chosen[j], j)
+        ax.grid(alpha=0.3)
+        if D == 1 or j == D - 1 or rows == 1:
+            ax.set_xlabel("time $t$ [s]")
+    for ax in flat[len(cells):]:
+        ax.set_visible(False)
+    N = int(np.shape(traj0.q)[-2])
+    handles, labels = flat[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside right center", fontsize=9)
+    agent_colorbar(fig, N)
+    fig.suptitle(f"{what}, $i = 1..{N}${chr(10) if cols == 1 else ' '}({sample_label(traj0, sample)}{_dofs_shown(n, chosen)})")
+    return fig
+
+
+def plot_positions(runs: Mapping, dof: int | None = None, units: str | None = None, reference: bool = True,
+                   sample: int = 0, dofs=None, t_max="auto"):
+    """``q_i(t)`` for every agent: one panel per law and per dof, of one sample of the batch.
+
+    With one dof, the laws share a grid of two columns; with several, a row per dof and a column
+    per law. The title names the sample shown (``sample k of B``); agents and dofs are numbered
+    from 1 in the labels (``q_1``, ``dof 1``). Up to 10 agents get distinct colours and a legend,
+    more a colour map and a colour bar. ``q_d`` is dashed black on top of the curves.
+
+    Args:
+        runs: ``{label: (net, traj, ...)}`` (every trajectory with the same batch).
+        dof: draw this dof only (0-based index; shorthand for ``dofs=[dof]``).
+        units: position unit for every y label (default: per dof from the model, :func:`dof_units`).
+        reference: overlay ``q_d(t)``.
+        sample: which sample of a batch to draw (flat index over the batch axes).
+        dofs: which dofs to draw (0-based indices as in ``q[..., d]``; default: all ``0..n-1``).
+        t_max: the time axis' end (s), per law: ``"auto"`` crops to the transient
+            (:func:`crop_time`; what is left out is summarized in the panel), None shows the whole
+            horizon, a number ends there.
+    """
+    net0, traj0 = next(iter(runs.values()))[:2]
+    n = int(net0.dim)
+    chosen = select_dofs(n, dof if dofs is None and dof is not None else dofs)
+    check_sample(traj0, sample)
+    unit = dof_units(net0.model) if units is None else [units] * n
+    D = len(chosen)
+
+    def draw(ax, name, net, traj, d, j):
         t = plot_agent_positions(ax, traj, d, lw=1.3, sample=sample)
         if reference:
-            import jax.numpy as jnp
-
-            tt = t[:: max(1, len(t) // 400)]
-            qd = np.asarray([np.asarray(net.reference.derivatives(jnp.asarray(x), net.dim)[0])[d] for x in tt])
-            ax.plot(tt, qd, "k--", lw=1.0, label="$q_d$")
-        name = law_title(net) if label is None else f"{label}"
+            plot_reference(ax, net, t, d)
+        t_end = crop_time(net, traj, sample, t_max)
+        ax.set_xlim(float(t[0]), t_end)
+        _summarize_tail(ax, net, traj, sample, d, t_end, unit[d])
         if D == 1:
             ax.set_title(name if n == 1 else f"{name}, {_dof_name(net, d)}")
         elif j == 0:
             ax.set_title(name, fontsize=10)
         ax.set_ylabel(f"$q_i$ [{unit[d]}]" if n == 1 else f"{_dof_name(net, d)}: $q_i$ [{unit[d]}]",
                       fontsize=9 if D > 1 else None)
-        ax.grid(alpha=0.3)
-    for ax in axes[-1]:
-        ax.set_xlabel("time $t$ [s]")
-    for ax in flat[len(cells):]:
-        ax.set_visible(False)
-    handles, labels = flat[0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="outside right center", fontsize=9)
-    shown = "" if n == 1 else (f"; all {n} dofs" if D == n else f"; dofs {', '.join(map(str, chosen))} of {n}")
-    fig.suptitle(f"Positions $q_i(t)$, $i = 1..N${chr(10) if cols == 1 else ' '}({what}{shown})")
-    return fig
+
+    return _time_panels(runs, chosen, sample, draw, "Positions $q_i(t)$")
+
+
+def plot_torques(runs, traj=None, sample: int = 0, dofs=None, t_max="auto", limit=None):
+    """``tau_i(t)`` of every agent: one panel per law and per dof (the layout of
+    :func:`plot_positions`), in the dofs' torque units (N m for hinges, N for slides).
+
+    Each panel's title gives the peak ``max_i |tau_i|`` over the whole horizon; a torque
+    ``limit`` (same units) is drawn as dotted lines at ``+-limit``.
+
+    Args:
+        runs: a network with ``traj`` (``plot_torques(net, traj)``), or ``{label: (net, traj, ...)}``.
+        traj: the trajectory when ``runs`` is one network.
+        sample: which sample of a batch to draw (flat index over the batch axes).
+        dofs: which dofs to draw (0-based indices; default: all).
+        t_max: the time axis' end, as in :func:`plot_positions`.
+        limit: optional torque limit to draw (scalar, in the dof's torque unit).
+    """
+    if not isinstance(runs, Mapping):
+        if traj is None:
+            raise ValueError("plot_torques(net, traj): pass the trajectory with the network, or a {label: (net, traj)} mapping.")
+        runs = {None: (runs, traj)}
+    net0, traj0 = next(iter(runs.values()))[:2]
+    n = int(net0.dim)
+    chosen = select_dofs(n, dofs)
+    check_sample(traj0, sample)
+    unit = [torque_unit(u) for u in dof_units(net0.model)]
+    D = len(chosen)
+
+    def draw(ax, name, net, tr, d, j):
+        t = _plot_agents(ax, tr, tr.tau, d, 1.2, sample, "\\tau")
+        ax.axhline(0.0, color="0.6", lw=0.8, zorder=1)
+        if limit is not None:
+            for s in (1, -1):
+                ax.axhline(s * float(limit), color="C3", ls=":", lw=1.2, zorder=3,
+                           label=f"limit $\\pm${float(limit):g} {unit[d]}" if s > 0 else None)
+        ax.set_xlim(float(t[0]), crop_time(net, tr, sample, t_max))
+        peak = float(np.nanmax(np.abs(_sample(tr, tr.tau, sample)[:, :, d])))
+        head = name if n == 1 else f"{name}, {_dof_name(net, d)}"
+        ax.set_title(f"{head}\npeak $|\\tau_i|$ = {peak:.3g} {unit[d]}", fontsize=10 if D > 1 else None)
+        ax.set_ylabel(f"$\\tau_i$ [{unit[d]}]" if n == 1 else f"{_dof_name(net, d)}: $\\tau_i$ [{unit[d]}]",
+                      fontsize=9 if D > 1 else None)
+
+    return _time_panels(runs, chosen, sample, draw, "Torques $\\tau_i(t)$")
 
 
 ROUNDOFF_FLOOR = {True: 1e-20, False: 1e-8}  #: ``S/S(0)`` below this is round-off (float64, float32)
@@ -297,3 +372,11 @@ def save(fig, path: str | Path, pdf: bool = False, dpi: int = 150) -> list[Path]
         out.append(path.with_suffix(".pdf"))
     _plt().close(fig)
     return out
+
+
+def animate(net, traj, path: str | Path, sample: int = 0, **options) -> Path:
+    """Write an animation of the network moving (GIF, or MP4 where ffmpeg is installed): see
+    :func:`netpbc.animation.animate` for the drawings and ``options``."""
+    from .animation import animate as _animate
+
+    return _animate(net, traj, path, sample=sample, **options)
