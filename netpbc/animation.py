@@ -39,18 +39,28 @@ def frame_indices(T: int, max_frames: int = MAX_FRAMES) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, T - 1, F)).astype(int))
 
 
-def _writer(path: Path, fps: float):
-    from matplotlib import animation
-
+def check_path(path: str | Path) -> Path:
+    """``path`` as a :class:`~pathlib.Path` when :func:`animate` can write it (``.gif``; ``.mp4``
+    with ffmpeg on ``PATH``); a ValueError names the path and the fix otherwise. Cheap (no JAX):
+    check a ``--animate PATH`` before simulating."""
+    path = Path(path)
     suffix = path.suffix.lower()
-    if suffix == ".gif":
-        return animation.PillowWriter(fps=fps)
     if suffix == ".mp4":
+        from matplotlib import animation
+
         if not animation.writers.is_available("ffmpeg"):
             raise ValueError(f"path = {str(path)!r}: writing MP4 needs ffmpeg, which is not installed (not on PATH); "
                              "write a .gif instead, or install ffmpeg.")
-        return animation.FFMpegWriter(fps=fps)
-    raise ValueError(f"path = {str(path)!r}: expected a .gif or .mp4 file (the suffix picks the format).")
+    elif suffix != ".gif":
+        raise ValueError(f"path = {str(path)!r}: expected a .gif or .mp4 file (the suffix picks the format).")
+    return path
+
+
+def _writer(path: Path, fps: float):
+    from matplotlib import animation
+
+    check_path(path)
+    return animation.PillowWriter(fps=fps) if path.suffix.lower() == ".gif" else animation.FFMpegWriter(fps=fps)
 
 
 # ---------------------------------------------------------------------- kinematic chains

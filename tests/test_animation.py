@@ -68,6 +68,10 @@ def test_ring_of_point_masses_gif(tmp_path):
     if not mpl_animation.writers.is_available("ffmpeg"):
         with pytest.raises(ValueError, match="ffmpeg"):
             plotting.animate(net, traj, tmp_path / "x.mp4")
+    else:
+        mp4 = plotting.animate(net, traj, tmp_path / "x.mp4", max_frames=4, figsize=(3, 3), dpi=50)
+        assert mp4.stat().st_size > 0
+    assert animation.check_path(tmp_path / "a.GIF") == tmp_path / "a.GIF"
 
 
 def test_planar_point_masses_gif(tmp_path):

@@ -199,8 +199,8 @@ def test_tuning_figure(tuned, tmp_path):
     np.testing.assert_allclose(lines[1].get_ydata(), np.median(S / S[:, :1], 0), rtol=1e-12)
     assert not np.allclose(S, np.asarray(after.storage))  # (not the tuned gains' own S)
     assert titles["torques (held-out samples)"].get_ylabel().endswith("[N]")
-    gains_ax = titles["gains against their bounds"]
-    assert [t.get_text() for t in gains_ax.get_xticklabels()] == list(res.gains)
+    gains_axes = [ax for ax in fig.axes if ax.get_ylabel().split(" [")[0] in res.gains]  # a linear panel per gain
+    assert [t.get_text() for ax in gains_axes for t in ax.get_xticklabels()] == list(res.gains)
     fig.savefig(tmp_path / "tuning.png", dpi=60)
     assert (tmp_path / "tuning.png").stat().st_size > 5_000
 
