@@ -105,6 +105,11 @@ def _simulate(args) -> str:
     laws = [args.law] if args.law else list(sc.laws)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    animate_to = None
+    if args.animate is not None:
+        from .animation import check_path
+
+        animate_to = check_path(args.animate or out / "animation.gif")  # a bad suffix fails before simulating
     q0, v0 = sc.initial_state(num=args.samples, seed=args.seed)
     runs, trajs, certs = {}, {}, {}
     samples = 1 if np.ndim(q0) == 2 else int(np.shape(q0)[0])
@@ -125,6 +130,11 @@ def _simulate(args) -> str:
     io.save(out / "trajectory.npz", trajs, certs, scenario=sc)  # plain arrays + JSON header with the scenario
     files = plotting.save(plotting.plot_positions(runs, sample=args.sample, dofs=dofs), out / "positions.png", pdf=args.pdf)
     files += plotting.save(plotting.plot_storage(runs, sample=args.sample), out / "storage.png", pdf=args.pdf)
+    files += plotting.save(plotting.plot_torques(runs, sample=args.sample, dofs=dofs), out / "torques.png", pdf=args.pdf)
+    if animate_to is not None:
+        for name in laws:
+            path = animate_to if len(laws) == 1 else animate_to.with_name(f"{animate_to.stem}_{name}{animate_to.suffix}")
+            files.append(plotting.animate(sc.network(name), trajs[name], path, sample=args.sample))
     holds = all(c.all_hold for *_, c in runs.values())
     return f"simulate: {len(laws)} law(s), certificates {'hold' if holds else 'FAIL'}; wrote {out / 'trajectory.npz'} and {len(files)} figures"
 
@@ -176,6 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
         add_common(p)
         if name == "simulate":
             add_figure_options(p)
+            p.add_argument("--animate", nargs="?", const="", default=None, metavar="PATH",
+                           help="also write an animation of the network moving, of --sample K (.gif; .mp4 where ffmpeg "
+                                "is installed; default OUT/animation.gif; one file PATH_<law> per law when several)")
         p.set_defaults(func=func)
 
     for mod in SUBCOMMAND_MODULES:

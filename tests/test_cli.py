@@ -19,7 +19,7 @@ def test_paper_runs_all_four_laws_and_writes_figures(tmp_path, capsys):
     for name in ("Arcak", "Prop. 1", "Cor. 1", "Prop. 2"):
         assert name in out
     assert "FAIL" not in out
-    for f in ("positions.png", "storage.png"):
+    for f in ("positions.png", "storage.png", "torques.png"):
         assert (tmp_path / f).stat().st_size > 10_000
     # the table's beta columns are the closed forms of docs/THEORY.md for the paper's gains
     row = next(line for line in out.splitlines() if line.startswith("| Prop. 1"))
@@ -33,11 +33,21 @@ def test_simulate_writes_npz(tmp_path, capsys):
     sc = tmp_path / "s.toml"
     text = (EXAMPLES / "paper_section5.toml").read_text().replace("t_final = 10.0", "t_final = 1.0")
     sc.write_text(text)
-    assert main(["simulate", str(sc), "--law", "backstepping_sync", "--out", str(tmp_path), "--quiet"]) == 0
+    gif = tmp_path / "ring.gif"
+    assert main(["simulate", str(sc), "--law", "backstepping_sync", "--out", str(tmp_path), "--quiet",
+                 "--animate", str(gif)]) == 0
     data = np.load(tmp_path / "trajectory.npz")
     assert data["backstepping_sync/q"].shape == (101, 6, 1)
     assert data["t"][-1] == pytest.approx(1.0)
     assert "certificates hold" in capsys.readouterr().out
+    assert (tmp_path / "torques.png").stat().st_size > 10_000
+    from PIL import Image
+
+    with Image.open(gif) as im:  # one frame per saved point (101 <= max_frames), and the agents move
+        assert im.n_frames == 101
+        first = np.asarray(im.convert("RGB"))
+        im.seek(50)
+        assert np.abs(np.asarray(im.convert("RGB")).astype(int) - first).sum() > 0
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
