@@ -42,6 +42,7 @@ Both trees are driven through their own API (``linear=False`` / ``method=RK4()``
 
     python benchmarks/pure_core.py                   # all cases, 2 rounds, ~6 min on 2 cores
     python benchmarks/pure_core.py --cases arms --repeats 3
+    python benchmarks/pure_core.py --impls old,new --cases pm,pm-sparse,arms,arms-tsit5,kernel,panda-ring,panda-ct
 """
 
 from __future__ import annotations
@@ -156,6 +157,7 @@ def main(argv=None):
     ap.add_argument("--old", default="3a612b6")
     ap.add_argument("--worker", nargs=2, metavar=("CASE", "IMPL"))
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--impls", default=",".join(IMPLS), help="implementations to time (default all)")
     args = ap.parse_args(argv)
     if args.worker:
         print("RESULT " + json.dumps(worker(*args.worker, args.devices)), flush=True)
@@ -165,7 +167,7 @@ def main(argv=None):
     res: dict = {}
     for case in args.cases.split(","):
         for _ in range(args.repeats):
-            for impl in IMPLS:
+            for impl in [i for i in IMPLS if i in args.impls.split(",")]:
                 if (case in ("sweep", "panda-ring", "panda-ct") or case.startswith("kernel")) and impl not in ("old", "new"):
                     continue
                 if impl == "new-per-device" and case != "arms-tsit5":  # the same program as new-sharded

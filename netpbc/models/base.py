@@ -38,6 +38,8 @@ trajectory and not only at the saved points.
 
 from __future__ import annotations
 
+import functools
+
 from typing import ClassVar
 
 import equinox as eqx
@@ -275,6 +277,7 @@ def _owner(cls: type, name: str) -> type | None:
     return next((c for c in cls.__mro__ if name in c.__dict__), None)
 
 
+@functools.lru_cache(maxsize=None)  # classes are static: a simulate call asks once per class
 def declared(cls: type, flag: str) -> bool:
     """:meth:`Model.declares` for a class: ``flag`` is set (a true class attribute, or a hook
     method defined below :class:`Model`) by a class at or below every class that defines one of
