@@ -1,6 +1,6 @@
 """Plants other than the model's own ODE: ``simulate(..., plant="mjx")`` steps MuJoCo MJX.
 
-``plant="model"`` (the default, :func:`netpbc.simulation.rk4_step`) integrates
+``plant="model"`` (the default, :func:`netpbc.steppers.rk4_step`) integrates
 ``M(q) v' + C(q, v) v + g(q) = tau + f_passive`` with RK4, re-evaluating the law at every
 stage. ``plant="mjx"`` makes MJX the physics: every step of length ``dt``
 

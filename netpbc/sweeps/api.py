@@ -14,10 +14,11 @@ import numpy as np
 
 from .._checks import float_dtype
 from ..effects import certificate as fxc
+from ..executors import is_dask_client
 from ..network import Network
 from ..sampling import SampleSet
 from ..simulation import num_steps_for
-from .executors import _is_dask_client, _local_workers, _run_dask, _run_executor, _run_local, _width
+from .executors import _local_workers, _run_dask, _run_executor, _run_local, _width
 from .hashing import _describe, _problem_hash
 from .metrics import Metric
 from .problem import STATUS_LABELS, _Problem, _resolve, _resolve_metrics, _to_numpy
@@ -146,7 +147,7 @@ def sweep(
     if isinstance(retries, bool) or not isinstance(retries, (int, np.integer)) or retries < 0:
         raise ValueError(f"retries must be a non-negative integer, got {retries!r}.")
     workers = _local_workers(num_workers)
-    if executor is not None and not (_is_dask_client(executor) or isinstance(executor, cf.Executor)):
+    if executor is not None and not (is_dask_client(executor) or isinstance(executor, cf.Executor)):
         hint = " (pass a Client: executor=Client(cluster))" if "Cluster" in type(executor).__name__ else ""
         raise ValueError(
             f"executor must be None, a dask.distributed.Client or a concurrent.futures.Executor, got {type(executor).__name__}{hint}."
@@ -214,7 +215,7 @@ def sweep(
             if executor is None:
                 width = _width(C, workers)
                 results = _run_local(problem, samples, todo, width, workers)
-            elif _is_dask_client(executor):
+            elif is_dask_client(executor):
                 results = _run_dask(executor, problem, samples, todo, _width(C), int(retries), digest)
             else:
                 results = _run_executor(executor, problem, samples, todo, _width(C), digest)

@@ -14,7 +14,6 @@ from typing import Iterator
 import jax
 import numpy as np
 
-from ..executors import is_dask_client as _is_dask_client  # noqa: F401  (api.py asks it)
 from ..executors import map_shares, worker_count
 from ..sampling import SampleSet
 from .chunk import _merge, _run_task
