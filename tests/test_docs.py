@@ -27,7 +27,7 @@ SELF = Path(__file__).resolve().relative_to(ROOT).as_posix()
 OLD_SPEC = "NOTES" + ".md"  # built so that this file does not cite it
 README_COMMANDS = [
     "python3 -m venv .venv && .venv/bin/pip install -q -e . && .venv/bin/netpbc paper",
-    "python3 -m venv .venv && .venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest -n 2 -q",
+    "python3 -m venv .venv && .venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest -n 2 -q --durations=20",
 ]
 
 _FENCE = re.compile(r"^ {0,3}(`{3,}|~{3,})")
