@@ -65,7 +65,7 @@ def main(argv=None) -> dict:
         for name, effs in order + order[:1]:  # the nominal run again at the end: the smaller time counts
             this = net.replace(effects=effs)
             run = lambda: npc.simulate(this, q0, v0, t_final=t_final, dt=1e-3, save_every=100, check_dt="off",  # noqa: E731
-                                       linear=False, key=jax.random.key(0))
+                                       method=npc.steppers.RK4(), key=jax.random.key(0))
             _, first, _ = bench.timed(run)
             _, wall, _, reps = bench.best_of(run, k=5, budget_s=30.0)
             walls[name] = min(wall, walls.get(name, float("inf")))

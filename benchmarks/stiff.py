@@ -53,6 +53,16 @@ from netpbc.stability import max_stable_dt  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 
 
+
+def with_tol(npc, method: str, tol: float):
+    """The stepper ``method`` names at ``rtol = atol = tol`` (tolerances belong to the stepper)."""
+    if method == "rosw":
+        from netpbc.rosenbrock import RosenbrockW
+
+        return RosenbrockW(tol, tol)
+    return getattr(npc.steppers, {"tsit5": "Tsit5", "dopri5": "Dopri5", "dopri8": "Dopri8", "kvaerno5": "Kvaerno5"}[method])(
+        rtol=tol, atol=tol)
+
 def light_wrist_xml(mass: float, armature: float) -> str:
     """examples/three_link_arm.xml with its wrist (link 3) made light."""
     xml = (ROOT / "examples" / "three_link_arm.xml").read_text()
@@ -148,7 +158,7 @@ def main(argv=None):
     for method in args.methods.split(","):
         for tol in [float(x) for x in args.tols.split(",")]:
             runs[f"{method} tol={tol:g}"] = lambda tol=tol, method=method: npc.simulate(
-                net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=method, rtol=tol, atol=tol)
+                net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=with_tol(npc, method, tol))
     rows = {}
     for name, fn in runs.items():  # first calls: compile (a later tolerance reuses the program)
         t = time.perf_counter()
@@ -169,7 +179,7 @@ def main(argv=None):
     for spec in [c for c in args.context.split(",") if c]:
         method, tol = spec.split(":")
         fn = lambda method=method, tol=float(tol): npc.simulate(  # noqa: E731
-            net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=method, rtol=tol, atol=tol)
+            net, q0, v0, dt=args.save, num_steps=n_saves, save_every=1, method=with_tol(npc, method, tol))
         t = time.perf_counter()
         tr = jax.block_until_ready(fn())
         first = time.perf_counter() - t
