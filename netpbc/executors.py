@@ -130,18 +130,16 @@ def join_trajectories(outs: list, B: int) -> Trajectory:
                       **fields)
 
 
-def _share_fields(net, q, v, z, args, kwargs) -> dict:
-    traj = simulate_with(Execution(cores_busy=True), net, q, v, *args, zeta0=z, **kwargs)
-    return {k: getattr(traj, k) for k in _procworker.FIELDS}
-
-
-def _simulate_shares(net, q0, v0, args, kwargs, parts: int, who: str, executor=None, fn=_share_fields):
+def _simulate_shares(net, q0, v0, args, kwargs, parts: int, who: str, executor=None):
+    """``simulate`` of ``q0`` in ``parts`` shares, each one :func:`netpbc._procworker.simulate_share`
+    (every core busy: sub-batches), on ``executor`` (None: threads), joined."""
     B, shares = split_batch(net, q0, v0, kwargs.pop("zeta0", None), parts, who)
     if len(shares) == 1 and executor is None:
         q, v, z = shares[0]
         return simulate(net, q, v, *args, zeta0=z, **kwargs)
     outs = [None] * len(shares)
-    for k, out in map_shares(fn, [(net, q, v, z, args, kwargs) for q, v, z in shares], executor, len(shares)):
+    items = [(net, q, v, z, args, kwargs) for q, v, z in shares]
+    for k, out in map_shares(_procworker.simulate_share, items, executor, len(shares)):
         outs[k] = out
     return join_trajectories(outs, B)
 
@@ -226,8 +224,7 @@ class ProcessPool:
     def simulate(self, net, q0, v0, *args, **kwargs) -> Trajectory:
         """:func:`netpbc.simulate` of ``q0: (B, N, n)`` split over the workers (arguments as
         :func:`simulate_threaded`'s). Errors of ``simulate`` itself are raised as the worker raised them."""
-        return _simulate_shares(net, q0, v0, args, dict(kwargs), self.workers, "ProcessPool.simulate", self._pool,
-                                _procworker.simulate_share)
+        return _simulate_shares(net, q0, v0, args, dict(kwargs), self.workers, "ProcessPool.simulate", self._pool)
 
     def close(self) -> None:
         """Stop the workers."""

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..certificate_math import storage_ref
 from . import field
+from ..state import State
 from .base import Saturation, Switching, find, node_value
 
 
@@ -139,11 +140,9 @@ def formation_drift(net, q, zeta):
     if not net.effects or zeta is None:
         return None
     bare = net.replace(effects=())
-    from .field import nominal_state
-    from ..state import State
-
-    ends = [nominal_state(net, State(q[i], q[i], zeta[i])) for i in (0, -1)]
-    offs = [bare.controller.relative_position_offset(bare, x.q, x.zeta) for x in ends]
+    # one edge state per edge (the mean of the endpoints' copies under Delay / PacketLoss)
+    ends = [(q[i], field.nominal_state(net, State(q[i], None, zeta[i])).zeta) for i in (0, -1)]
+    offs = [bare.controller.relative_position_offset(bare, qi, zi) for qi, zi in ends]
     if offs[0] is None:
         return None
     d = np.abs(np.asarray(offs[1]) - np.asarray(offs[0]))
