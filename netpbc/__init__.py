@@ -27,6 +27,7 @@ __all__ = [
     "controllers",
     "enable_compilation_cache",
     "executors",
+    "gains",
     "io",
     "effects",
     "models",
@@ -58,9 +59,10 @@ def _import_all() -> None:
     from .simulation import Status, Trajectory, simulate, simulate_with, trace_count
     from .sweeps import sweep
 
-    effects, executors, parallel = (import_module(f"{__name__}.{m}") for m in ("effects", "executors", "parallel"))
+    effects, executors, parallel, gains = (
+        import_module(f"{__name__}.{m}") for m in ("effects", "executors", "parallel", "gains"))
     globals().update(
-        executors=executors, parallel=parallel, simulate_with=simulate_with, enable_compilation_cache=enable_compilation_cache,
+        gains=gains, executors=executors, parallel=parallel, simulate_with=simulate_with, enable_compilation_cache=enable_compilation_cache,
         controllers=controllers, effects=effects, io=io, models=models, reference=reference, sampling=sampling, steppers=steppers,
         PrecisionWarning=PrecisionWarning, Certificate=Certificate, certify=certify, Graph=Graph, Network=Network,
         State=State, Status=Status, Trajectory=Trajectory, simulate=simulate, trace_count=trace_count, sweep=sweep,

@@ -22,8 +22,8 @@ file. Example (``examples/paper_section5.toml``)::
 
     [laws.artificial_spring]   # or a single [law] table with kind = "..."
     Pi = 3.5
-    K = 12.0
-    K_zeta = 5.0
+    K = 12.0                   # or K = { inertia_scaled = 12.0 }: K = k M(q) (netpbc.gains;
+    K_zeta = 5.0               # the laws that damp s: slotine_li_sync, backstepping_sync, ...)
     zeta_d = 0.0
 
     [laws.mine]                # a law of your own: a Controller subclass by import path, from
@@ -418,6 +418,10 @@ def _laws(ctx: _Ctx, data: dict) -> dict[str, Controller]:
 
 
 def _arr(x: Any):
+    if isinstance(x, dict):  # a gain form, { inertia_scaled = k } (scenario_check allows no other)
+        from .gains import InertiaScaled
+
+        return InertiaScaled(_arr(x["inertia_scaled"]))
     return float(x) if isinstance(x, NUM) else np.asarray(x, dtype=float)
 
 

@@ -132,8 +132,14 @@ def _is_numeric(x: Any) -> bool:
     return isinstance(x, list) and len(x) > 0 and all(_is_numeric(e) for e in x)
 
 
+def _is_gain_form(x: Any) -> bool:
+    """``{ inertia_scaled = k }``: the damping gain ``K = k M(q)`` (netpbc.gains.InertiaScaled)."""
+    return isinstance(x, dict) and list(x) == ["inertia_scaled"] and _is_numeric(x["inertia_scaled"])
+
+
 _TYPE_TESTS = {
-    NUMS: ("a number or a (nested) list of numbers", lambda v: _is_numeric(v)),
+    NUMS: ("a number, a (nested) list of numbers or a gain form { inertia_scaled = k } (K = k M(q))",
+           lambda v: _is_numeric(v) or _is_gain_form(v)),
     int: ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)),
     NUM: ("a number", lambda v: isinstance(v, NUM) and not isinstance(v, bool)),
     str: ("a string", lambda v: isinstance(v, str)),

@@ -12,6 +12,14 @@ compile of one batched field evaluation, no LAPACK inside XLA); its eigenvalues 
 the host with numpy (small dense eigenproblems inside big XLA programs can deadlock XLA's CPU
 threads). For state sizes above ``max_dense`` the Jacobian is not formed: its spectral radius
 is estimated by power iteration on JVPs and the real-axis limit is used.
+
+**Closed form.** A law whose fastest rates do not depend on the state (an inertia-scaled damping
+gain ``K = k M(q)``: the ``s`` block decays at ``k``, light links or not) gives the linearization's
+eigenvalues at the equilibrium in closed form (:meth:`Controller.equilibrium_spectrum`: the mass
+matrix at ``q_d(0)`` and the graph's ``A``, numpy). :func:`max_stable_dt` then uses them alone:
+no Jacobian of the field is compiled (a ring of six 7-joint arms: well under a second cold,
+against many seconds for the Jacobian), and the initial condition is not linearized (its
+Coriolis terms, proportional to the velocity, are the rollout's to catch: ``simulate``'s guard).
 """
 
 from __future__ import annotations
@@ -148,6 +156,10 @@ def max_stable_dt(net: Network, x0: State, max_dense: int = 1024) -> tuple[float
     Returns:
         ``(dt_max, rate)``: the step limit (s) and the fastest linearized rate ``max |lambda|`` (1/s).
     """
+    lam = net.controller.equilibrium_spectrum(net)
+    if lam is not None:  # closed form (module docstring)
+        lam = np.asarray(lam)
+        return float(rk4_dt_limit(lam)), float(np.abs(lam).max()) if lam.size else 0.0
     first = jax.tree_util.tree_map(lambda a: a[..., :1], x0)
     points = [_equilibrium(net, x0), first]
     size = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(first))

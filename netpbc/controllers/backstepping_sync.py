@@ -13,15 +13,18 @@ tight, per block (the ``q~`` block is coupled through ``A``, the ``s`` blocks ar
 
     beta* = 2 min{ lmin(A), min_i lmin(K_i + D_i) / lmax(M_i) }
 
-(docs/THEORY.md, "Certificates and tight rates").
+(docs/THEORY.md, "Certificates and tight rates"). With ``K = k M(q)`` (``netpbc.gains.InertiaScaled``)
+``beta* = min{ 2 lmin(A), min_i 2 k_i + 2 lmin(D_i) / lmax(M_i) }`` (docs/THEORY.md, "Inertia-scaled
+gains"); the paper's (38) then gives no rate (NaN).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .base import Controller, apply_node, damped_gain_min, kinetic_form, min_over_agents, node_quadratic, passive_power, register, weighted_square
-from .slotine_li_sync import SlotineLiSync
+from .base import Controller, damped_gain_min, kinetic_form, passive_power, register, weighted_square
+from .inertia_scaled import damp, damping_power, damping_rates, equilibrium_spectrum, is_inertia_scaled
+from .slotine_li_sync import SlotineLiSync, sync_matrix
 
 
 @register
@@ -33,7 +36,8 @@ class BacksteppingSync(SlotineLiSync):
 
     def computed_torque(self, net, t, q, v, zeta):
         _, Aqt, vr, s, vr_dot = self._errors(net, t, q, v)
-        return vr_dot, vr, -apply_node(self.K, s) - Aqt, None
+        a_r, f = damp(net, self.K, q, s, vr_dot, -Aqt)
+        return a_r, vr, f, None
 
     def storage(self, net, t, q, v, zeta):
         qt, Aqt, _, s, _ = self._errors(net, t, q, v)
@@ -44,11 +48,16 @@ class BacksteppingSync(SlotineLiSync):
 
     def storage_rate(self, net, t, q, v, zeta):
         _, Aqt, vr, s, _ = self._errors(net, t, q, v)
-        return -weighted_square(1.0, Aqt) - node_quadratic(self.K, s) + passive_power(net, q, v, vr, s)
+        return -weighted_square(1.0, Aqt) - damping_power(net, self.K, q, s) + passive_power(net, q, v, vr, s)
 
     def block_rates(self, net, lam_bar):
         amin, amax = self.spectrum_A(net)
+        beta_tight = np.minimum(2.0 * amin, damping_rates(net, self.K, lam_bar))
+        if is_inertia_scaled(self.K):
+            return {"beta_paper": np.full(lam_bar.shape[:1], np.nan), "beta_tight": beta_tight}
         kmin = damped_gain_min(net, self.K)
         beta_paper = min(amin**2, kmin.min()) / np.maximum(amax, lam_bar.max(axis=1))
-        beta_tight = np.minimum(2.0 * amin, min_over_agents(kmin, lam_bar))
         return {"beta_paper": beta_paper, "beta_tight": beta_tight}
+
+    def equilibrium_spectrum(self, net):
+        return equilibrium_spectrum(net, self.K, sync_matrix(net.graph, self.Pi, self.Delta, net.dim), coupled=True)

@@ -78,6 +78,9 @@ class Controller(eqx.Module):
         node_gains / edge_gains / setpoints: field names by kind (validation, sampling, tuning).
         matrix_gains: gains that may also be full symmetric positive definite matrices
             ``(N, n, n)`` (one ``n x n`` block per agent; ``(E, n, n)`` per edge), as the paper allows.
+        inertia_gains: damping gains of ``s`` that may also be ``netpbc.gains.InertiaScaled(k)``,
+            ``K(q) = k M(q)``; the law then applies them with the helpers of
+            :mod:`netpbc.controllers.inertia_scaled` (``damp``, ``damping_power``, ``damping_rates``).
         reference_gains: ``{gain: value}``: tuning's reference gains (the effort normaliser
             ``tau0``), the paper's Section 5 values for the built-in laws.
         options: ``{argument: type}`` of the constructor's non-gain (static) options a scenario
@@ -93,6 +96,7 @@ class Controller(eqx.Module):
     edge_gains: ClassVar[tuple[str, ...]] = ()
     setpoints: ClassVar[tuple[str, ...]] = ()
     matrix_gains: ClassVar[tuple[str, ...]] = ()
+    inertia_gains: ClassVar[tuple[str, ...]] = ()
     reference_gains: ClassVar[dict[str, float]] = {}
     options: ClassVar[dict[str, type]] = {}
     has_edge_state: ClassVar[bool] = False
@@ -105,6 +109,12 @@ class Controller(eqx.Module):
             setattr(self, key, self._check_gain(key, value))
 
     def _check_gain(self, key: str, value: Any) -> jax.Array:
+        if getattr(value, "inertia_scaled", False):  # a state-dependent gain form: asks the object
+            if key not in self.inertia_gains:
+                accepts = f"; it accepts one for {list(self.inertia_gains)}" if self.inertia_gains else ""
+                raise ValueError(f"{type(self).__name__}.{key} does not accept an inertia-scaled gain {value!r} (its "
+                                 f"closed loop does not damp s through {key}){accepts}; pass a constant gain.")
+            return value
         arr = as_float(value, key)
         if key in self.setpoints:
             if is_concrete(arr) and not np.all(np.isfinite(np.asarray(arr))):
@@ -130,8 +140,8 @@ class Controller(eqx.Module):
 
     @property
     def gains(self) -> dict[str, jax.Array]:
-        """``{name: array}`` of the positive gains (not set points)."""
-        return {k: getattr(self, k) for k in self.node_gains + self.edge_gains}
+        """``{name: array}`` of the positive gains (not set points); ``k`` for an inertia-scaled gain."""
+        return {k: _gain_value(getattr(self, k)) for k in self.node_gains + self.edge_gains}
 
     @property
     def tunable_gains(self) -> tuple[str, ...]:
@@ -144,6 +154,9 @@ class Controller(eqx.Module):
         for key, value in gains.items():
             if key not in self.node_gains + self.edge_gains + self.setpoints:
                 raise ValueError(f"{type(self).__name__} has no gain {key!r}; it has {self.node_gains + self.edge_gains + self.setpoints}.")
+            current = getattr(self, key, None)
+            if getattr(current, "inertia_scaled", False) and not getattr(value, "inertia_scaled", False):
+                value = type(current)(value)  # an array replaces k and keeps the form (tuning, sweeps)
             arr = self._check_gain(key, value)
             out = eqx.tree_at(lambda c, key=key: getattr(c, key), out, arr)
         return out
@@ -152,7 +165,11 @@ class Controller(eqx.Module):
         """Check gain shapes against ``N``, ``E``, ``n`` and the graph's structure."""
         N, E = graph.num_agents, graph.num_edges
         for key in self.node_gains:
-            check_gain_shape(getattr(self, key), key, N, n, "agent", key in self.matrix_gains)
+            g = getattr(self, key)
+            if getattr(g, "inertia_scaled", False):
+                g.check_shape(key, N, n)
+                continue
+            check_gain_shape(g, key, N, n, "agent", key in self.matrix_gains)
         for key in self.edge_gains:
             check_gain_shape(getattr(self, key), key, E, n, "edge", key in self.matrix_gains)
         for key in self.setpoints:
@@ -270,6 +287,13 @@ class Controller(eqx.Module):
         return self.block_rates(net, lam)
 
     # ------------------------------------------------------------------ the step-size rule (tuning.bounds)
+    def equilibrium_spectrum(self, net: "Network") -> np.ndarray | None:
+        """The eigenvalues (1/s) of the nominal closed loop linearized at :meth:`equilibrium` at
+        ``t = 0``, in closed form, where the law's fastest rates do not depend on the state (an
+        inertia-scaled damping gain): ``check_dt`` then uses them and forms no Jacobian
+        (:func:`netpbc.stability.max_stable_dt`). Default None (the Jacobian is formed)."""
+        return None
+
     def fastest_rate(self, net: "Network", m: float, L1: float) -> float:
         """An upper estimate of the fastest closed-loop rate (1/s) at the equilibrium, given
         ``m = lambda_min(M)`` over the agents and ``L1 = lambda_max`` of the unweighted
@@ -287,6 +311,9 @@ class Controller(eqx.Module):
         parts = []
         for k in self.node_gains + self.edge_gains + self.setpoints:
             x = getattr(self, k)
+            if getattr(x, "inertia_scaled", False):
+                parts.append(f"{k}={x!r}")
+                continue
             parts.append(f"{k}={float(x):g}" if is_concrete(x) and x.size == 1 else f"{k}=<{tuple(x.shape)}>")
         return f"{type(self).__name__}({', '.join(parts)})"
 
@@ -295,6 +322,11 @@ class Controller(eqx.Module):
 
 
 # ---------------------------------------------------------------------- gains
+def _gain_value(x):
+    """A gain's array: ``k`` of an inertia-scaled gain, else ``x``."""
+    return x.k if getattr(x, "inertia_scaled", False) else x
+
+
 def check_gain_shape(x: jax.Array, name: str, count: int, n: int, what: str, matrix: bool) -> None:
     """A gain is a scalar, ``(count,)``, ``(count, n)`` or (matrix gains) ``(count, n, n)``, one
     symmetric positive definite matrix per agent (edge), or ``(1, n, n)``, one matrix shared by

@@ -29,7 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .base import gain_max, node, node_quadratic, passive_power, register, weighted_square
+from .base import gain_max, node, passive_power, register, weighted_square
+from .inertia_scaled import damping_power
 from .backstepping_sync import BacksteppingSync
 from .slotine_li_sync import SlotineLiSync
 
@@ -86,7 +87,7 @@ class PassiveOutputSync(SlotineLiSync):
 
     def storage_rate(self, net, t, q, v, zeta):
         _, Aqt, vr, s, _ = self._errors(net, t, q, v)
-        rate = -node_quadratic(self.K, s) - (s * self.alpha(s)).reshape(-1, q.shape[-1]).sum(0)
+        rate = -damping_power(net, self.K, q, s) - (s * self.alpha(s)).reshape(-1, q.shape[-1]).sum(0)
         rate = rate + passive_power(net, q, v, vr, s)
         return rate - weighted_square(1.0, Aqt) if self.backstepping else rate
 

@@ -41,17 +41,15 @@ from .base import (
     apply_node,
     concrete_edge,
     concrete_node,
-    damped_gain_min,
     edge,
     gain_max,
     kinetic_form,
-    min_over_agents,
     node_matrices,
-    node_quadratic,
     passive_power,
     reference_terms,
     register,
 )
+from .inertia_scaled import damp, damping_cap, damping_power, damping_rate_max, damping_rates, equilibrium_spectrum, is_inertia_scaled
 
 
 @register
@@ -61,7 +59,9 @@ class SlotineLiSync(Controller):
     Args:
         Pi: tracking gain ``Pi`` (1/s): scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)`` (SPD per agent).
         Delta: synchronization weights ``Delta`` (1/s): scalar, ``(E,)``, ``(E, n)`` or ``(E, n, n)`` (SPD per edge).
-        K: damping gain ``K``: scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``.
+        K: damping gain ``K``: scalar, ``(N,)``, ``(N, n)`` or ``(N, n, n)``, or
+            ``netpbc.gains.InertiaScaled(k)``, ``K(q) = k M(q)`` (``S_s' = -2 k S_s``: docs/THEORY.md,
+            "Inertia-scaled gains").
     """
 
     Pi: jax.Array
@@ -73,6 +73,7 @@ class SlotineLiSync(Controller):
     node_gains = ("Pi", "K")
     edge_gains = ("Delta",)
     matrix_gains = ("Pi", "K", "Delta")
+    inertia_gains = ("K",)
     reference_gains = {"Pi": 3.5, "Delta": 1.0, "K": 12.0}
     # any graph with A = Pi + B Delta B^T > 0 (Pi > 0 suffices): q~ -> 0 on every component
     needs_connected = False
@@ -105,7 +106,8 @@ class SlotineLiSync(Controller):
 
     def computed_torque(self, net, t, q, v, zeta):
         _, _, vr, s, vr_dot = self._errors(net, t, q, v)
-        return vr_dot, vr, -apply_node(self.K, s), None
+        a_r, f = damp(net, self.K, q, s, vr_dot, jnp.zeros_like(s))
+        return a_r, vr, f, None
 
     def is_affine(self) -> bool:
         return True
@@ -116,10 +118,13 @@ class SlotineLiSync(Controller):
 
     def storage_rate(self, net, t, q, v, zeta):
         _, _, vr, s, _ = self._errors(net, t, q, v)
-        return -node_quadratic(self.K, s) + passive_power(net, q, v, vr, s)
+        return -damping_power(net, self.K, q, s) + passive_power(net, q, v, vr, s)
 
     def cascade_weight(self) -> jax.Array:
-        """``c = 1 / min_i lmin(K_i)`` of the cascade storage (twice the smallest valid weight)."""
+        """``c = 1 / min_i lmin(K_i)`` of the cascade storage (twice the smallest valid weight);
+        ``1 / min k`` for an inertia-scaled ``K = k M`` (a weight that depends on ``k``)."""
+        if is_inertia_scaled(self.K):
+            return 1.0 / self.K.k.min()
         kmin = jnp.linalg.eigvalsh(self.K)[..., 0].min() if self.K.ndim == 3 else self.K.min()
         return 1.0 / kmin
 
@@ -134,17 +139,19 @@ class SlotineLiSync(Controller):
         return sync_spectrum(net.graph, self.Pi, self.Delta, net.dim)
 
     def block_rates(self, net, lam_bar):
-        return {"beta_paper": np.full(lam_bar.shape[:1], np.nan),
-                "beta_tight": min_over_agents(damped_gain_min(net, self.K), lam_bar)}
+        return {"beta_paper": np.full(lam_bar.shape[:1], np.nan), "beta_tight": damping_rates(net, self.K, lam_bar)}
+
+    def equilibrium_spectrum(self, net):
+        return equilibrium_spectrum(net, self.K, sync_matrix(net.graph, self.Pi, self.Delta, net.dim), coupled=False)
 
     def fastest_rate(self, net, m, L1):
         d = gain_max(self.Delta) * L1 if net.num_edges else 0.0
-        return gain_max(self.Pi) + d + gain_max(self.K) / m
+        return gain_max(self.Pi) + d + damping_rate_max(self.K, m)
 
     def gain_caps(self, net, r, m, L1):
         if net.num_edges == 0:
-            return {"Pi": r / 2, "Delta": np.inf, "K": r * m / 2}
-        return {"Pi": r / 4, "Delta": r / (4 * L1), "K": r * m / 2}
+            return {"Pi": r / 2, "Delta": np.inf, "K": damping_cap(self.K, r, m)}
+        return {"Pi": r / 4, "Delta": r / (4 * L1), "K": damping_cap(self.K, r, m)}
 
 
 _SPECTRUM_CHECK_MAX = 20_000  # above: A > 0 from Pi > 0 (checked on the gains), no eigenvalue solve
@@ -194,14 +201,7 @@ def sync_spectrum(graph, Pi, Delta, n: int) -> tuple[float, float]:
     N, E = graph.num_agents, graph.num_edges
     t, h = np.asarray(graph.tail), np.asarray(graph.head)
     if np.ndim(Pi) == 3 or np.ndim(Delta) == 3:  # matrix gains couple the dofs: one dense (N n) x (N n) matrix
-        A = np.zeros((N, n, N, n))
-        A[np.arange(N), :, np.arange(N), :] = node_matrices(Pi, N, n)
-        D = node_matrices(Delta, E, n) if E else np.zeros((0, n, n))
-        for k in range(E):
-            Dk = D[k]
-            for a, b, sgn in ((t[k], t[k], 1), (h[k], h[k], 1), (t[k], h[k], -1), (h[k], t[k], -1)):
-                A[a, :, b, :] += sgn * Dk
-        ev = np.linalg.eigvalsh(A.reshape(N * n, N * n))
+        ev = np.linalg.eigvalsh(sync_matrix(graph, Pi, Delta, n))
         return float(ev[0]), float(ev[-1])
     D = concrete_edge(Delta, E, n) if E else np.zeros((0, n))
     P = concrete_node(Pi, N, n)
@@ -218,3 +218,16 @@ def sync_spectrum(graph, Pi, Delta, n: int) -> tuple[float, float]:
             hi = max(hi, float(spla.eigsh(A, k=1, which="LA", return_eigenvectors=False)[0]))
             lo = min(lo, float(spla.eigsh(A, k=1, sigma=0, which="LM", return_eigenvectors=False)[0]))
     return float(lo), float(hi)
+
+
+def sync_matrix(graph, Pi, Delta, n: int) -> np.ndarray:
+    """``A (x) I = blockdiag(Pi_i) + B Delta B^T`` as one dense ``(N n, N n)`` numpy matrix (concrete gains)."""
+    N, E = graph.num_agents, graph.num_edges
+    t, h = np.asarray(graph.tail), np.asarray(graph.head)
+    A = np.zeros((N, n, N, n))
+    A[np.arange(N), :, np.arange(N), :] = node_matrices(Pi, N, n)
+    D = node_matrices(Delta, E, n) if E else np.zeros((0, n, n))
+    for k in range(E):
+        for a, b, sgn in ((t[k], t[k], 1), (h[k], h[k], 1), (t[k], h[k], -1), (h[k], t[k], -1)):
+            A[a, :, b, :] += sgn * D[k]
+    return A.reshape(N * n, N * n)
