@@ -120,6 +120,8 @@ class _Ctx:
 
     def check_type(self, table: str, key: str, value: Any, kind: Any) -> None:
         want, test = _TYPE_TESTS.get(kind, (str(kind), lambda v: True))
+        if kind == NUMS and isinstance(value, dict) and not test(value):
+            want = "a gain form { inertia_scaled = k } (K = k M(q), k a number or a list)"
         if not test(value):
             raise self.fail(table, key, f"expected {want}, got {value!r}")
 
@@ -138,8 +140,7 @@ def _is_gain_form(x: Any) -> bool:
 
 
 _TYPE_TESTS = {
-    NUMS: ("a number, a (nested) list of numbers or a gain form { inertia_scaled = k } (K = k M(q))",
-           lambda v: _is_numeric(v) or _is_gain_form(v)),
+    NUMS: ("a number or a (nested) list of numbers", lambda v: _is_numeric(v) or _is_gain_form(v)),
     int: ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)),
     NUM: ("a number", lambda v: isinstance(v, NUM) and not isinstance(v, bool)),
     str: ("a string", lambda v: isinstance(v, str)),

@@ -127,29 +127,25 @@ def test_suggest_hits_the_target_rate_of_the_jacobian(law):
     assert s.dt_max > 1e-3 and s.gains["k"] > 0
 
 
-def test_grad_in_k_matches_central_differences_and_tune_moves_k():
-    """d/dk of a rollout loss (Cor. 1, InertiaScaled(k), RK4) against central differences; tune's
-    default bounds on k come from the rate k (not K / lambda_min(M))."""
+def test_tuning_gradient_in_k_matches_central_differences_and_tune_moves_k():
+    """tuning.cost_and_grad (what tune steps with) w.r.t. log k of an inertia-scaled K against central
+    differences of tuning.cost; the default bounds cap k by the rate k (margin / (2 dt)), not by
+    K / lambda_min(M); tune keeps the form."""
+    import tuning
+    from tuning import bounds
+
     graph = npc.Graph.ring(N)
     q0, v0 = _states(2, 1)
     base = npc.Network(graph, ARM, npc.controllers.SlotineLiSync(K=InertiaScaled(3.0)), 0.2)
-
-    def loss(k):
-        net = base.replace(K=k)
-        tr = npc.simulate(net, q0[0], v0[0], dt=1e-2, num_steps=30, save_every=30, check_dt="off")
-        return jnp.sum(tr.v[-1] ** 2) + jnp.sum(tr.q[-1] ** 2)
-
-    g = jax.grad(loss)(jnp.asarray(3.0))
+    kw = dict(params=("K",), t_final=0.2, dt=1e-2, tau0=1.0)
+    J, g = tuning.cost_and_grad(base, q0, v0, **kw)
     h = 1e-5
-    fd = (loss(3.0 + h) - loss(3.0 - h)) / (2 * h)
-    np.testing.assert_allclose(float(g), float(fd), rtol=1e-6)
-    from tuning import bounds
-
+    Jp, Jm = (tuning.cost(base.replace(K=3.0 * np.exp(e)), q0, v0, t_final=0.2, dt=1e-2, tau0=1.0) for e in (h, -h))
+    np.testing.assert_allclose(float(g["K"]), (Jp - Jm) / (2 * h), rtol=1e-6)
+    assert np.isfinite(J)
     caps = bounds.default_upper(base, 1e-3)
     assert caps["K"] == pytest.approx(0.5 / 1e-3 / 2)  # margin / dt / 2: the rate k, no mass
-    import tuning
-
-    res = tuning.tune(base, q0, v0, t_final=0.3, dt=1e-2, steps=2, progress=False)
+    res = tuning.tune(base, q0, v0, steps=2, progress=False, **{k: v for k, v in kw.items() if k != "tau0"})
     assert np.all(np.isfinite(np.asarray(res.gains["K"])))
     assert getattr(res.network.controller.K, "inertia_scaled", False)
 

@@ -33,6 +33,12 @@ own file; ``max`` of a matrix gain is its largest eigenvalue); the built-in ones
     PassiveOutputSync  rho = Cor. 1's + max Gamma / m (the slope of Gamma tanh at 0)
                        Pi <= margin / (4 dt), Delta <= margin / (4 dt L1), K, Gamma <= margin m / (4 dt)
 
+With an inertia-scaled damping gain ``K = netpbc.gains.InertiaScaled(k)`` (Cor. 1, Prop. 2, the
+fifth law) the tuned value is ``k`` and its share of ``rho`` is ``max k``, not ``max K / m`` (the
+``s`` block's eigenvalues are ``-k``: docs/THEORY.md, "Inertia-scaled gains"), so its cap is
+``k <= margin / (2 dt)`` (``/ (4 dt)`` for the fifth law): at ``dt = 1e-3`` that is 250 1/s, where a
+constant ``K`` on a 7-joint arm is capped near ``0.5 lambda_min(M) / (2 dt)``, below 1.
+
 (the block eigenvalues: ``-Pi``, ``-K/m``, ``-K_zeta`` for Prop. 1; ``-A`` and ``-K/m`` for
 Cor. 1; the roots of ``lambda^2 + (a + k) lambda + a k + a/m`` per eigenvalue ``a`` of ``A``
 for Prop. 2, bounded by ``a + k/m``; a damped spring for Arcak.) Each gain's term is at most its
