@@ -23,7 +23,11 @@ What a law implements (``t`` scalar, ``q, v: (N, n, B)``, ``zeta: (E, n, B)`` or
 ``equilibrium_edge_state``      the edge state of the equilibrium the certificate is about
 ``reference_gains``             tuning's reference value of every tunable gain
 ``fastest_rate``/``gain_caps``  the step-size rule of :mod:`tuning.bounds`
+``equilibrium_spectrum``        the linearization's eigenvalues in closed form, or None (``check_dt``)
 ==============================  ===========================================================
+
+A law's damping gain of ``s`` listed in ``inertia_gains`` also takes ``netpbc.gains.InertiaScaled(k)``,
+``K(q) = k M(q)``; the law applies it with :mod:`netpbc.controllers.inertia_scaled`'s helpers.
 
 Passive forces ``f_p(q, v)`` of the model (joint damping and springs, :meth:`Model.passive`)
 are compensated in the reference terms: the torque holds ``-f_p(q, w)`` with ``w`` the law's
