@@ -23,7 +23,7 @@ from netpbc.stability import _equilibrium, closed_loop_eigenvalues, max_stable_d
 
 ARM = npc.models.TwoLinkArm()
 N, n = 3, 2
-LAWS = [npc.controllers.SlotineLiSync, npc.controllers.BacksteppingSync]
+LAWS = [npc.controllers.SlotineLiSync, npc.controllers.BacksteppingSync, npc.controllers.PassiveOutputSync]
 
 
 def _states(seed=0, B=3):
