@@ -89,7 +89,8 @@ def _paper(args) -> str:
     from .plotting import parse_dofs
 
     res = run_paper(args.scenario, out=args.out, pdf=args.pdf, tune=not args.no_tune, tune_steps=args.tune_steps,
-                    quiet=args.quiet, seed=args.seed, sample=args.sample, dofs=parse_dofs(args.dofs))
+                    quiet=args.quiet, seed=args.seed, sample=args.sample, dofs=parse_dofs(args.dofs),
+                    torque_limit=args.torque_limit)
     ok = all(r.certificate.all_hold for r in res["results"].values())
     return f"paper: {len(res['results'])} laws simulated, certificates {'hold' if ok else 'FAIL'}; wrote {len(res['files'])} files to {args.out}"
 
@@ -171,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None, help="scenario file (default: examples/paper_section5.toml)")
     p.add_argument("--no-tune", action="store_true", help="skip the closing tuning run")
     p.add_argument("--tune-steps", type=positive_int, default=30, help="optimiser steps of the closing tuning run (default 30)")
+    p.add_argument("--torque-limit", type=positive_float, default=None, metavar="TAU",
+                   help="torque limit of the closing tuning run, N m or N (default: 1.5x the paper gains' peak torque)")
     add_common(p, out_default="netpbc-paper")
     add_figure_options(p)
     p.set_defaults(func=_paper)

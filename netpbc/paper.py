@@ -95,7 +95,7 @@ DEFAULT_OUT = "netpbc-paper"  #: ``netpbc paper``'s output folder (relative to t
 
 def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT, pdf: bool = False,
               tune: bool = True, tune_steps: int = 30, quiet: bool = False, seed: int | None = None,
-              sample: int = 0, dofs=None) -> dict[str, Any]:
+              sample: int = 0, dofs=None, torque_limit=None) -> dict[str, Any]:
     """Run the paper's example: simulate, certify, plot, and (optionally) tune.
 
     Args:
@@ -109,6 +109,8 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT,
         seed: overrides the scenario's initial-condition seed.
         sample: the sample the figures draw (when the scenario samples several).
         dofs: the dofs ``positions.png`` and ``torques.png`` draw (0-based indices; default: every dof).
+        torque_limit: the tuning run's torque limit (N m or N; default 1.5x the starting peak torque,
+            :data:`tuning.paper.PAPER_TORQUE_RATIO`).
 
     Returns:
         ``{"results": {law: LawResult}, "table": str, "files": [paths], "tuning": result or None}``.
@@ -134,13 +136,13 @@ def run_paper(scenario: str | Path | None = None, out: str | Path = DEFAULT_OUT,
         print("wrote " + ", ".join(str(f) for f in files))
     tuned = None
     if tune:
-        tuned = _tune_line(sc, out, tune_steps, quiet, pdf)
+        tuned = _tune_line(sc, out, tune_steps, quiet, pdf, torque_limit)
         if tuned is not None:
             files += tuned.get("files", [])
     return {"results": results, "table": text, "files": files, "tuning": tuned}
 
 
-def _tune_line(sc: Scenario, out: Path, steps: int, quiet: bool, pdf: bool):
+def _tune_line(sc: Scenario, out: Path, steps: int, quiet: bool, pdf: bool, torque_limit=None):
     """A short tuning run of the scenario's Prop. 1 law (or the first law) with a before/after line."""
     try:
         from tuning.paper import paper_tuning_line
@@ -148,4 +150,4 @@ def _tune_line(sc: Scenario, out: Path, steps: int, quiet: bool, pdf: bool):
         if not quiet:
             print("tuning: the tuning package is not available; skipped.")
         return None
-    return paper_tuning_line(sc, out=out, steps=steps, quiet=quiet, pdf=pdf)
+    return paper_tuning_line(sc, out=out, steps=steps, quiet=quiet, pdf=pdf, torque_limit=torque_limit)

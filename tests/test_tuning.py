@@ -135,13 +135,14 @@ def test_paper_example_artificial_spring_improves_on_heldout_and_certifies(tmp_p
     for k in ("Pi", "K"):
         lo, hi = (float(b) for b in res.bounds[k])
         assert 2 * lo < float(res.gains[k]) < hi / 1.1, (k, res.gains[k], lo, hi)  # inside the box, not on it
-        assert abs(float(g[k])) < 0.05 * abs(float(g0[k])), (k, g[k], g0[k])  # stationary (20 steps)
+        # stationary (20 steps; the paper's gains start near this default weight's optimum, issue 26)
+        assert abs(float(g[k])) < 0.25 * abs(float(g0[k])), (k, g[k], g0[k])
         Jp, Jm = (tuning.cost_and_grad(res.network.replace(**{k: res.gains[k] * math.exp(s * h)}), QP, VP,
                                        params=("Pi", "K"), tau0=res.tau0, **PAPER_SHAPE)[0] for s in (1, -1))
         curv = (Jp + Jm - 2 * J) / h**2  # d2J / dlog g^2 > 0: a minimum, not a flat direction
         print(f"{k}: dJ/dlog g {float(g[k]):.2e} (start {float(g0[k]):.2e}), d2J/dlog g2 {curv:.3e}, Newton step {float(g[k]) / curv:.2e}")
         assert curv > 0 and abs(float(g[k]) / curv) < 0.05, (k, curv, g[k])
-    assert res.heldout_ratio < 0.8, out["line"]
+    assert res.heldout_ratio < 1.0 and res.torque_ratio <= 1.5, out["line"]  # the default weight: no 5x torque peak
     assert out["certificate"].all_hold and "certificate holds (64/64)" in out["line"]
     assert res.refinement_ok
     assert (tmp_path / "tuning.png").stat().st_size > 10_000
@@ -156,7 +157,8 @@ def test_paper_example_backstepping_via_cli(tmp_path, capsys):
     from netpbc.cli import main
 
     argv = ["tune", str(PAPER), "--law", "backstepping_sync", "--steps", "20", "--out", str(tmp_path),
-            "--quiet", "--t-final", str(PAPER_SHAPE["t_final"]), "--dt", str(PAPER_SHAPE["dt"]), "--optimizer", "lbfgs"]
+            "--quiet", "--t-final", str(PAPER_SHAPE["t_final"]), "--dt", str(PAPER_SHAPE["dt"]), "--optimizer", "lbfgs",
+            "--effort-weight", "1e-3"]  # the weight before issue 26's default: a decay worth 20 % to tune for
     assert main(argv) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     print("\nbackstepping_sync:", line)
@@ -245,7 +247,7 @@ def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
     same 8 steps to 0.5%: both near the interior minimum), every iterate inside its box, and an
     interrupted run resumes bit-identically."""
     net = SC.network("artificial_spring")
-    kw = paper(steps=8, rollout=Rollout(refine=False), optimizer="lbfgs")
+    kw = paper(steps=8, rollout=Rollout(refine=False), optimizer="lbfgs", effort_weight=1e-3)  # (issue 26's old default)
     ref = tune(net, QP, VP, **kw)
     rprop = tune(net, QP, VP, **dict(kw, optimizer=None))
     assert ref.final_cost < 0.7 * ref.initial_cost, (ref.initial_cost, ref.final_cost)

@@ -34,6 +34,7 @@ NO_REFINE = tuning.Rollout(refine=False)
 Q0, V0 = SC.initial_state(num=4, seed=11)
 QH, VH = SC.initial_state(num=4, seed=1011)
 QD = 0.36
+OLD_WEIGHT = 1e-3  # the effort weight these tests were written for (tune's default before issue 26)
 LAW_NAMES = ["arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync", "passive_output_sync"]
 
 
@@ -53,7 +54,8 @@ def tuned():
             net = network(law)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", tuning.IntegrationAccuracyWarning)
-                res = tuning.tune(net, Q0, V0, **SHAPE, steps=20, progress=False, rollout=NO_REFINE, heldout=(QH, VH))
+                res = tuning.tune(net, Q0, V0, **SHAPE, steps=20, progress=False, rollout=NO_REFINE, heldout=(QH, VH),
+                                  effort_weight=OLD_WEIGHT)
             cache[law] = (net, res)
         return cache[law]
 
@@ -302,7 +304,8 @@ def test_per_agent_gains_do_not_collapse_in_the_reference_metric():
     tracks the held-out initial conditions over 5T at least as well as under the file's gains."""
     base = network("slotine_li_sync").replace(model=PointMass(mass=jnp.asarray([0.5, 0.8, 1.0, 1.3, 1.7, 2.2]), dim=1))
     net = base.replace(**{k: np.full(6, float(base.controller.gains[k])) for k in ("Pi", "K", "Delta")})
-    kw = dict(SHAPE, steps=20, optimizer="lbfgs", progress=False, rollout=NO_REFINE, heldout=(QH, VH))
+    kw = dict(SHAPE, steps=20, optimizer="lbfgs", progress=False, rollout=NO_REFINE, heldout=(QH, VH),
+              effort_weight=OLD_WEIGHT)
     shrink = {}
     for objective in ("storage", "storage_own"):
         with warnings.catch_warnings(record=True) as caught:

@@ -9,15 +9,17 @@ paper's theorems true, so the tuned network is certified by construction (``netp
 checks it on trajectories).
 
     >>> from tuning import tune, cost, load
-    >>> J = cost(net, q0, v0, t_final=5.0, dt=1e-3, objective="storage", effort_weight=1e-3)
+    >>> J = cost(net, q0, v0, t_final=5.0, dt=1e-3, objective="storage", effort_weight=0.02)
     >>> result = tune(net, q0, v0, params=("Pi", "K"), t_final=5.0, dt=1e-3, steps=200)
     >>> result = tune(net, q0, v0, steps=200, optimizer=Optimizer("lbfgs"), multistart=Multistart(8),
     ...               warmup=Warmup(horizon=1.0, steps=20), rollout=Rollout(refine=False))
+    >>> result = tune(net, q0, v0, steps=200, torque_limit=50.0)    # or TorqueLimit(50.0, mode="saturate")
     >>> result.network, result.gains, result.history, result.initial_cost, result.final_cost
+    >>> result.peak_torque, result.torque_limit_holds, result.torque   # peak / RMS torque before -> after
     >>> result.save("tuned.npz", scenario=sc); load("tuned.npz")   # or load(path, net=net)
 
 The options beyond the problem come as small frozen objects (:mod:`tuning.options`: ``Optimizer``,
-``Bounds``, ``Checkpoint``, ``Rollout``, ``Robust``, ``Multistart``, ``Warmup``), validated when built.
+``Bounds``, ``Checkpoint``, ``Rollout``, ``Robust``, ``Multistart``, ``Warmup``, ``TorqueLimit``), validated when built.
 See docs/TUNING.md for the objective formulas, the torque normaliser, the bounds rule and the
 checkpoint format. tuning never changes JAX's global configuration.
 """
@@ -30,9 +32,9 @@ _EXPORTS = {
     "bounds": ("default_upper", "fastest_rate_estimate", "resolve_bounds"),
     "compiled": ("cost_and_grad", "default_optimizer", "trace_count"),
     "loop": ("tune",),
-    "objectives": ("OBJECTIVES", "Evaluation", "cost", "effort_scale", "evaluate", "reference_gains"),
+    "objectives": ("DEFAULT_EFFORT_WEIGHT", "OBJECTIVES", "Evaluation", "cost", "effort_scale", "evaluate", "reference_gains"),
     "optim": ("irprop_minus",),
-    "options": ("Bounds", "Checkpoint", "Multistart", "Optimizer", "Robust", "Rollout", "Warmup"),
+    "options": ("Bounds", "Checkpoint", "Multistart", "Optimizer", "Robust", "Rollout", "TorqueLimit", "Warmup"),
     "result": ("BoundWarning", "History", "IntegrationAccuracyWarning", "TuneResult", "load"),
     "robust": ("RISKS", "replace_model", "sample_models"),
 }
@@ -63,7 +65,9 @@ __all__ = [
     "Optimizer",
     "Robust",
     "Rollout",
+    "TorqueLimit",
     "Warmup",
+    "DEFAULT_EFFORT_WEIGHT",
     "OBJECTIVES",
     "RISKS",
     "Evaluation",

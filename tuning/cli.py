@@ -28,11 +28,15 @@ def register(subparsers, add_common) -> None:
     p.add_argument("--checkpoint", default=None, metavar="PATH", help="checkpoint file: resumed when it exists (relative to --out)")
     p.add_argument("--objective", choices=("storage", "tracking", "storage_own"), default=None,
                    help="cost (default storage: S/S(0) weighed by the reference gains; storage_own: by the tuned ones)")
-    p.add_argument("--effort-weight", type=nonnegative_float, default=None, help="weight of the normalised torque effort (default 1e-3)")
+    p.add_argument("--effort-weight", type=nonnegative_float, default=None, help="weight of the normalised torque effort (default 0.02)")
     p.add_argument("--t-final", type=positive_float, default=None, help="horizon of the tuning rollouts in s (default 2.0)")
     p.add_argument("--dt", type=positive_float, default=None, help="RK4 step of the tuning rollouts in s (default 2e-3)")
     p.add_argument("--batch", type=positive_int, default=None, help="training initial conditions (default 64)")
     p.add_argument("--heldout", type=positive_int, default=None, help="held-out initial conditions (default 64)")
+    p.add_argument("--torque-limit", type=positive_float, default=None, metavar="TAU",
+                   help="tune under this torque limit |tau| <= TAU, N m or N (a penalty in the cost; default: none)")
+    p.add_argument("--torque-ratio", type=positive_float, default=None, metavar="R",
+                   help="tune under a torque limit of R times the starting gains' peak torque (default: none)")
     p.add_argument("--lr", type=positive_float, default=None, help="initial step of the default optimiser (iRprop-), in log-gain (default 0.2)")
     p.add_argument("--optimizer", choices=("irprop", "lbfgs"), default=None, help="optimiser (default irprop; lbfgs: fewer rollouts on many gains)")
     p.add_argument("--starts", type=positive_int, default=None, help="evaluate a start design of this many gain sets first (default 1: none)")
@@ -55,7 +59,7 @@ def _tune(args: argparse.Namespace) -> str:
         checkpoint=args.checkpoint, objective=args.objective, effort_weight=args.effort_weight, t_final=args.t_final,
         dt=args.dt, batch=args.batch, heldout=args.heldout, learning_rate=args.lr, seed=args.seed,
         optimizer=args.optimizer, starts=args.starts, warmup_horizon=args.warmup_horizon, warmup_steps=args.warmup_steps,
-        warmup_batch=args.warmup_batch,
+        warmup_batch=args.warmup_batch, torque_limit=args.torque_limit, torque_ratio=args.torque_ratio,
     )
     if not args.quiet:
         print(res["result"].message)

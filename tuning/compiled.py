@@ -19,6 +19,7 @@ from netpbc._checks import float_dtype
 from netpbc.network import Network
 from . import robust as _robust
 from .objectives import (
+    DEFAULT_EFFORT_WEIGHT,
     _effort_scale,
     check_effort_weight,
     check_objective,
@@ -28,6 +29,8 @@ from .objectives import (
     reference_network,
     rollout_terms,
     combine,
+    torque_penalty,
+    torque_stats,
 )
 from .optim import irprop_minus, lbfgs
 from .options import GRAD_MODES, OPTIMIZERS, robust_args
@@ -64,34 +67,45 @@ def use_forward(grad_mode: str, gains: dict) -> bool:
     return sum(int(np.size(v)) for v in gains.values()) <= FORWARD_MAX_PARAMS
 
 
-def _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk):
-    """``J(gains) -> (cost, (effort, S0, status, J_d))``: what :func:`_value_and_grad` differentiates."""
+def _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk,
+             torque=None):
+    """``J(gains) -> (cost, (effort, S0, status, J_d, (peak, ms)))``: what :func:`_value_and_grad` differentiates.
+
+    ``torque``: None, or ``{"threshold": (N, n), "weight": scalar}``: the cost adds
+    ``weight * mean_b`` :func:`~tuning.objectives.torque_penalty` (``TorqueLimit(mode="penalty")``).
+    ``(peak, ms)``: :func:`~tuning.objectives.torque_stats` of the rollout (``(N, n)`` each; with draws,
+    a leading draw axis).
+    """
     def one(g, nw):
-        obj, eff, S0, status = rollout_terms(nw.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
-        return combine(obj, eff, tau0, effort_weight), (eff, S0, status)
+        obj, eff, S0, status, traj = rollout_terms(nw.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
+        val = combine(obj, eff, tau0, effort_weight)
+        if torque is not None:
+            val = val + torque["weight"] * jnp.sum(torque_penalty(traj.tau, traj.t, torque["threshold"]))
+        return val, (eff, S0, status, torque_stats(traj.tau, traj.t))
 
     def J(g):
         if draws is None:
-            val, (eff, S0, status) = one(g, net)
-            return val, (eff, S0, status, val[None])
-        Jd, (eff, S0, status) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
-        return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd)
+            val, (eff, S0, status, stats) = one(g, net)
+            return val, (eff, S0, status, val[None], stats)
+        Jd, (eff, S0, status, stats) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
+        return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd, stats)
 
     return J
 
 
 @partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk"))
 def _design_costs(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
-                  draws=None, apply_draw=None, k_risk=None):
+                  draws=None, apply_draw=None, k_risk=None, torque=None):
     """``(S,)`` costs of ``S`` gain sets ``{name: (S, *shape)}``: one program, vmapped over the sets (no gradient)."""
-    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk)
+    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk,
+                 torque)
     return jax.vmap(lambda g: J(g)[0])(gains)
 
 
 @partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward"))
 def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
-                    draws=None, apply_draw=None, k_risk=None, forward=False):
-    """``(J, dJ/dgains, (effort, S0, status, J_d))`` for gains ``{name: array}``; everything but sizes traced.
+                    draws=None, apply_draw=None, k_risk=None, forward=False, torque=None):
+    """``(J, dJ/dgains, (effort, S0, status, J_d, (peak, ms)))`` for gains ``{name: array}``; everything but sizes traced.
 
     ``forward``: the gradient by forward mode (``jax.jacfwd``: every scalar gain's tangent in one
     batched JVP of the rollout) instead of reverse mode; the same numbers to round-off.
@@ -99,9 +113,11 @@ def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_step
     With ``draws`` (a PyTree with a leading draw axis D) the cost is the risk measure
     (:func:`tuning.robust.risk_measure`, the mean of the ``k_risk`` largest) of the per-draw costs
     ``J_d``, all draws vmapped in this one program; the aux values then carry the draw axis first.
+    ``torque``: the torque-limit penalty's ``{"threshold", "weight"}`` (:func:`_cost_fn`) or None.
     """
     _TRACES["value_and_grad"] += 1
-    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk)
+    J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk,
+                 torque)
     if forward:
         def J_and_aux(g):  # jacfwd's aux must also carry the value, which jacfwd does not return
             val, aux = J(g)
@@ -193,7 +209,7 @@ def _check_problem(net, params, objective, effort_weight, t_final, dt, save_ever
 
 
 def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None = None, t_final: float = 5.0,
-                  dt: float = 1e-3, objective: str | Callable = "storage", effort_weight: float = 1e-3, *,
+                  dt: float = 1e-3, objective: str | Callable = "storage", effort_weight: float = DEFAULT_EFFORT_WEIGHT, *,
                   tau0: Any = None, zeta0: Any = None, save_every: int = 1, draws: Any = None, risk: str = "mean",
                   alpha: float = 0.2, apply_draw: Callable | None = None,
                   grad_mode: str = "auto") -> tuple[float, dict[str, np.ndarray]]:

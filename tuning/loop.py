@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -39,8 +40,9 @@ from .compiled import _check_problem, _design_costs, _proposer, _value_and_grad,
     use_forward
 from .multistart import choose_start
 from .objectives import check_initial_storage, digest, flatten_batch
-from .options import (Bounds, Checkpoint, Multistart, Optimizer, Robust, Rollout, Warmup, as_bounds, as_checkpoint,
-                      as_optimizer, check_kind)
+from .objectives import DEFAULT_EFFORT_WEIGHT
+from .options import (Bounds, Checkpoint, Multistart, Optimizer, Robust, Rollout, TorqueLimit, Warmup, as_bounds,
+                      as_checkpoint, as_optimizer, as_torque_limit, check_kind)
 from .report import finish
 from .result import TuneResult, check_minimiser
 from .resume import State, raw_key, resume, write_checkpoint
@@ -87,7 +89,7 @@ def tune(
     t_final: float = 5.0,
     dt: float = 1e-3,
     objective: str | Callable = "storage",
-    effort_weight: float = 1e-3,
+    effort_weight: float = DEFAULT_EFFORT_WEIGHT,
     steps: int = 200,
     optimizer: Optimizer | Any = None,
     bounds: Bounds | Any = None,
@@ -99,6 +101,7 @@ def tune(
     robust: Robust | None = None,
     multistart: Multistart | None = None,
     warmup: Warmup | None = None,
+    torque_limit: TorqueLimit | Any = None,
 ) -> TuneResult:
     """Tune the law's gains by gradient descent on :func:`tuning.cost`, positive and bounded at every step.
 
@@ -129,6 +132,11 @@ def tune(
             starts from its cheapest point (``result.starts``). None: start at the network's gains.
         warmup: a :class:`~tuning.Warmup`: first tune on a shorter horizon (and batch), then from
             its best gains on ``t_final`` (``result.warmup``; a ``multistart`` runs in the warm-up).
+        torque_limit: a :class:`~tuning.TorqueLimit` or its limit alone (N m or N: a scalar, ``(n,)``
+            per dof or ``(N, n)`` per agent and dof): by default a smooth penalty on the torque above
+            ``(1 - margin) * limit`` in the cost (``TorqueLimit(mode="saturate")``: a
+            :class:`~netpbc.effects.Saturation` in the loop instead). ``result.torque`` says whether
+            the tuned peak holds the limit on the training and held-out sets. None: no limit.
 
     Returns:
         A :class:`TuneResult`.
@@ -140,6 +148,7 @@ def tune(
     """
     # ------------------------------------------------------------ validate (before tracing)
     opt, bnd, ckpt = as_optimizer(optimizer), as_bounds(bounds), as_checkpoint(checkpoint)
+    tlim = as_torque_limit(torque_limit)
     ro = check_kind("rollout", rollout, Rollout) or Rollout()
     check_kind("robust", robust, Robust)
     ms = check_kind("multistart", multistart, Multistart)
@@ -147,6 +156,11 @@ def tune(
     starts = 1 if ms is None else int(ms.starts)
     params, objective, w, num_steps, save_every = _check_problem(net, params, objective, effort_weight, t_final, dt,
                                                                  ro.save_every)
+    limit = None if tlim is None else tlim.resolve(net.num_agents, net.dim)  # (N, n), before any rollout
+    if tlim is not None and tlim.saturated:  # the limit in the loop: every rollout (and the result) is clipped
+        from netpbc.effects import Saturation
+
+        net = net.replace(effects=tuple(net.effects) + (Saturation(limit=limit),))
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
         raise ValueError(f"steps must be an integer >= 0, got {steps!r}.")
     q0, v0, zeta0 = flatten_batch(net, q0, v0, ro.zeta0)
@@ -193,11 +207,20 @@ def tune(
     tau0_val = float(ro.tau0) if ro.tau0 is not None else reference_tau0(
         net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, fwd_mode)
     tau0_arr = jnp.asarray(tau0_val, dtype)
+    torque = None if tlim is None or not tlim.penalised else {
+        "threshold": jnp.full((net.num_agents, net.dim), jnp.inf, dtype), "weight": jnp.asarray(tlim.weight, dtype)}
 
     def vg(gains, qa=q0, va=v0, za=zeta0, robust=rob):
         return _value_and_grad({k: jnp.asarray(v, dtype) for k, v in gains.items()}, net, qa, va, za, dt_arr,
                                tau0_arr, w_arr, num_steps=num_steps, save_every=save_every, objective=objective,
-                               forward=fwd_mode, **robust)
+                               forward=fwd_mode, torque=torque, **robust)
+
+    if tlim is not None and limit is None:  # TorqueLimit(ratio=...): measured at the starting gains (no penalty: inf)
+        peak0 = float(np.max(np.asarray(vg(initial_gains)[2][4][0])))
+        tlim = replace(tlim, limit=tlim.ratio * peak0)
+        limit = tlim.resolve(net.num_agents, net.dim)
+    if torque is not None:
+        torque = dict(torque, threshold=jnp.asarray((1.0 - float(tlim.margin)) * limit, dtype))
 
     # ------------------------------------------------------------ horizon continuation: the warm-up run
     warm = None
@@ -205,7 +228,8 @@ def tune(
         warm = run_warmup(tune, net, q0, v0, zeta0, warmup=warmup, batch=warmup_batch, params=params, dt=dt,
                           objective=objective, effort_weight=w, optimizer=tx, opt=opt, minibatch=minibatch, box=box,
                           margin=bnd.margin, checkpoint=ckpt, progress=progress, tau0=tau0_val, save_every=save_every,
-                          robust=robust, multistart=ms)
+                          robust=robust, multistart=ms,
+                          torque_limit=None if tlim is None or not tlim.penalised else replace(tlim, mode="penalty"))
         theta0 = {k: _bounds.gain_to_theta(np.asarray(warm.gains[k]), *box[k]).astype(npdt) for k in params}
 
     # ------------------------------------------------------------ problem hash (steps, progress, heldout excluded)
@@ -229,6 +253,8 @@ def tune(
             options.update(warmup_batch=int(warmup_batch))
             if warmup.seed != opt.seed:
                 options.update(warmup_seed=int(warmup.seed))
+    if tlim is not None:  # (absent without a limit: the hashes of earlier checkpoints stay valid)
+        options.update(torque_limit=tlim.header(net.num_agents, net.dim))
     if robust is not None:
         options.update(risk=robust.risk, alpha=float(robust.alpha) if robust.risk == "cvar" else None,
                        draws=int(_robust.num_draws(robust.draws)), apply_draw=objective_id(rob["apply_draw"]))
@@ -251,11 +277,11 @@ def tune(
         if starts > 1 and warm is None:  # the global phase: S forward rollouts of the batch in one vmapped program
             design, start_gains = choose_start(initial_gains, box, ms, lambda cand: _design_costs(
                 {k: jnp.asarray(v, dtype) for k, v in cand.items()}, net, q0, v0, zeta0, dt_arr, tau0_arr, w_arr,
-                num_steps=num_steps, save_every=save_every, objective=objective, **rob), npdt)
+                num_steps=num_steps, save_every=save_every, objective=objective, torque=torque, **rob), npdt)
             if design["best"]:
                 theta_s = {k: _bounds.gain_to_theta(start_gains[k], *box[k]).astype(npdt) for k in params}
                 opt_state_s = tx.init({k: jnp.asarray(v) for k, v in theta_s.items()})
-        J0, gg0, (_, _, st0, _) = vg(start_gains)
+        J0, gg0, (_, _, st0, _, _) = vg(start_gains)
         _, dg0 = to_gains(theta_s)
         grad0 = {k: (np.asarray(gg0[k]) * dg0[k]).astype(npdt) for k in params}
         if not _finite(J0, grad0):
@@ -334,5 +360,5 @@ def tune(
                   heldout=None if heldout is None else (hq0, hv0), dt=dt, num_steps=num_steps, save_every=save_every,
                   objective=objective, tau0_arr=tau0_arr, w_arr=w_arr, minibatch=minibatch, robust=robust, rob=rob,
                   rob_h=rob_h, rollout=ro, warm=warm, warmup=warmup, resumed_from=resumed_from,
-                  max_failures=max_failures, options=dict(options, steps=int(steps), best_step=int(st.best_step),
+                  max_failures=max_failures, torque_limit=tlim, limit=limit, options=dict(options, steps=int(steps), best_step=int(st.best_step),
                                                           resumed_from=resumed_from), tau0=tau0_val)

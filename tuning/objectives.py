@@ -54,6 +54,10 @@ from netpbc.network import Network
 from netpbc.simulation import Trajectory, num_steps_for, simulate
 
 OBJECTIVES = ("storage", "tracking", "storage_own")
+#: the default ``effort_weight`` of :func:`cost` and :func:`tuning.tune`: the smallest round weight at which
+#: tuning the paper's example (``netpbc paper``) does not raise its peak torque more than 1.5x
+#: (docs/TUNING.md, "Torque"; benchmarks/tuning_torque.py)
+DEFAULT_EFFORT_WEIGHT = 0.02
 #: the storage objectives and the gains whose metric each one measures the storage in
 STORAGE_METRIC = {"storage": "reference", "storage_own": "own"}
 
@@ -214,15 +218,43 @@ def terms_from_trajectory(net: Network, traj: Trajectory, objective: Any):
     return obj, effort
 
 
+def torque_stats(tau: jax.Array, t: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(peak (N, n), mean square (N, n))`` of torques ``tau (B, T, N, n)`` saved at times ``t (T,)``.
+
+    ``peak_ik = max_{b, t} |tau_bik(t)|`` (N m or N); ``ms_ik = mean_b (1/T) int tau_bik^2 dt``
+    (trapezoid rule, (N m)^2 or N^2). The RMS torque of a result is ``sqrt(mean_ik ms_ik)``: over
+    samples, time, agents and dofs. Works traced or eager.
+    """
+    h = t[1] - t[0]
+    T = t[-1] - t[0]
+    peak = jnp.max(jnp.abs(tau), axis=(0, 1))
+    ms = jnp.mean(trapezoid_mean(jnp.moveaxis(tau**2, 1, -1), h, T), axis=0)
+    return peak, ms
+
+
+def torque_penalty(tau: jax.Array, t: jax.Array, threshold: jax.Array) -> jax.Array:
+    """``(B,)``: ``int_0^T sum_ik relu(|tau_bik(t)| / threshold_ik - 1)^2 dt`` (s; trapezoid rule; C^1 in ``tau``).
+
+    ``tau (B, T, N, n)``, ``t (T,)``, ``threshold (N, n)`` (N m or N): zero while every torque stays
+    within its threshold. An integral, not a time average, and the cost sums it over the samples
+    (:class:`~tuning.TorqueLimit`): a limit is broken by a short transient of one sample, which a
+    mean over time and samples would weigh by ``duration / (T B)``.
+    """
+    h = t[1] - t[0]
+    over = jax.nn.relu(jnp.abs(tau) / threshold - 1.0)
+    return trapezoid_mean((over**2).sum((-2, -1)), h, 1.0)
+
+
 def rollout_terms(net: Network, q0, v0, zeta0, dt, num_steps: int, save_every: int, objective: Any):
-    """Simulate ``(B, N, n)`` initial conditions and return ``(J_obj, effort, S(0), status)`` per sample.
+    """Simulate ``(B, N, n)`` initial conditions and return ``(J_obj, effort, S(0), status, trajectory)``
+    (the first four per sample).
 
     ``dt`` and every array may be traced (no dt check: the caller decides).
     """
     traj = simulate(net, q0, v0, dt=dt, zeta0=zeta0, num_steps=num_steps, save_every=save_every, check_dt="off")
     obj, effort = terms_from_trajectory(net, traj, objective)
     S0 = tuning_storage(net, traj, STORAGE_METRIC.get(objective, "own"), first=True)[:, 0]
-    return obj, effort, S0, traj.status
+    return obj, effort, S0, traj.status, traj
 
 
 def combine(obj, effort, tau0, effort_weight):
@@ -371,7 +403,7 @@ def _check_dt(net: Network, q0, v0, zeta0, dt, check_dt: str) -> None:
 
 
 def evaluate(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1e-3, objective: str | Callable = "storage",
-             effort_weight: float = 1e-3, *, tau0: Any = None, zeta0: Any = None, save_every: int = 1,
+             effort_weight: float = DEFAULT_EFFORT_WEIGHT, *, tau0: Any = None, zeta0: Any = None, save_every: int = 1,
              check_dt: str = "raise") -> Evaluation:
     """:func:`cost` with its terms and trajectory (an :class:`Evaluation`); same arguments."""
     if not isinstance(net, Network):
@@ -401,7 +433,7 @@ def evaluate(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1
 
 
 def cost(net: Network, q0: Any, v0: Any, t_final: float = 5.0, dt: float = 1e-3, objective: str | Callable = "storage",
-         effort_weight: float = 1e-3, *, tau0: Any = None, zeta0: Any = None, save_every: int = 1,
+         effort_weight: float = DEFAULT_EFFORT_WEIGHT, *, tau0: Any = None, zeta0: Any = None, save_every: int = 1,
          check_dt: str = "raise") -> jax.Array:
     """The cost :func:`tuning.tune` minimises, for one network and a batch of initial conditions.
 

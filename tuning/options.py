@@ -320,6 +320,111 @@ class Warmup:
         _int("Warmup", "seed", self.seed, None)
 
 
+TORQUE_MODES = ("penalty", "saturate", "both")  #: how ``TorqueLimit`` enforces its limit
+TORQUE_WEIGHT = 1e3  #: the default weight of the torque-limit penalty (relative to the objective, ~0.01..1)
+TORQUE_MARGIN = 0.05  #: the penalty acts above ``(1 - margin) * limit``
+
+
+@dataclass(frozen=True, eq=False)
+class TorqueLimit:
+    """A torque limit the tuner respects: ``|tau_ik(t)| <= limit_ik`` over the rollout (N m or N).
+
+    Attributes:
+        limit: the limit, positive and finite: a scalar (every agent and dof), ``(n,)`` per dof or
+            ``(N, n)`` per agent and dof; or None with ``ratio``.
+        ratio: instead of ``limit``: the limit is ``ratio`` times the starting gains' peak ``|tau|``
+            over the training set (``ratio=1.5``: tuning may raise the peak torque at most 1.5x;
+            ``mode="penalty"`` only). :func:`tuning.tune` measures it and sets ``limit`` (which then
+            wins); ``result.torque["limit"]`` holds the limit it came to.
+        mode: ``"penalty"`` (the default) adds ``weight * sum_b int_0^T sum_ik relu(|tau_bik| /
+            ((1 - margin) limit_ik) - 1)^2 dt`` to the cost (:func:`tuning.objectives.torque_penalty`;
+            summed over the samples and integrated in time, so a short peak of one sample counts): a smooth (C^1) penalty, so the network
+            and its certificate stay the paper's (no clipping), and the gradient tells the tuner how
+            far over the limit it is. ``"saturate"`` puts :class:`netpbc.effects.Saturation` (the
+            limit) in the loop instead: the applied torque never exceeds the limit by construction,
+            but the clipped torque gives no gradient, the tuned ``result.network`` carries the
+            effect and the paper's theorems cover only samples it never clipped. ``"both"``: the
+            penalty on the law's torque in a saturated loop.
+        weight: the penalty's weight (``> 0``, 1/s; the objectives are O(0.01..1)).
+        margin: the penalty starts at ``(1 - margin) * limit`` (in [0, 1)), so that the tuned
+            peak lands below the limit and not at the balance point just above it.
+
+    ``tune(torque_limit=...)`` also takes the limit alone: the same as ``TorqueLimit(limit)``.
+    """
+
+    limit: Any = None
+    mode: str = "penalty"
+    weight: float = TORQUE_WEIGHT
+    margin: float = TORQUE_MARGIN
+    ratio: float | None = None
+
+    def __post_init__(self):
+        if self.limit is None and self.ratio is None:
+            raise ValueError("TorqueLimit: pass limit= (N m or N) or ratio= (times the starting peak torque); got "
+                             "neither.")
+        if self.ratio is not None:
+            if not (_is_num(self.ratio) and 0 < self.ratio < math.inf):
+                raise ValueError(f"TorqueLimit(ratio=...): ratio must be a positive finite number (times the starting "
+                                 f"gains' peak torque, e.g. 1.5), got {self.ratio!r}.")
+            if self.mode != "penalty":
+                raise ValueError(f"TorqueLimit(ratio=...) needs mode='penalty' (the limit is measured on the loop "
+                                 f"without saturation), got mode={self.mode!r}; pass an absolute limit= instead.")
+        if self.limit is not None:
+            try:
+                a = np.asarray(self.limit, dtype=float)
+            except (TypeError, ValueError):
+                a = None
+            if a is None or isinstance(self.limit, (bool, str)) or a.ndim > 2 or a.size == 0 \
+                    or not np.all(np.isfinite(a)) or not np.all(a > 0):
+                raise ValueError(f"torque_limit must be a positive finite number (N m or N), or one per dof (n,) or "
+                                 f"per agent and dof (N, n), got {self.limit!r}; e.g. torque_limit=50.0.")
+        self._check_rest()
+
+    def _check_rest(self) -> None:
+        if self.mode not in TORQUE_MODES:
+            raise ValueError(f"TorqueLimit(mode=...): mode must be one of {TORQUE_MODES} (default 'penalty'), got "
+                             f"{self.mode!r}.")
+        _positive("TorqueLimit", "weight", self.weight, " (the penalty's weight, e.g. 1e3)")
+        if not (_is_num(self.margin) and 0 <= self.margin < 1):
+            raise ValueError(f"TorqueLimit(margin=...): margin must be in [0, 1) (the penalty acts above (1 - margin) "
+                             f"* limit; default {TORQUE_MARGIN}), got {self.margin!r}.")
+
+    @property
+    def penalised(self) -> bool:
+        """The cost carries the penalty (``mode`` ``"penalty"`` or ``"both"``)."""
+        return self.mode in ("penalty", "both")
+
+    @property
+    def saturated(self) -> bool:
+        """The loop carries a :class:`~netpbc.effects.Saturation` (``mode`` ``"saturate"`` or ``"both"``)."""
+        return self.mode in ("saturate", "both")
+
+    def resolve(self, N: int, n: int) -> np.ndarray | None:
+        """The limit as ``(N, n)`` (a ValueError naming the shapes it takes otherwise; None for a ``ratio``
+        not yet measured)."""
+        if self.limit is None:
+            return None
+        a = np.asarray(self.limit, dtype=float)
+        if a.ndim == 0 or a.shape in ((n,), (1, n)):
+            return np.broadcast_to(a.reshape(-1)[None, :] if a.ndim else a, (N, n)).astype(float)
+        if a.shape in ((N, n), (N, 1)):
+            return np.broadcast_to(a, (N, n)).astype(float)
+        raise ValueError(f"torque_limit has shape {a.shape}; expected a scalar, (n,) = ({n},) per dof or (N, n) = "
+                         f"({N}, {n}) per agent and dof.")
+
+    def header(self, N: int, n: int) -> dict:
+        """JSON-able ``{"limit": (N, n) lists, "mode", "weight", "margin"}`` (the result and the problem hash)."""
+        return {"limit": self.resolve(N, n).tolist(), "mode": self.mode, "weight": float(self.weight),
+                "margin": float(self.margin), "ratio": None if self.ratio is None else float(self.ratio)}
+
+
+def as_torque_limit(x: Any) -> TorqueLimit | None:
+    """``tune(torque_limit=...)``: None, a :class:`TorqueLimit`, or its limit."""
+    if x is None or isinstance(x, TorqueLimit):
+        return x
+    return TorqueLimit(limit=x)
+
+
 def as_optimizer(x: Any) -> Optimizer:
     """``tune(optimizer=...)``: an :class:`Optimizer`, or its ``method`` (None, a name, an optax transformation)."""
     return x if isinstance(x, Optimizer) else Optimizer(method=x)

@@ -119,7 +119,8 @@ def plot_tuning(result, before=None, after=None, dof: int = 0, units: str | None
     and after (log axis; median and range over the held-out samples). Bottom row (when the
     trajectories are given): ``q_i(t)`` of the first held-out sample before and after (``q_d``
     dashed on top; the time axis cropped to the transient of either), and
-    ``|tau(t)|`` (RMS over agents and dofs; median and range over the samples) before and after.
+    ``|tau(t)|`` (RMS over agents and dofs; median and range over the samples) and the largest
+    ``|tau_ik(t)|`` (dotted) before and after, with the run's torque limit (dashed) if it had one.
 
     Args:
         result: a :class:`tuning.TuneResult`.
@@ -205,10 +206,18 @@ def plot_tuning(result, before=None, after=None, dof: int = 0, units: str | None
             rms = np.sqrt(np.mean(tau.reshape(tau.shape[0], tau.shape[1], -1) ** 2, -1))  # (B, T)
             ax.fill_between(t, rms.min(0), rms.max(0), color=c, alpha=0.2, lw=0)
             peak = float(np.nanmax(np.abs(tau)))
-            ax.plot(t, np.median(rms, 0), color=c, lw=1.5, label=f"{label} (median, range); peak $|\\tau|$ = {peak:.3g}")
+            ax.plot(t, np.median(rms, 0), color=c, lw=1.5, label=f"{label}: RMS over agents (median, range)")
+            ax.plot(t, np.nanmax(np.abs(tau).reshape(tau.shape[0], tau.shape[1], -1), (0, 2)), color=c, lw=0.8, ls=":",
+                    label=f"{label}: max $|\\tau_{{ik}}|$, peak {peak:.3g} {torque_units}")
+        limit = None if getattr(result, "torque", None) is None or result.torque.get("limit") is None \
+            else np.asarray(result.torque["limit"]["limit"], dtype=float)
+        if limit is not None:
+            ax.axhline(float(limit.min()), color="C3", ls="--", lw=1.0,
+                       label=f"torque limit {limit.min():.3g} {torque_units}" + ("" if np.all(limit == limit.min())
+                                                                                  else " (smallest)"))
         ax.set_xlim(float(t[0]), t_end)
         ax.set_xlabel("time $t$ [s]")
-        ax.set_ylabel(f"RMS torque $|\\tau|$ [{torque_units}]")
+        ax.set_ylabel(f"torque $|\\tau|$ [{torque_units}]")
         ax.set_title("torques (held-out samples)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

@@ -29,12 +29,14 @@ def history_of(rows, params) -> History:
 
 def finish(st, *, net, params, initial_gains, box, vg, q0, v0, zeta0, heldout, dt, num_steps, save_every, objective,
            tau0_arr, w_arr, minibatch, robust, rob, rob_h, rollout, warm, warmup, resumed_from, max_failures, options,
-           tau0) -> TuneResult:
+           tau0, torque_limit=None, limit=None) -> TuneResult:
     """The :class:`~tuning.TuneResult` of the loop's final state ``st``.
 
     ``vg(gains, q0, v0, zeta0, robust)`` is the run's compiled ``value_and_grad``; ``heldout`` the
     flattened ``(q0, v0)`` held-out batch or None; ``robust`` the :class:`~tuning.Robust` options
     (``rob``, ``rob_h``: the compiled cost's draws arguments of the training and held-out draws);
+    ``torque_limit`` the :class:`~tuning.TorqueLimit` or None, ``limit`` its ``(N, n)`` limit (the
+    torque report, :func:`torque_report`);
     ``rollout`` the :class:`~tuning.Rollout` options (the dt/4 check); the rest is the problem as
     :func:`tuning.tune` validated it. Warns (:class:`IntegrationAccuracyWarning`, ``RuntimeWarning``,
     :class:`BoundWarning`) when the dt/4 check fails, the run stopped on non-finite steps, or a
@@ -60,6 +62,7 @@ def finish(st, *, net, params, initial_gains, box, vg, q0, v0, zeta0, heldout, d
 
     h_init = h_final = None
     report = None
+    h_stats = {}  # the held-out torque stats where a forward rollout gave them
     hq0, hv0 = (None, None) if heldout is None else heldout
     if robust is not None:
         risk, alpha, draws = robust.risk, robust.alpha, robust.draws
@@ -85,9 +88,10 @@ def finish(st, *, net, params, initial_gains, box, vg, q0, v0, zeta0, heldout, d
         if hq0.shape[0] == (B if minibatch is None else minibatch) and minibatch is None:
             h_init, h_final = float(vg(initial_gains, hq0, hv0, None)[0]), float(vg(gains_best, hq0, hv0, None)[0])
         else:
-            h_init = float(forward(net, hq0, hv0, None, dt, num_steps).cost)
-            h_final = float(forward(tuned, hq0, hv0, None, dt, num_steps).cost)
+            h_init, h_stats["initial"] = _forward_cost(forward(net, hq0, hv0, None, dt, num_steps), torque_limit, limit)
+            h_final, h_stats["final"] = _forward_cost(forward(tuned, hq0, hv0, None, dt, num_steps), torque_limit, limit)
 
+    torque = torque_report(vg, initial_gains, gains_best, q0, v0, zeta0, heldout, h_stats, torque_limit, limit)
     refinement = refinement_ok = None
     if rollout.refine:
         refinement = {}
@@ -117,6 +121,7 @@ def finish(st, *, net, params, initial_gains, box, vg, q0, v0, zeta0, heldout, d
         hd = report["heldout"]
         parts.append(f"on {hd['draws']} held-out model draws ({hd['initial_conditions']} initial conditions): "
                      f"{robust.risk} {hd['initial_risk']:.6g} -> {hd['final_risk']:.6g} (x{hd['final_risk'] / hd['initial_risk']:.3f})")
+    parts.append(describe_torque(torque))
     if stop_reason == "non-finite":
         parts.append(f"stopped: {max_failures} consecutive steps gave a non-finite cost or gradient (step size now "
                      f"x{st.scale:g}); the best gains so far are returned. Tighten bounds or lower the learning rate")
@@ -148,7 +153,81 @@ def finish(st, *, net, params, initial_gains, box, vg, q0, v0, zeta0, heldout, d
         network=tuned, gains=gains_best, initial_gains=initial_gains, history=hist, initial_cost=initial_cost,
         final_cost=final_cost, heldout_initial_cost=h_init, heldout_final_cost=h_final, refinement=refinement,
         refinement_ok=refinement_ok, tau0=tau0, bounds=box, stop_reason=stop_reason, message=message,
-        options=options, robust=report, warmup=warm, starts=None if st.starts is None else {
+        options=options, robust=report, torque=torque, warmup=warm, starts=None if st.starts is None else {
             "cost": np.asarray(st.starts["cost"]), "best": int(st.starts["best"]),
             "gains": {k: np.asarray(v) for k, v in st.starts["gains"].items()}},
     )
+
+
+# ---------------------------------------------------------------------- torque
+def torque_entry(peak, ms) -> dict:
+    """``{"peak", "rms", "peak_entries"}`` of :func:`tuning.objectives.torque_stats`' ``(peak, ms)``
+    (``(N, n)`` each, or ``(D, N, n)`` over model draws: the largest peak, the mean square)."""
+    peak, ms = np.asarray(peak, dtype=float), np.asarray(ms, dtype=float)
+    if peak.ndim == 3:
+        peak, ms = peak.max(0), ms.mean(0)
+    return {"peak": float(np.max(peak)), "rms": float(np.sqrt(np.mean(ms))), "peak_entries": peak.tolist()}
+
+
+def _forward_cost(ev, torque_limit, limit) -> tuple[float, dict]:
+    """A forward :class:`~tuning.objectives.Evaluation`'s cost (with the torque penalty where the
+    tuned cost has it) and its torque entry."""
+    from .objectives import torque_penalty, torque_stats
+
+    tr = ev.trajectory
+    J = float(ev.cost)
+    if torque_limit is not None and torque_limit.penalised:
+        thr = jnp.asarray((1.0 - float(torque_limit.margin)) * limit, tr.tau.dtype)
+        J += float(torque_limit.weight) * float(jnp.sum(torque_penalty(tr.tau, tr.t, thr)))
+    return J, torque_entry(*torque_stats(tr.tau, tr.t))
+
+
+def torque_report(vg, initial_gains, gains_best, q0, v0, zeta0, heldout, h_stats, torque_limit, limit) -> dict:
+    """``result.torque``: peak and RMS torque before and after tuning, and whether the limit holds.
+
+    ``{"train": {"initial": e, "final": e}, "heldout": {...} or None, "limit": TorqueLimit.header
+    or None, "holds": {"train": bool, "heldout": bool or None} or None}``, each ``e`` a
+    :func:`torque_entry` over the set's samples and the run's horizon (``vg``: the run's compiled
+    rollout; ``h_stats``: held-out entries already computed by a forward rollout).
+    """
+    def entry(g, qa=q0, va=v0, za=zeta0):
+        return torque_entry(*vg(g, qa, va, za)[2][4])
+
+    out = {"train": {"initial": entry(initial_gains), "final": entry(gains_best)}, "heldout": None, "limit": None,
+           "holds": None}
+    if heldout is not None:
+        hq0, hv0 = heldout
+        out["heldout"] = {k: h_stats[k] if k in h_stats else entry(g, hq0, hv0, None)
+                          for k, g in (("initial", initial_gains), ("final", gains_best))}
+    if torque_limit is not None:
+        N, n = np.shape(limit)
+        out["limit"] = torque_limit.header(N, n)
+
+        def holds(e):
+            return bool(np.all(np.asarray(e["final"]["peak_entries"]) <= limit))
+
+        out["holds"] = {"train": holds(out["train"]), "heldout": None if heldout is None else holds(out["heldout"])}
+    return out
+
+
+def _fmt_limit(limit) -> str:
+    a = np.asarray(limit, dtype=float)
+    return f"{a.min():.4g}" if np.all(a == a.flat[0]) else f"{a.min():.4g}..{a.max():.4g}"
+
+
+def describe_torque(torque: dict) -> str:
+    """The message's torque clause: peak and RMS before -> after, and the limit's verdict."""
+    tr = torque["train"]
+    p0, p1 = tr["initial"]["peak"], tr["final"]["peak"]
+    text = (f"peak torque {p0:.4g} -> {p1:.4g} (x{p1 / p0:.2f}), RMS {tr['initial']['rms']:.4g} -> "
+            f"{tr['final']['rms']:.4g} (training)")
+    h = torque.get("heldout")
+    if h is not None:
+        text += f", {h['initial']['peak']:.4g} -> {h['final']['peak']:.4g} peak on held-out"
+    if torque.get("limit") is not None:
+        lim = torque["limit"]
+        verdict = {True: "holds", False: "EXCEEDED", None: "-"}
+        holds = torque["holds"]
+        text += (f"; torque limit {_fmt_limit(lim['limit'])} ({lim['mode']}): {verdict[holds['train']]} on training"
+                 + ("" if holds["heldout"] is None else f", {verdict[holds['heldout']]} on held-out"))
+    return text

@@ -8,7 +8,8 @@ A result is written through :mod:`netpbc.io`'s primitives (:func:`netpbc.io.writ
     tuning/starts/{cost,best}, tuning/starts/gains/<gain>      (with a start design)
     tuning/warmup/...                                          (the warm-up's result, the same layout)
 
-and the header's ``"tuning"`` entry holds the costs, options, messages and the robust report.
+and the header's ``"tuning"`` entry holds the costs, options, messages, the robust report and the torque
+report (``"torque"``: peak and RMS torque before and after, the limit and whether it holds; JSON).
 """
 
 from __future__ import annotations
@@ -171,6 +172,13 @@ class TuneResult:
         starts: with ``tune(starts=S > 1)``: ``{"cost": (S,), "gains": {name: (S, *shape)},
             "best": int}``, the design's costs and gains (point 0: the starting gains) and the
             point the optimiser started from (``history`` row 0); None otherwise.
+        torque: the torque before and after tuning, over the run's horizon and ``dt``:
+            ``{"train": {"initial": e, "final": e}, "heldout": {"initial": e, "final": e} or None,
+            "limit": {"limit": (N, n), "mode", "weight", "margin"} or None, "holds": {"train": bool,
+            "heldout": bool or None} or None}``, each ``e`` = ``{"peak": max |tau| (N m or N),
+            "rms": RMS torque over samples, time, agents and dofs, "peak_entries": (N, n) max |tau|
+            per agent and dof}``; ``holds``: every tuned ``peak_entries <= limit``. None in files
+            written before it was reported.
         warmup: with ``tune(warmup_steps > 0)``: the warm-up run's own :class:`TuneResult` (on
             ``warmup_horizon``; its ``starts`` hold the design); ``history`` row 0 is its best
             gains on ``t_final``. None otherwise.
@@ -194,6 +202,7 @@ class TuneResult:
     robust: dict | None = None
     starts: dict | None = None
     warmup: "TuneResult | None" = None
+    torque: dict | None = None
 
     @property
     def at_bound(self) -> dict[str, np.ndarray]:
@@ -214,6 +223,29 @@ class TuneResult:
         if self.heldout_initial_cost is None:
             return None
         return self.heldout_final_cost / self.heldout_initial_cost
+
+    @property
+    def peak_torque(self) -> tuple[float, float] | None:
+        """``(before, after)``: the peak ``|tau|`` (N m or N) on the training set (None: not reported)."""
+        if self.torque is None:
+            return None
+        tr = self.torque["train"]
+        return tr["initial"]["peak"], tr["final"]["peak"]
+
+    @property
+    def torque_ratio(self) -> float | None:
+        """Tuned over initial peak torque on the training set (None: not reported)."""
+        p = self.peak_torque
+        return None if p is None else p[1] / p[0]
+
+    @property
+    def torque_limit_holds(self) -> bool | None:
+        """The tuned peak torque stays within ``torque_limit`` on the training and (if any) held-out
+        sets; None without a limit."""
+        holds = None if self.torque is None else self.torque.get("holds")
+        if holds is None:
+            return None
+        return bool(holds["train"]) and holds["heldout"] is not False
 
     @property
     def num_steps(self) -> int:
@@ -299,7 +331,8 @@ def _meta(result, law) -> dict:
             "heldout_initial_cost": result.heldout_initial_cost, "heldout_final_cost": result.heldout_final_cost,
             "refinement": result.refinement, "refinement_ok": result.refinement_ok, "tau0": result.tau0,
             "stop_reason": result.stop_reason, "message": result.message, "options": result.options,
-            "gain_names": list(result.gains), "law": law, "robust": getattr(result, "robust", None)}
+            "gain_names": list(result.gains), "law": law, "robust": getattr(result, "robust", None),
+            "torque": getattr(result, "torque", None)}
     if getattr(result, "warmup", None) is not None:
         meta["warmup"] = _meta(result.warmup, law)
     return meta
@@ -323,5 +356,5 @@ def _from_file(meta: dict, a: dict, pre: str, net):
         refinement=meta["refinement"], refinement_ok=meta["refinement_ok"], tau0=meta["tau0"],
         bounds={k: (a[f"{pre}bounds_low/{k}"], a[f"{pre}bounds_high/{k}"]) for k in names},
         stop_reason=meta["stop_reason"], message=meta["message"], options=meta["options"],
-        robust=meta.get("robust"), starts=starts, warmup=warmup,
+        robust=meta.get("robust"), starts=starts, warmup=warmup, torque=meta.get("torque"),
     )

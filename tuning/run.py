@@ -9,7 +9,9 @@ A scenario may carry defaults for ``netpbc tune`` (every key optional; command-l
     t_final = 2.0                   # horizon of the tuning rollouts (s)
     dt = 2e-3                       # their RK4 step (s)
     objective = "storage"           # or "tracking", "storage_own"
-    effort_weight = 1e-3
+    effort_weight = 0.02
+    torque_limit = 60.0             # N m or N: a number, one per dof, or [[...]] per agent and dof (default: none)
+    torque_ratio = 1.5              # or: the limit is 1.5x the starting gains' peak torque (not with torque_limit)
     learning_rate = 0.2
     batch = 64                      # training initial conditions, sampled like [initial]
     heldout = 64                    # held-out initial conditions (another seed)
@@ -25,7 +27,9 @@ A scenario may carry defaults for ``netpbc tune`` (every key optional; command-l
 
 The keys map onto :func:`tuning.tune`'s option objects: ``optimizer``, ``learning_rate`` and ``seed``
 to :class:`~tuning.Optimizer`, ``save_every`` to :class:`~tuning.Rollout`, ``starts`` (and
-``seed``) to :class:`~tuning.Multistart`, ``warmup_*`` (and ``seed``) to :class:`~tuning.Warmup`.
+``seed``) to :class:`~tuning.Multistart`, ``warmup_*`` (and ``seed``) to :class:`~tuning.Warmup`,
+``torque_limit`` to ``tune(torque_limit=...)`` (:class:`~tuning.TorqueLimit`'s default penalty),
+``torque_ratio`` to ``tune(torque_limit=TorqueLimit(ratio=...))``.
 """
 
 from __future__ import annotations
@@ -35,19 +39,21 @@ from typing import Any
 
 import numpy as np
 
-from netpbc.scenario import NUM, Scenario, ScenarioError, register_section
+from netpbc.scenario import NUM, NUMS, Scenario, ScenarioError, register_section
 
 TUNING_KEYS = {
     "law": str, "params": list, "steps": int, "t_final": NUM, "dt": NUM, "objective": str,
     "effort_weight": NUM, "learning_rate": NUM, "batch": int, "heldout": int, "seed": int,
     "heldout_seed": int, "save_every": int, "checkpoint": str, "optimizer": str, "starts": int,
-    "warmup_horizon": NUM, "warmup_steps": int, "warmup_batch": int,
+    "warmup_horizon": NUM, "warmup_steps": int, "warmup_batch": int, "torque_limit": NUMS, "torque_ratio": NUM,
 }
 register_section("tuning", TUNING_KEYS)
 
-DEFAULTS = {"steps": 100, "t_final": 2.0, "dt": 2e-3, "objective": "storage", "effort_weight": 1e-3,
+#: ``effort_weight`` is :data:`tuning.objectives.DEFAULT_EFFORT_WEIGHT` (written out: this module imports no JAX)
+DEFAULTS = {"steps": 100, "t_final": 2.0, "dt": 2e-3, "objective": "storage", "effort_weight": 0.02,
             "learning_rate": 0.2, "batch": 64, "heldout": 64, "save_every": 1, "optimizer": "irprop", "starts": 1,
-            "warmup_horizon": None, "warmup_steps": 0, "warmup_batch": None}
+            "warmup_horizon": None, "warmup_steps": 0, "warmup_batch": None, "torque_limit": None,
+            "torque_ratio": None}
 
 
 def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
@@ -80,6 +86,30 @@ def options(sc: Scenario, **overrides: Any) -> dict[str, Any]:
             src = f"--{key}" if key in overrides else f"[tuning].{key}"
             raise ScenarioError(f"{sc.path}: {src} = {opts[key]!r} must be a positive integer (steps = 0 would "
                                 f"report the untuned gains as tuned)")
+    lim, ratio = opts["torque_limit"], opts["torque_ratio"]
+    if lim is not None and ratio is not None:
+        if overrides.get("torque_limit") is not None:  # the command line's limit wins over the file's ratio
+            opts["torque_ratio"] = ratio = None
+        elif overrides.get("torque_ratio") is not None:
+            opts["torque_limit"] = lim = None
+        else:
+            raise ScenarioError(f"{sc.path}: [tuning] gives torque_limit = {lim!r} and torque_ratio = {ratio!r}; "
+                                "keep one")
+    if ratio is not None and not (isinstance(ratio, (int, float)) and not isinstance(ratio, bool)
+                                  and 0 < ratio < float("inf")):
+        src = "--torque-ratio" if overrides.get("torque_ratio") is not None else "[tuning].torque_ratio"
+        raise ScenarioError(f"{sc.path}: {src} = {ratio!r}: must be a positive number (times the starting peak "
+                            "torque, e.g. 1.5)")
+    if lim is not None:
+        src = "--torque-limit" if overrides.get("torque_limit") is not None else "[tuning].torque_limit"
+        try:
+            a = np.asarray(lim, dtype=float)
+            ok = a.size > 0 and bool(np.all(np.isfinite(a) & (a > 0)))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ScenarioError(f"{sc.path}: {src} = {lim!r}: a torque limit must be a positive number (N m or N), or "
+                                "a list of them per dof ([[...]] per agent and dof)")
     if "q0" in sc.initial:
         raise ScenarioError(
             f"{sc.path}: [initial] gives explicit q0; tuning samples its training and held-out batches from "
@@ -107,7 +137,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
     from .objectives import evaluate
     from .plotting import plot_tuning
     from .loop import tune
-    from .options import Multistart, Optimizer, Rollout, Warmup
+    from .options import Multistart, Optimizer, Rollout, TorqueLimit, Warmup
     from .result import describe_bounds
 
     opts = options(sc, **overrides)
@@ -134,6 +164,7 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
         checkpoint=ckpt, progress=(not quiet) if progress is None else progress, heldout=(qh, vh),
         rollout=Rollout(save_every=int(opts["save_every"])),
         multistart=Multistart(int(opts["starts"]), seed=seed) if int(opts["starts"]) > 1 else None, warmup=warmup,
+        torque_limit=opts["torque_limit"] if opts["torque_ratio"] is None else TorqueLimit(ratio=float(opts["torque_ratio"])),
     )
     # held-out trajectories at dt/4: the rollout of tune's dt/4 check (same shapes, no new compilation)
     sim = dict(t_final=float(opts["t_final"]), dt=float(opts["dt"]) / 4, objective=opts["objective"],
@@ -159,6 +190,23 @@ def run(sc: Scenario, out: str | Path = ".", quiet: bool = False, pdf: bool = Fa
         f"{'holds' if cert.all_hold else 'FAILS'} ({int(np.sum(cert.holds))}/{np.size(cert.holds)}); dt/4 check "
         f"{'passed' if result.refinement_ok else ('FAILED' if result.refinement_ok is False else 'skipped')}"
         + (f"; on a bound: {on_bound}" if on_bound else "")
+        + _torque_clause(result, units)
     )
     return {"result": result, "certificate": cert, "files": files, "line": line,
             "options": opts}
+
+
+def _torque_clause(result, units: str) -> str:
+    """``"; peak torque 66.9 -> 98.1 N (x1.47), limit 100 N holds"`` of the held-out set (else the training one)."""
+    from netpbc.plotting import torque_unit
+
+    tq = result.torque
+    if tq is None:
+        return ""
+    e = tq["heldout"] or tq["train"]
+    p0, p1 = e["initial"]["peak"], e["final"]["peak"]
+    text = f"; peak torque {p0:.3g} -> {p1:.3g} {torque_unit(units)} (x{p1 / p0:.2f})"
+    if tq["holds"] is not None:
+        ok = result.torque_limit_holds
+        text += f", limit {np.min(tq['limit']['limit']):.3g} {torque_unit(units)} {'holds' if ok else 'EXCEEDED'}"
+    return text

@@ -34,12 +34,12 @@ def check_warmup(warmup: Warmup, t_final: float, dt: float, save_every: int, B: 
 def run_warmup(tune: Callable, net, q0, v0, zeta0, *, warmup: Warmup, batch: int | None, params, dt: float,
                objective: Any, effort_weight: float, optimizer: Any, opt: Optimizer, minibatch: int | None, box: dict,
                margin: float, checkpoint: Checkpoint | None, progress: bool, tau0: float, save_every: int,
-               robust: Robust | None, multistart):
+               robust: Robust | None, multistart, torque_limit=None):
     """The warm-up's :class:`~tuning.TuneResult`: ``tune`` on ``warmup.horizon`` with ``warmup.steps`` steps.
 
     The same optimiser (``optimizer``: the built transformation; ``opt``: the loop's options), bounds
     ``box``, ``tau0`` and draws as the main run; no dt/4 check; its checkpoint is
-    ``<checkpoint>.warmup``. With ``batch``: on a seeded subset of ``q0, v0`` (in their order).
+    ``<checkpoint>.warmup``; the same ``torque_limit`` (a :class:`~tuning.TorqueLimit` or None). With ``batch``: on a seeded subset of ``q0, v0`` (in their order).
     """
     wq0, wv0, wz0 = q0, v0, zeta0
     if batch is not None:
@@ -53,4 +53,4 @@ def run_warmup(tune: Callable, net, q0, v0, zeta0, *, warmup: Warmup, batch: int
     return tune(net, wq0, wv0, params, warmup.horizon, dt, objective, effort_weight, warmup.steps, inner,
                 Bounds(box, margin), ckpt, progress, rollout=Rollout(zeta0=wz0, save_every=save_every, tau0=tau0,
                                                                      refine=False),
-                robust=rob, multistart=multistart)
+                robust=rob, multistart=multistart, torque_limit=torque_limit)
