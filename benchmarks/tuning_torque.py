@@ -82,8 +82,8 @@ def figure(rows_w, rows_l, base_obj, base_peak):
     ax.plot(x, y, "s--", color="C2", label=f"over the torque limit (effort_weight = {LIMIT_WEIGHT:g})")
     for r in rows_l:
         ax.annotate(f"limit {r['ratio']:g}x = {r['limit']:.0f} N", (r["peak_after"], r["objective"]),
-                    textcoords="offset points", xytext=(6, -10), fontsize=8, color="C2")
-    ax.plot([base_peak], [base_obj], "k*", ms=12, label="the paper's gains (untuned)")
+                    textcoords="offset points", xytext=(-8, -4), fontsize=8, color="C2", ha="right", va="top")
+    ax.plot([base_peak], [base_obj], "k*", ms=12, zorder=5, label="the paper's gains (untuned)")
     ax.axvline(1.5 * base_peak, color="C3", ls=":", lw=1.0, label="1.5x the untuned peak")
     ax.set_xlabel("peak torque $\\max |\\tau_{ik}(t)|$ on the held-out set [N]")
     ax.set_ylabel("held-out storage objective $(1/T)\\int_0^T S/S(0)\\,dt$ [1]")
@@ -98,7 +98,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=30, help="optimiser steps per run (default 30, the paper job's)")
     ap.add_argument("--no-write", action="store_true", help="print only; write neither RESULTS.md nor the figure")
+    ap.add_argument("--figure-only", action="store_true", help="redraw the figure from _results/tuning_torque.json")
     args = ap.parse_args(argv)
+    if args.figure_only:
+        d = _bench.load_json("tuning_torque")
+        print("wrote", figure(d["weights"], d["limits"], d["untuned_objective"], d["untuned_peak"]))
+        return 0
     start = time.strftime("%Y-%m-%d %H:%M")
     up0 = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     sc = load(default_scenario())

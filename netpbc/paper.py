@@ -5,7 +5,8 @@
 ``positions.png``, ``storage.png``, ``torques.png`` and ``results.npz`` (trajectories, certificates and the
 scenario, :mod:`netpbc.io`) to ``--out`` (default ``netpbc-paper/``; nothing is written to the
 current directory), and (unless ``--no-tune``) ends with a short gain-tuning run and its
-before/after line (``tuning.png``, ``tuning.npz`` and the tuned scenario, in the same folder).
+before/after line (``tuning.png``, ``tuning.npz`` and the tuned scenario, in the same folder), under a
+torque limit (``--torque-limit``; default 1.5x the paper gains' peak torque, :mod:`tuning.paper`).
 """
 
 from __future__ import annotations

@@ -79,6 +79,9 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO)}
     (["sweep", "S", "--t-final", "nan"], "--t-final", "a finite number > 0, got nan"),
     (["sweep", "S", "--chunk-size", "x"], "--chunk-size", "an integer >= 1, got 'x'"),
     (["paper", "--tune-steps", "0"], "--tune-steps", "an integer >= 1, got 0"),
+    (["tune", "S", "--torque-limit", "-5"], "--torque-limit", "a finite number > 0, got -5"),
+    (["tune", "S", "--torque-ratio", "0"], "--torque-ratio", "a finite number > 0, got 0"),
+    (["paper", "--torque-limit", "inf"], "--torque-limit", "a finite number > 0, got inf"),
 ])
 def test_bad_flags_are_argparse_errors_naming_the_flag(argv, flag, why, capsys):
     with pytest.raises(SystemExit) as exc:

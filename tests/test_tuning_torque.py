@@ -151,3 +151,35 @@ def test_torque_limit_options_and_the_default_effort_weight(tmp_path):
     with pytest.raises(ScenarioError, match=r"\[tuning\].torque_limit = -3.0: a torque limit must be a positive"):
         run.options(load_scenario(p))
     assert run.options(load_scenario(p), torque_limit=20.0)["torque_limit"] == 20.0
+
+
+def test_cli_torque_limit_reaches_tune(monkeypatch, tmp_path):
+    """`netpbc tune --torque-limit` and the paper job (`paper_tuning_line(torque_limit=)`, what `netpbc paper
+    --torque-limit` calls) hand the limit to the tuning run (stubbed: the runs above test tune)."""
+    import tuning.run
+    from netpbc.cli import main
+
+    seen = {}
+
+    class Stop(BaseException):
+        pass
+
+    def fake_run(sc, **kw):
+        seen.update(tuning.run.options(sc, **{k: v for k, v in kw.items() if k not in ("out", "quiet", "pdf",
+                                                                                         "progress")}))
+        raise Stop
+
+    monkeypatch.setattr(tuning.run, "run", fake_run)
+    with pytest.raises(Stop):
+        main(["tune", str(ROOT / "examples" / "paper_section5.toml"), "--torque-limit", "75", "--out", str(tmp_path)])
+    assert seen["torque_limit"] == 75.0 and seen["torque_ratio"] is None
+    seen.clear()
+    from tuning.paper import PAPER_TORQUE_RATIO, paper_tuning_line
+
+    with pytest.raises(Stop):
+        paper_tuning_line(SC, out=tmp_path, quiet=True)  # the paper job's default: a limit of 1.5x the start's peak
+    assert seen["torque_ratio"] == PAPER_TORQUE_RATIO == 1.5 and seen["torque_limit"] is None
+    seen.clear()
+    with pytest.raises(Stop):
+        paper_tuning_line(SC, out=tmp_path, quiet=True, torque_limit=90.0)
+    assert seen["torque_limit"] == 90.0 and seen["torque_ratio"] is None

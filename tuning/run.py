@@ -11,7 +11,7 @@ A scenario may carry defaults for ``netpbc tune`` (every key optional; command-l
     objective = "storage"           # or "tracking", "storage_own"
     effort_weight = 0.02
     torque_limit = 60.0             # N m or N: a number, one per dof, or [[...]] per agent and dof (default: none)
-    torque_ratio = 1.5              # or: the limit is 1.5x the starting gains' peak torque (not with torque_limit)
+    # torque_ratio = 1.5            # or: the limit is 1.5x the starting gains' peak torque (not with torque_limit)
     learning_rate = 0.2
     batch = 64                      # training initial conditions, sampled like [initial]
     heldout = 64                    # held-out initial conditions (another seed)
