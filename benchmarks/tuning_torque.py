@@ -12,7 +12,7 @@ point one ``tune`` run:
 
 For each run: the peak ``|tau|`` (N) on the held-out set before and after, the held-out storage
 objective ``(1/T) int S/S(0) dt`` of the tuned gains (no effort term, so the points of different
-weights compare), and the tuned gains. Writes ``benchmarks/tuning_torque.png`` (objective against
+weights compare), and the tuned gains. Writes ``docs/tuning_torque.png`` (objective against
 peak torque, both sweeps), the ``tuning_torque`` block of ``benchmarks/RESULTS.md`` and
 ``benchmarks/_results/tuning_torque.json``.
 
@@ -42,7 +42,7 @@ from tuning.paper import PAPER_PARAMS, PAPER_RUN, PAPER_TORQUE_RATIO  # noqa: E4
 WEIGHTS = (1e-3, 3e-3, 1e-2, 1.5e-2, 2e-2, 3e-2, 0.1)
 RATIOS = (1.0, 1.2, 1.5, 2.0, 3.0)
 LIMIT_WEIGHT = 1e-3
-FIGURE = _bench.HERE / "tuning_torque.png"
+FIGURE = _bench.ROOT / "docs" / "tuning_torque.png"  # shown in docs/TUNING.md (the site serves docs/)
 
 
 def one(net, q0, v0, qh, vh, steps, effort_weight, torque_limit=None) -> dict:
@@ -154,7 +154,7 @@ def main(argv=None) -> int:
     lines += ["", f"The default effort_weight = {DEFAULT_EFFORT_WEIGHT:g}: the tuned peak torque is "
               f"x{ratio_default['peak_after'] / ratio_default['peak_before']:.2f} the untuned one (target <= 1.5x); "
               f"the old default 1e-3 gave x{rows_w[0]['peak_after'] / rows_w[0]['peak_before']:.2f}. "
-              f"Figure: `benchmarks/tuning_torque.png`. Each run {min(r['wall_s'] for r in rows_w + rows_l):.0f}-"
+              f"Figure: `docs/tuning_torque.png`. Each run {min(r['wall_s'] for r in rows_w + rows_l):.0f}-"
               f"{max(r['wall_s'] for r in rows_w + rows_l):.0f} s (the first compiles)."]
     text = "\n".join(lines)
     print(text)
