@@ -215,6 +215,7 @@ def plot_tuning(result, before=None, after=None, dof: int = 0, units: str | None
             ax.axhline(float(limit.min()), color="C3", ls="--", lw=1.0,
                        label=f"torque limit {limit.min():.3g} {torque_units}" + ("" if np.all(limit == limit.min())
                                                                                   else " (smallest)"))
+            ax.set_ylim(0.0, max(ax.get_ylim()[1], 1.1 * float(limit.min())))  # the limit clear of the frame
         ax.set_xlim(float(t[0]), t_end)
         ax.set_xlabel("time $t$ [s]")
         ax.set_ylabel(f"torque $|\\tau|$ [{torque_units}]")
