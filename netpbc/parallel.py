@@ -19,6 +19,15 @@ split the batch over CPU devices:
    (one shared-step solve per device on its share: no communication; numbers equal to the
    unsharded ones to the tolerance).
 
+On one CPU device (the default process) a concrete batch large enough to pay for it is split
+into equal shares run by threads of this process instead (:func:`thread_count`,
+:func:`run_threaded`): each thread runs the one jitted rollout on its share, XLA releases the
+GIL while it runs, and the shares are joined along the batch axis, so a plain ``simulate``
+uses every core with the numbers of a one-thread call (each sample's rollout depends on that
+sample alone; per-sample fields of the stepper, such as the effects' random keys, are sliced
+with it: :meth:`netpbc.steppers.Stepper.for_samples`). Inside a user's ``jit``/``grad``/``vmap``
+(traced inputs) nothing is split: the caller's program decides. ``Execution(threads=1)`` opts out.
+
 Threads, processes and clusters (a batch split into shares, each share one ``simulate``) are the
 next layer up, :mod:`netpbc.executors`, which :func:`netpbc.sweep` uses too.
 """
@@ -36,6 +45,10 @@ from ._checks import is_concrete
 from .rollout import pad_batch, trajectory, trajectory_with_fallback
 
 SUB_BATCH = 256  #: samples per sub-batch when every core is busy (:class:`Execution`'s default)
+#: The fewest samples per thread for which the default splits a batch over threads: below it the
+#: split's host work (slicing, a thread hand-off, joining: about 1 ms a call) is not paid back by
+#: a short rollout. Measured by ``benchmarks/default_cores.py --threshold`` (RESULTS.md, ``default_cores``).
+MIN_SHARE = 16
 
 
 def default_workers() -> int:
@@ -59,12 +72,20 @@ class Execution:
             (the batch sharded over several devices, or ``cores_busy``), else the whole batch;
             0: the whole batch. Only for steppers whose samples are independent. Static.
         cores_busy: this program is one of several running at once (a thread's or a worker
-            process's share, :mod:`netpbc.executors`), so sub-batches keep a light model in cache.
+            process's share, :mod:`netpbc.executors`), so sub-batches keep a light model in cache;
+            it is then never split over threads.
+        threads: how many threads of this process share a concrete batch on one CPU device (each
+            running the one compiled rollout on its share; the numbers of one call). None
+            (default): :func:`default_workers` when the batch has at least :data:`MIN_SHARE`
+            samples per thread, else one; 1: never split (one thread); ``n``: ``n`` threads (at
+            most one per sample). Traced calls, several devices, shared-step solves and
+            ``cores_busy`` run on one thread whatever it says.
     """
 
     shard: bool | str | None = None
     sub_batch: int | None = None
     cores_busy: bool = False
+    threads: int | None = None
 
     def __post_init__(self):
         if not (self.shard is None or isinstance(self.shard, bool) or self.shard == "per_device"):
@@ -73,6 +94,10 @@ class Execution:
         if sb is not None and (isinstance(sb, bool) or not isinstance(sb, (int, np.integer)) or sb < 0):
             raise ValueError(f"sub_batch must be None or an integer >= 0 (samples per sub-batch; 0: all at once), "
                              f"got {sb!r}.")
+        th = self.threads
+        if th is not None and (isinstance(th, bool) or not isinstance(th, (int, np.integer)) or th < 1):
+            raise ValueError(f"threads must be None (every core when it pays) or an integer >= 1 (1: one thread), "
+                             f"got {th!r}.")
 
 
 def use_cpu_devices(n: int | None = None) -> int:
@@ -154,6 +179,59 @@ def _per_device_impl(stepper, net, x0, t0, dt, num_steps, save_every, mesh, sub_
 per_device_trajectory = jax.jit(_per_device_impl, static_argnames=("num_steps", "save_every", "mesh", "sub_batch"))
 
 
+def thread_count(execution: Execution, stepper, net, x0, t0, dt) -> int:
+    """How many threads share the batch of ``x0 (..., B)`` (:class:`Execution`'s ``threads``):
+    1 unless every input is concrete, the backend is one CPU device, the stepper has no shared
+    step and the program is not already one of several (``cores_busy``)."""
+    if execution.cores_busy or execution.threads == 1 or jax.default_backend() != "cpu":
+        return 1
+    B = int(x0.q.shape[-1])
+    if B < 2 or jax.local_device_count() > 1 or stepper.shared_step:
+        return 1
+    if not is_concrete((stepper, net, x0, t0, dt)):
+        return 1
+    if execution.threads is None:
+        w = default_workers()
+        return max(1, min(w, B // MIN_SHARE))
+    return min(int(execution.threads), B)
+
+
+def _take(a, ids):
+    return np.take(np.asarray(a), ids, axis=-1)
+
+
+def run_threaded(execution: Execution, stepper, net, x0, t0, dt, num_steps: int, save_every: int, threads: int):
+    """:func:`netpbc.rollout.trajectory` of ``x0 (..., B)`` in ``threads`` equal shares (the last
+    padded with copies of sample 0, so one compilation serves all), one per thread, each share in
+    sub-batches (every core busy; ``execution.sub_batch`` when given), joined along the batch
+    axis: the numbers of one call. None when the stepper's samples cannot run apart
+    (:meth:`~netpbc.steppers.Stepper.for_samples` says None)."""
+    import concurrent.futures as cf
+
+    B = int(x0.q.shape[-1])
+    size = -(-B // threads)
+    w = -(-B // size)
+    # sub-batches split the state only: a stepper with per-sample fields runs its share at once
+    sub = (SUB_BATCH if execution.sub_batch is None else int(execution.sub_batch)) if stepper.independent_samples else 0
+    shares = []
+    for i in range(w):
+        ids = np.arange(i * size, (i + 1) * size)
+        ids[ids >= B] = 0
+        s = stepper.for_samples(ids)
+        if s is None:
+            return None
+        shares.append((s, jax.tree_util.tree_map(lambda a: _take(a, ids), x0)))
+
+    def one(share):
+        s, x = share
+        return jax.block_until_ready(trajectory(s, net, x, t0, dt, num_steps, save_every, sub))
+
+    with cf.ThreadPoolExecutor(max_workers=w, thread_name_prefix="netpbc-share") as pool:
+        outs = list(pool.map(one, shares))
+    join = lambda *xs: jax.numpy.asarray(np.concatenate([np.asarray(x) for x in xs], axis=-1)[..., :B])  # noqa: E731
+    return jax.tree_util.tree_map(join, *outs)
+
+
 def run_trajectory(execution: Execution, stepper, net, x0, t0, dt, num_steps: int, save_every: int):
     """:func:`netpbc.rollout.trajectory` of ``x0 (..., B)`` run as ``execution`` says: sharded
     over the CPU devices, per device, in sub-batches; the padding of a sharded batch cut off.
@@ -166,6 +244,10 @@ def run_trajectory(execution: Execution, stepper, net, x0, t0, dt, num_steps: in
     Raises:
         ValueError: ``execution.sub_batch`` for a stepper whose samples are not independent.
     """
+    threads = thread_count(execution, stepper, net, x0, t0, dt)
+    out = run_threaded(execution, stepper, net, x0, t0, dt, num_steps, save_every, threads) if threads > 1 else None
+    if out is not None:
+        return out
     shared = stepper.shared_step
     shard = execution.shard
     # a stepper with per-sample state of its own (the effects' keys and buffers) keeps the batch on one device

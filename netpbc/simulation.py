@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import effects, memory
+from . import actuators, effects, memory
 from ._checks import as_float, check_finite, is_concrete, warn_float32_once
 from .methods import from_method
 from .network import Network
@@ -315,6 +315,47 @@ def _check_step(net, stepper, x0, dt, check_dt) -> None:
         warnings.warn(msg, stacklevel=3)
 
 
+CHECKED_SAMPLES = 256  #: initial states whose nominal torque is checked against the model's force ranges
+_CHUNK = 16
+_WARNED: set = set()
+
+
+@jax.jit
+def _nominal_torque(net, t0, x0):
+    bare, x = effects.nominal(net, x0)
+    return bare.applied_torque(t0, x)
+
+
+def check_torque_limits(net: Network, x0: State, t0) -> str | None:
+    """Warn once (per model, law, agent and joint) when the nominal law's torque at the initial
+    states ``x0`` (the first :data:`CHECKED_SAMPLES`) exceeds the force ranges of the agents'
+    MJCF model (:func:`netpbc.actuators.model_force_limits`); nothing when an effect already
+    acts on the torque (:class:`~netpbc.effects.Saturation`), the inputs are traced, or the model
+    has no force ranges. Returns the warning's text (None when nothing was said)."""
+    limits = actuators.model_force_limits(net.model)
+    if limits is None or any(e.acts_on_torque for e in net.effects) or not is_concrete((net, x0, t0)):
+        return None
+    B = int(x0.q.shape[-1])
+    n = min(B, CHECKED_SAMPLES)
+    ids = np.concatenate([np.arange(n), np.zeros((-n) % _CHUNK, int)])  # chunks of one size: one compilation
+    t = jnp.asarray(t0, x0.q.dtype)
+    taus = [np.asarray(_nominal_torque(net, t, jax.tree_util.tree_map(lambda a: jnp.take(a, ids[k:k + _CHUNK], axis=-1),
+                                                                      x0)))
+            for k in range(0, len(ids), _CHUNK)]
+    where = actuators.torque_excess(limits, np.concatenate(taus, axis=-1)[..., :n], net.model.joint_names)
+    if where is None:
+        return None
+    head = where.split(":", 1)[0]
+    key = (net.model.name, type(net.controller).__name__, head)
+    if key in _WARNED:
+        return None
+    _WARNED.add(key)
+    msg = (f"MJCF model {net.model.name!r}: {where}; netpbc applies no actuator limit unless asked: add "
+           "effects=(netpbc.effects.Saturation(),) to clip to the model's ranges, or lower the gains.")
+    warnings.warn(msg, stacklevel=4)
+    return msg
+
+
 def simulate_with(execution: Execution, net: Network, q0: Any, v0: Any, t_final: float | None = None, dt: Any = 1e-3,
                   zeta0: Any = None, save_every: int = 1, **options) -> Trajectory:
     """:func:`simulate` under explicit execution options (:class:`netpbc.parallel.Execution`:
@@ -348,6 +389,7 @@ def simulate_with(execution: Execution, net: Network, q0: Any, v0: Any, t_final:
                  jnp.dtype(dtype).itemsize, x0.zeta is not None, check_memory)
     dt_arr = jnp.asarray(dt, dtype=dtype)
     _check_step(net, stepper, x0, dt, check_dt)
+    check_torque_limits(net, x0, t0)
     xs, taus, Ss, status, tfail, mon = run_trajectory(execution, stepper, net, x0, jnp.asarray(t0, dtype), dt_arr,
                                                       num_steps, int(save_every))
     T = num_steps // save_every + 1

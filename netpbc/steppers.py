@@ -190,6 +190,12 @@ class Stepper(eqx.Module):
         """Each sample's rollout depends on that sample alone (the batch may be split)."""
         return not self.shared_step and not self.carries_effects
 
+    def for_samples(self, ids):
+        """This stepper for the samples ``ids`` (an integer array) of its batch, to run a share of
+        the batch apart (:mod:`netpbc.parallel`'s threads); None when its samples cannot run
+        apart (a shared step size). Steppers with per-sample fields of their own slice them."""
+        return self if self.independent_samples else None
+
     def effects_refusal(self, names: str) -> str:
         """Why this stepper does not run the effects ``names`` (when :attr:`field_effects` is False)."""
         return f"{self.name} does not step networks with effects ({names}); use method='rk4' for them."

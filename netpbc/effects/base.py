@@ -19,6 +19,7 @@ in :meth:`netpbc.Network.vector_field` and so in every stepper that evaluates it
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, ClassVar
 
 import equinox as eqx
@@ -121,8 +122,10 @@ class Saturation(Effect):
         limit: symmetric limit ``|tau| <= limit`` (N m or N): scalar, ``(n,)`` per dof, ``(N,)`` or
             ``(N, 1)`` per agent (``(n,)`` wins when ``N = n``), or ``(N, n)``.
         low, high: asymmetric limits instead (same shapes; ``low < high``).
-        With none given, an MJCF agent's actuator ranges are used (``forcerange``, else
-        ``gear * gain * ctrlrange``, per joint; unlimited dofs get ``inf``).
+        With none given, an MJCF agent's force ranges are used (:func:`actuator_limits`:
+        ``forcerange``, a motor's ``gear * gain * ctrlrange``, the joint's ``actuatorfrcrange``;
+        unlimited dofs get ``inf``); a position servo's ``ctrlrange`` (``kp * ctrlrange`` is
+        no torque limit) is refused or warned about, naming the actuator.
 
     With a computed-torque law the acceleration of the fused pass is corrected by
     ``M^{-1} (tau_sat - tau)`` (one more solve with the agent's ``M``), the same as the forward
@@ -180,32 +183,34 @@ class Saturation(Effect):
 
 
 def actuator_limits(model) -> tuple[np.ndarray, np.ndarray]:
-    """``(low, high)`` per dof ``(n,)`` from an MJCF model's actuators (``inf`` where unlimited)."""
+    """``(low, high)`` per dof ``(n,)`` (N m or N) from an MJCF model's actuators and joints
+    (:func:`netpbc.actuators.force_limits`: ``gear * forcerange``, a motor's ``gear * gain *
+    ctrlrange``, the joint's ``actuatorfrcrange``; ``inf`` where unlimited).
+
+    A position or velocity servo's ``ctrlrange`` is a set-point range, not a torque limit: a dof
+    limited by nothing else is left unlimited with a warning naming the actuator, and a model
+    whose every range is such a servo's is refused.
+
+    Raises:
+        ValueError: the model is not an MJCF model, or nothing in it limits a torque.
+    """
+    from ..actuators import force_limits, servo_message
     from ..models.mjcf import MJCFModel
 
     if not isinstance(model, MJCFModel) or model.mjx_model.model is None:
         raise ValueError(f"Saturation() without limits takes an MJCF model's actuator ranges, but the model is "
                          f"{type(model).__name__}; pass Saturation(limit=...) (N m or N per dof).")
-    mx = model.mjx_model.model
-    n = model.dim
-    low, high = np.full(n, -np.inf), np.full(n, np.inf)
-    for a in range(len(np.asarray(mx.actuator_trntype))):
-        if int(mx.actuator_trntype[a]) != 0:  # joint transmission only
-            continue
-        dof = int(mx.jnt_dofadr[int(mx.actuator_trnid[a][0])])
-        gear = float(mx.actuator_gear[a][0])
-        if bool(mx.actuator_forcelimited[a]):
-            lo, hi = np.asarray(mx.actuator_forcerange[a], float)
-        elif bool(mx.actuator_ctrllimited[a]):
-            lo, hi = float(mx.actuator_gainprm[a][0]) * np.asarray(mx.actuator_ctrlrange[a], float)
-        else:
-            continue
-        lo, hi = sorted((gear * lo, gear * hi))
-        low[dof], high[dof] = max(low[dof], lo), min(high[dof], hi)
-    if np.all(np.isinf(low)) and np.all(np.isinf(high)):
-        raise ValueError(f"Saturation(): MJCF model {model.name!r} has no limited actuator (ctrlrange/forcerange); "
-                         "pass Saturation(limit=...) or add ctrlrange to its actuators.")
-    return low, high
+    lim = force_limits(model.mjx_model.model)
+    if not lim.any:
+        why = (f" ({servo_message(lim.servos)})" if lim.servos else "")
+        raise ValueError(f"Saturation(): MJCF model {model.name!r} gives no torque limit{why}; give its actuators "
+                         "forcerange (forcelimited='true') or its joints actuatorfrcrange, or pass "
+                         "Saturation(limit=...) (N m or N per dof).")
+    if lim.servos:
+        warnings.warn(f"Saturation(): MJCF model {model.name!r}: {servo_message(lim.servos)}; "
+                      "those dofs are left unlimited (give them forcerange or actuatorfrcrange, or pass "
+                      "Saturation(limit=...)).", stacklevel=4)
+    return lim.low, lim.high
 
 
 # ---------------------------------------------------------------------- sampling and noise

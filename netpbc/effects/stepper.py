@@ -68,6 +68,11 @@ class EffectRK4(FixedStep):
     keys: Any = None
     buffer_len: int = eqx.field(static=True, default=0)
 
+    def for_samples(self, ids):
+        """This stepper for the samples ``ids`` of its batch: their keys (each sample's stream is
+        its own, so a share of the batch draws what it draws in the whole batch)."""
+        return self if self.keys is None else eqx.tree_at(lambda s: s.keys, self, self.keys[ids])
+
     def _sample_period(self, net):
         """The law's sample period (s): :class:`SampledData`'s, else the sensor's; False: the law
         runs at every stage."""
