@@ -2,7 +2,9 @@
 
 This module imports no JAX at import time: :func:`init` sets the worker's XLA flags (one
 thread per worker: the pool's processes are the parallelism) and JAX's precision first, then
-the tasks import JAX and netpbc. A worker keeps its compiled rollouts between tasks. It sits
+the tasks import JAX and netpbc; the parent's compilation-cache setting (directory or off) is
+applied too, so a worker loads what the parent's process compiled and stores what it compiles
+(:mod:`netpbc.compile_cache`). A worker keeps its compiled rollouts between tasks. It sits
 below :mod:`netpbc.executors` and imports netpbc only inside the task it runs.
 """
 
@@ -15,13 +17,26 @@ SINGLE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_t
 FIELDS = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time", "monitors")
 
 
-def init(x64: bool, single_thread: bool) -> None:
-    """Worker initialiser: XLA flags before JAX starts, then ``jax_enable_x64`` as the parent's."""
+def init(x64: bool, single_thread: bool, cache: tuple | None = None) -> None:
+    """Worker initialiser: XLA flags before JAX starts, then ``jax_enable_x64`` and the persistent
+    compilation cache (``cache``: :func:`netpbc.compile_cache.current_setting` of the parent: its
+    directory, or None: off) as the parent's."""
     if single_thread:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + SINGLE_THREAD_FLAGS).strip()
     import jax
 
+    from .compile_cache import apply_setting
+
     jax.config.update("jax_enable_x64", bool(x64))
+    apply_setting(cache)
+
+
+def settings() -> dict:
+    """The worker's JAX settings that :func:`init` sets (for the tests): ``x64``, ``cache_dir``."""
+    import jax
+
+    return {"x64": bool(jax.config.read("jax_enable_x64")), "cache_dir": jax.config.jax_compilation_cache_dir,
+            "min_compile_time": float(jax.config.jax_persistent_cache_min_compile_time_secs)}
 
 
 def simulate_share(net, q0, v0, z, args, kwargs) -> dict:

@@ -109,3 +109,35 @@ def cache_entries(path: str | os.PathLike | None = None) -> int:
     if not where.is_dir():
         return 0
     return sum(1 for p in where.iterdir() if p.is_file() and p.name.endswith("-cache"))  # JAX's LRUCache naming
+
+
+def current_setting() -> tuple | None:
+    """This process's cache setting as a picklable tuple ``(directory, min_compile_time_secs,
+    min_entry_size_bytes)``, or None when the cache is off (or JAX is not imported yet): what a
+    worker process is given (:func:`apply_setting`, :class:`netpbc.executors.ProcessPool`)."""
+    import sys
+
+    if "jax" not in sys.modules:
+        return None
+    import jax
+
+    where = jax.config.jax_compilation_cache_dir
+    if where is None:
+        return None
+    return (str(where), float(jax.config.jax_persistent_cache_min_compile_time_secs),
+            int(jax.config.jax_persistent_cache_min_entry_size_bytes))
+
+
+def apply_setting(setting: tuple | None) -> None:
+    """Give this process the cache setting :func:`current_setting` returned in another (a worker's
+    initialiser): that directory and thresholds, or (None) the cache off, whatever the environment
+    says (``JAX_COMPILATION_CACHE_DIR``, ``NETPBC_COMPILATION_CACHE``)."""
+    import jax
+
+    if setting is None:
+        jax.config.update("jax_compilation_cache_dir", None)
+        return
+    where, min_time, min_size = setting
+    jax.config.update("jax_compilation_cache_dir", str(where))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_time))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", int(min_size))

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _procworker
+from . import _procworker, compile_cache
 from .effects import is_random
 from .parallel import Execution, default_workers
 from .simulation import Trajectory, simulate, simulate_with
@@ -188,8 +188,9 @@ class ProcessPool:
     """Worker processes that run :func:`netpbc.simulate` on shares of a batch.
 
     Each worker is a fresh Python (``spawn``) with its own JAX: one CPU device, XLA on one thread
-    (``single_thread``), the parent's ``jax_enable_x64``, each share run in sub-batches (every
-    core busy). A worker compiles a rollout the first time it sees its shapes and keeps it, so
+    (``single_thread``), the parent's ``jax_enable_x64`` and persistent compilation cache (the
+    directory of :func:`netpbc.enable_compilation_cache`, or off, as the parent has it when the
+    pool is made), each share run in sub-batches (every core busy). A worker compiles a rollout the first time it sees its shapes and keeps it, so
     repeated calls pay no compilation; the numbers are those of one ``simulate`` call. The
     network travels by pickling (in memory, between processes, never from a results file), so
     its classes must be importable (defined in a module, not in a notebook's ``__main__``). Use
@@ -209,8 +210,9 @@ class ProcessPool:
 
         self.workers = worker_count(workers, "processes")
         x64 = bool(jax.config.read("jax_enable_x64"))
+        init = (x64, bool(single_thread), compile_cache.current_setting())
         self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                            initializer=_procworker.init, initargs=(x64, bool(single_thread)))
+                                            initializer=_procworker.init, initargs=init)
 
     @property
     def executor(self) -> cf.Executor:

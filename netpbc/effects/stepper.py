@@ -42,12 +42,14 @@ def _draw(keys, tag, k, shape, kind="normal"):
 
 
 def sample_keys(key, ids):
-    """One key per sample: ``fold_in(key, ids[b])``, re-keyed for XLA's counter-based generator
-    (``impl="rbg"``: about 4x faster draws on CPU than threefry, the stream still a pure function
-    of ``(key, ids[b], step)``)."""
+    """One key per sample: ``fold_in(key, ids[b])`` as a threefry key. Threefry's draws are a
+    pure function of each key under ``vmap`` too, so sample ``b`` draws the same numbers in any
+    batch (split over threads or not, alone or with others); XLA's counter-based ``rbg``
+    generator, about 4x faster on CPU, gives a batched draw that depends on the key's place in
+    the batch, so it is not used."""
     kb = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(key, ids)
-    data = jax.vmap(lambda k: jax.random.bits(k, (4,), jnp.uint32))(kb)
-    return jax.vmap(lambda d: jax.random.wrap_key_data(d, impl="rbg"))(data)
+    data = jax.vmap(lambda k: jax.random.bits(k, (2,), jnp.uint32))(kb)
+    return jax.vmap(lambda d: jax.random.wrap_key_data(d, impl="threefry2x32"))(data)
 
 
 def _steps(period, dt):
