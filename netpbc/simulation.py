@@ -213,9 +213,14 @@ def simulate(
 
     A pure JAX function of its array arguments: ``jax.jit``, ``jax.grad`` and ``jax.vmap`` (over
     gains, model parameters, initial states) apply at every batch size and for every stepper and
-    give the numbers of a plain call. A concrete batch is sharded over the process's CPU devices
-    when it has several (:mod:`netpbc.parallel`); execution options (sharding, sub-batches) are
-    :func:`simulate_with`'s, threads and processes :mod:`netpbc.executors`'.
+    give the numbers of a plain call. A concrete batch uses every core: split over threads of
+    this process on one CPU device (at least :data:`netpbc.parallel.MIN_SHARE` samples per
+    thread), sharded over the process's CPU devices when it has several (:mod:`netpbc.parallel`),
+    with the numbers of a one-thread call; inside a trace nothing is split. Execution options
+    (``Execution(threads=1)`` to opt out, sharding, sub-batches) are :func:`simulate_with`'s,
+    worker processes and clusters :mod:`netpbc.executors`'. On an MJCF model with force ranges,
+    a law whose torque at the initial states exceeds them is warned about once
+    (:func:`check_torque_limits`).
 
     Args:
         net: the :class:`~netpbc.Network`.

@@ -33,7 +33,8 @@ silences it):
 
 * constraints (joint and tendon limits, contacts, equality constraints, friction loss): physics of
   the MJX plant only; the laws and ``plant="model"`` see ``M``, ``C``, ``g`` and the passive forces;
-* actuator ``ctrlrange`` / ``forcerange``: applied by neither plant (see actuation below);
+* actuator ``ctrlrange`` / ``forcerange``, joint ``actuatorfrcrange``: applied by neither plant (see
+  actuation below); ``Saturation()`` takes the force ranges (:mod:`netpbc.actuators`);
 * ``integrator="implicit"``, which MJX lacks: ``plant="mjx"`` steps with ``"implicitfast"`` (the
   same implicit damping, without the velocity derivatives of the Coriolis forces);
   :attr:`MJCFModel.integrator` says ``"implicitfast"``;
@@ -373,9 +374,11 @@ def _warn_ignored(name: str, mj, static: StaticMJX, notes: list) -> None:
                else "only MuJoCo's own stepping would apply them (plant='mjx' is refused, see below)")
         items.insert(0, f"constraints ({', '.join(kinds)}): {how}; the laws and plant='model' see M, C, g and the "
                         "passive forces only")
-    if mj.nu and (np.any(mj.actuator_ctrllimited) or np.any(mj.actuator_forcelimited)):
+    if mj.nu and (np.any(mj.actuator_ctrllimited) or np.any(mj.actuator_forcelimited) or np.any(mj.jnt_actfrclimited)):
         items.append("actuator ctrlrange/forcerange: not applied in either plant (the laws' torques enter as "
-                     "generalized forces, qfrc_applied)")
+                     "generalized forces, qfrc_applied); effects=(netpbc.effects.Saturation(),) clips to the force "
+                     "ranges (forcerange, the joints' actuatorfrcrange; a position servo's ctrlrange is no torque "
+                     "limit), and simulate warns when the law's initial torque exceeds them")
     if not items:
         return
     body = "\n".join(f"  - {x}" for x in items)
