@@ -7,7 +7,8 @@ saved every 0.1 s. Methods, timed in this one process, alternating:
 * netpbc, a plain ``simulate(net, q0, v0, ...)`` (the default: split over this machine's cores
   by threads when the inputs are concrete, :mod:`netpbc.parallel`);
 * netpbc on one thread (``simulate_with(Execution(threads=1), ...)``, the opt-out);
-* numpy RK4 vectorised over the batch (batch last, ``A @ X + c``) at the same dt;
+* numpy RK4 vectorised over the batch (batch last, ``A @ X + c``) at the same dt (timed on
+  ``--numpy-samples`` and extrapolated);
 * a scipy ``solve_ivp`` RK45 loop (rtol = atol = 1e-8, one trajectory at a time, timed on
   ``--loop`` samples and extrapolated).
 
@@ -68,6 +69,7 @@ def main(argv=None) -> int:
     ap.add_argument("--t-final", type=float, default=10.0)
     ap.add_argument("--dt", type=float, default=1e-3)
     ap.add_argument("--loop", type=int, default=20, help="trajectories the scipy loop is timed on")
+    ap.add_argument("--numpy-samples", type=int, default=500, help="samples numpy RK4 is timed on (extrapolated)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threshold", action="store_true", help="also time small batches, split against one thread")
     ap.add_argument("--no-write", action="store_true")
@@ -110,8 +112,10 @@ def main(argv=None) -> int:
     diff_one = float(np.abs(np.asarray(tr.q) - np.asarray(one().q)).max())
 
     nrk = mc.numpy_rk4_method(case)
-    ys_np, w_np, _ = bench.timed(nrk.run, dt, np.arange(B))
-    err_np = mc.max_error(ys_np, ref)
+    nidx = np.arange(min(B, args.numpy_samples))
+    ys_np, w_np, _ = bench.timed(nrk.run, dt, nidx)
+    err_np = mc.max_error(ys_np, ref[nidx])
+    w_np *= B / len(nidx)
     sp = mc.scipy_method(case, "RK45")
     idx = np.arange(args.loop)
     ys_sp, w_sp, _ = bench.timed(sp.run, 1e-8, idx)
@@ -125,7 +129,7 @@ def main(argv=None) -> int:
          f"{firsts['split']:.1f}", f"{err_netpbc:.1e}", f"{w_sp_all / best['default']:.1f}x", f"{w_np / best['default']:.1f}x"],
         ["netpbc, `Execution(threads=1)`", 1, f"{B / best['one']:,.0f}", f"{best['one']:.3f}",
          f"{firsts['one thread']:.1f}", f"{err_netpbc:.1e}", f"{w_sp_all / best['one']:.1f}x", f"{w_np / best['one']:.1f}x"],
-        ["numpy RK4, vectorised (batch last), same dt", 1, f"{B / w_np:,.0f}", f"{w_np:.3f}", "-", f"{err_np:.1e}",
+        [f"numpy RK4, vectorised (batch last), same dt ({len(nidx)} timed, extrapolated)", 1, f"{B / w_np:,.0f}", f"{w_np:.3f}", "-", f"{err_np:.1e}",
          f"{w_sp_all / w_np:.1f}x", "1.0x"],
         [f"scipy `solve_ivp` RK45 loop, tol 1e-8 ({len(idx)} timed, extrapolated)", 1, f"{B / w_sp_all:,.1f}",
          f"{w_sp_all:.1f}", "-", f"{err_sp:.1e}", "1.0x", "-"],

@@ -45,10 +45,12 @@ from ._checks import is_concrete
 from .rollout import pad_batch, trajectory, trajectory_with_fallback
 
 SUB_BATCH = 256  #: samples per sub-batch when every core is busy (:class:`Execution`'s default)
-#: The fewest samples per thread for which the default splits a batch over threads: below it the
-#: split's host work (slicing, a thread hand-off, joining: about 1 ms a call) is not paid back by
-#: a short rollout. Measured by ``benchmarks/default_cores.py --threshold`` (RESULTS.md, ``default_cores``).
-MIN_SHARE = 16
+#: The fewest samples per thread for which the default splits a batch over threads. Measured by
+#: ``benchmarks/default_cores.py --threshold`` (RESULTS.md, ``default_cores``; 2 cores, load 11):
+#: batches of 2-256 samples over 1 s ran 5-24 % slower split (no idle core to gain, the share's
+#: sub-batches and hand-off to pay), 2,000 samples over 10 s 1.4x faster. Small batches (a single
+#: run, a tuning evaluation, the tests) stay on one thread; Monte Carlo batches split.
+MIN_SHARE = 128
 
 
 def default_workers() -> int:
