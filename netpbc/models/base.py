@@ -190,6 +190,69 @@ class Model(eqx.Module):
         """``1/2 v^T M(q) v`` (J)."""
         return 0.5 * v @ (self.mass(q) @ v)
 
+    # ------------------------------------------------------------------ inertial parameters
+    def inertial_parameters(self) -> jax.Array:
+        """The parameters ``theta`` the inverse dynamics is linear in, ``(p,)`` (``(N, p)`` for a
+        model with per-agent parameters): ``regressor(q, v, a, w) @ theta`` is the Christoffel-form
+        inverse dynamics (see :meth:`regressor`). Units per entry: :meth:`inertial_parameter_names`.
+
+        Raises:
+            NotImplementedError: the model gives no linear parametrization (:func:`no_regressor`).
+        """
+        raise no_regressor(self, "inertial_parameters")
+
+    def inertial_parameter_names(self) -> tuple[str, ...]:
+        """One name per entry of :meth:`inertial_parameters` (static), e.g. ``"m1*lc1"``."""
+        raise no_regressor(self, "inertial_parameter_names")
+
+    def regressor(self, q: jax.Array, v: jax.Array, a: jax.Array, w: jax.Array) -> jax.Array:
+        """The regressor ``Y(q, v, a, w)``, ``(n, p)``, of one agent (``q, v, a, w: (n,)``)::
+
+            Y(q, v, a, w) @ inertial_parameters()
+                == M(q) a + C(q, v) w + g(q) + [regressed passive terms at w]
+
+        ``M`` includes the armature where the model has one; the passive terms in ``Y`` are those
+        :meth:`passive_outside_regressor` does not return (for the MJCF tree backend with joint
+        dampers, ``D w``; for every other model none), so that always::
+
+            Y(q, v, a, w) @ theta - passive_outside_regressor(q, w)
+                == inverse_dynamics(q, v, a, w) - passive(q, w)
+
+        which is a computed-torque law's model torque with its passive force compensated at the
+        reference velocity ``w`` (:func:`netpbc.controllers.base.passive_compensated`). Linear in
+        ``theta`` exactly (not a linearization); ``Y`` does not depend on ``theta``.
+
+        Raises:
+            NotImplementedError: the model gives no linear parametrization (:func:`no_regressor`).
+        """
+        raise no_regressor(self, "regressor")
+
+    def passive_outside_regressor(self, q: jax.Array, w: jax.Array) -> jax.Array:
+        """The part of ``passive(q, w)`` that :meth:`regressor` does not contain, ``(n,)``
+        (N m or N): all of it by default (the regressor has no passive term)."""
+        return self.passive(q, w)
+
+    def with_inertial_parameters(self, theta: jax.Array) -> "Model":
+        """A model of the same structure whose :meth:`inertial_parameters` are ``theta``
+        (``(p,)``, or ``(N, p)`` for per-agent values); ``theta`` may be traced. No physical
+        consistency is checked (a negative mass gives a model with a negative mass).
+
+        Raises:
+            NotImplementedError: the model gives no linear parametrization (:func:`no_regressor`).
+        """
+        raise no_regressor(self, "with_inertial_parameters")
+
+    def _check_theta(self, theta) -> jax.Array:
+        """``theta`` as an array whose last axis has the length of :meth:`inertial_parameter_names`."""
+        theta = jnp.asarray(theta)
+        p = len(self.inertial_parameter_names())
+        if theta.ndim not in (1, 2) or theta.shape[-1] != p:
+            raise ValueError(
+                f"{type(self).__name__}.with_inertial_parameters: theta has shape {tuple(theta.shape)}; expected "
+                f"({p},) or (N, {p}): one entry per name in inertial_parameter_names() {self.inertial_parameter_names()}."
+            )
+        return theta
+
     # ------------------------------------------------------------------ agents
     def _param_fields(self) -> list[str]:
         import dataclasses
@@ -262,6 +325,17 @@ class Model(eqx.Module):
             else:
                 parts.append(f"{name}=<{tuple(x.shape)}>")
         return f"{type(self).__name__}({', '.join(parts)})"
+
+
+def no_regressor(model: Model, what: str) -> NotImplementedError:
+    """The error of a model without a linear parametrization of its inverse dynamics."""
+    return NotImplementedError(
+        f"{type(model).__name__}.{what}: this model gives no regressor (no parametrization in which its "
+        "inverse dynamics is declared linear). Use a library model (PointMass, Pendulum, TwoLinkArm), an MJCF or "
+        "URDF model on backend='tree', from_lagrangian(..., linear_params=True) for energies linear in their params, "
+        "or implement inertial_parameters, inertial_parameter_names, with_inertial_parameters and regressor in "
+        f"{type(model).__name__}."
+    )
 
 
 #: the methods that make up an agent's dynamics (what ``is_linear`` is a claim about)

@@ -2,6 +2,11 @@
 
 Every parameter is a scalar (all agents alike) or an ``(N,)`` array (one value per agent).
 SI units: kg, m, kg m^2, m/s^2; angles in rad.
+
+Each model gives its inverse dynamics' linear parametrization in closed form
+(:meth:`~netpbc.models.base.Model.regressor`): ``PointMass`` ``theta = (m,)``, ``Pendulum``
+``theta = (m l, m l^2)``, ``TwoLinkArm`` ``theta = (m_i, m_i lc_i, I_i + m_i lc_i^2)`` per link
+(the planar rigid-body parameters; lengths ``l1`` and gravity are geometry, not parameters).
 """
 
 from __future__ import annotations
@@ -31,6 +36,11 @@ def _nonneg(x, name):
     if is_concrete(a) and (np.any(np.asarray(a) < 0) or not np.all(np.isfinite(np.asarray(a)))):
         raise ValueError(f"{name} must be finite and >= 0, got {np.asarray(a)}.")
     return a
+
+
+def _stack(*xs):
+    """Parameters as the last axis: ``(p,)`` for shared values, ``(N, p)`` when some are per agent."""
+    return jnp.stack(jnp.broadcast_arrays(*xs), axis=-1)
 
 
 class PointMass(Model):
@@ -81,6 +91,23 @@ class PointMass(Model):
         """``m`` (exact: ``M`` is constant)."""
         return self.m
 
+    # inertial parameters: theta = (m,), Y = a as one column
+    def inertial_parameters(self):
+        """``theta = (m,)`` (kg): ``(1,)``, or ``(N, 1)`` per agent."""
+        return _stack(self.m)
+
+    def inertial_parameter_names(self):
+        return ("m",)
+
+    def regressor(self, q, v, a, w):
+        """``Y = a`` as one column, ``(n, 1)``: ``Y theta = m a`` (no passive term)."""
+        return a[:, None]
+
+    def with_inertial_parameters(self, theta):
+        """A :class:`PointMass` with ``m = theta[..., 0]`` (may be traced)."""
+        theta = self._check_theta(theta)
+        return eqx.tree_at(lambda s: s.m, self, theta[..., 0])
+
 
 class Pendulum(Model):
     """A point mass on a massless rod, one hinge; ``q = 0`` hangs straight down.
@@ -124,6 +151,25 @@ class Pendulum(Model):
     def potential_energy(self, q):
         """``-m g l cos q`` (J)."""
         return -self.m * self.g0 * self.length * jnp.cos(q[0])
+
+    # inertial parameters: theta = (m l, m l^2), the point mass's first moment and inertia about the hinge
+    def inertial_parameters(self):
+        """``theta = (m l, m l^2)`` (kg m, kg m^2): ``(2,)``, or ``(N, 2)`` per agent."""
+        return _stack(self.m * self.length, self.m * self.length**2)
+
+    def inertial_parameter_names(self):
+        return ("m*l", "m*l^2")
+
+    def regressor(self, q, v, a, w):
+        """``Y = [g sin q, a]``, ``(1, 2)``: ``Y theta = m l^2 a + m g l sin q`` (no passive term)."""
+        return jnp.stack([self.g0 * jnp.sin(q), a], axis=-1).astype(q.dtype)
+
+    def with_inertial_parameters(self, theta):
+        """A :class:`Pendulum` with ``l = theta_1 / theta_0``, ``m = theta_0^2 / theta_1`` (gravity kept;
+        ``theta`` may be traced): every pair of positive ``(m l, m l^2)`` is a point-mass pendulum."""
+        theta = self._check_theta(theta)
+        h, J = theta[..., 0], theta[..., 1]
+        return eqx.tree_at(lambda s: (s.m, s.length), self, (h * h / J, J / h))
 
 
 class TwoLinkArm(Model):
@@ -224,3 +270,39 @@ class TwoLinkArm(Model):
         r2 = f[1] + h * v[0] * v[0] - g2
         det = m11 * m22 - m12 * m12
         return jnp.stack([m22 * r1 - m12 * r2, m11 * r2 - m12 * r1]) / det
+
+    # inertial parameters: per link (m_i, m_i lc_i, I_i + m_i lc_i^2), the planar rigid-body parameters
+    # (mass, first moment along the link, inertia about the joint); l1 and gravity are geometry
+    def inertial_parameters(self):
+        """``theta = (m1, m1 lc1, J1, m2, m2 lc2, J2)``, ``J_i = I_i + m_i lc_i^2`` the inertia about
+        joint ``i`` (kg, kg m, kg m^2): ``(6,)``, or ``(N, 6)`` per agent. ``m1`` alone does not act
+        (its column of :meth:`regressor` is zero): only ``m1 lc1`` and ``J1`` do."""
+        return _stack(self.m1, self.m1 * self.lc1, self.I1 + self.m1 * self.lc1**2,
+                      self.m2, self.m2 * self.lc2, self.I2 + self.m2 * self.lc2**2)
+
+    def inertial_parameter_names(self):
+        return ("m1", "m1*lc1", "I1+m1*lc1^2", "m2", "m2*lc2", "I2+m2*lc2^2")
+
+    def regressor(self, q, v, a, w):
+        """``Y (2, 6)`` with ``Y theta = M(q) a + C(q, v) w + g(q)`` (no passive term), from the
+        closed forms of the class docstring: ``M11 = J1 + m2 l1^2 + J2 + 2 l1 (m2 lc2) cos q2``,
+        ``M12 = J2 + l1 (m2 lc2) cos q2``, ``M22 = J2``, ``h = -l1 (m2 lc2) sin q2``,
+        ``g1 = (m1 lc1 + m2 l1) g cos q1 + (m2 lc2) g cos(q1 + q2)``, ``g2 = (m2 lc2) g cos(q1 + q2)``."""
+        l1, g = self.l1, self.g0
+        c1, c2, s2, c12 = jnp.cos(q[0]), jnp.cos(q[1]), jnp.sin(q[1]), jnp.cos(q[0] + q[1])
+        z = jnp.zeros_like(c1)
+        cw1 = v[1] * w[0] + (v[0] + v[1]) * w[1]  # C w = h * (cw1, -v1 w1)
+        row1 = [z, g * c1, a[0], l1 * l1 * a[0] + l1 * g * c1,
+                l1 * c2 * (2 * a[0] + a[1]) - l1 * s2 * cw1 + g * c12, a[0] + a[1]]
+        row2 = [z, z, z, z, l1 * c2 * a[0] + l1 * s2 * v[0] * w[0] + g * c12, a[0] + a[1]]
+        return jnp.stack([jnp.stack(jnp.broadcast_arrays(*row1)), jnp.stack(jnp.broadcast_arrays(*row2))]).astype(q.dtype)
+
+    def with_inertial_parameters(self, theta):
+        """A :class:`TwoLinkArm` with ``m_i = theta``'s masses, ``lc_i = (m_i lc_i) / m_i`` and
+        ``I_i = J_i - (m_i lc_i)^2 / m_i`` (``l1``, ``l2`` and gravity kept; ``theta`` may be traced;
+        masses must be non-zero)."""
+        theta = self._check_theta(theta)
+        t = [theta[..., k] for k in range(6)]
+        lc1, lc2 = t[1] / t[0], t[4] / t[3]
+        return eqx.tree_at(lambda s: (s.m1, s.lc1, s.I1, s.m2, s.lc2, s.I2), self,
+                           (t[0], lc1, t[2] - t[1] * lc1, t[3], lc2, t[5] - t[4] * lc2))
