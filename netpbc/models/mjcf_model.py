@@ -220,6 +220,85 @@ class MJCFModel(Model):
             inertia = scaled_inertia(self.body_mass, inertia, mass, self.body_names)
         return eqx.tree_at(lambda m: (m.body_mass, m.body_inertia), self, (mass, inertia))
 
+    # ------------------------------------------------------------------ inertial parameters
+    def _tree(self) -> RigidBodyTree | None:
+        """The geometry the dynamics run on (the tree backend replaces armature and damping when
+        its inertial parameters are set)."""
+        return self.tree
+
+    def _regressor_tree(self, what: str) -> RigidBodyTree:
+        if self.tree is None:
+            raise NotImplementedError(
+                f"{type(self).__name__}.{what}: MJCF model {self.name!r} has features only MJX models (tendons, "
+                "gravcomp, fluid forces, nonlinear springs, mocap bodies), so netpbc's kernel gives it no regressor; "
+                "remove them to load it on backend='tree', whose regressor is exact."
+            )
+        return self.tree
+
+    def _regresses_damping(self) -> bool:
+        """Whether the regressor has a damping column per dof (static: the model has passive forces)."""
+        return bool(self.has_passive)
+
+    def inertial_parameter_names(self) -> tuple[str, ...]:
+        """``"<body>.<name>"`` for the ten parameters of each body (world excluded, MuJoCo's body
+        order; :data:`~netpbc.models.rigid_body_regressor.PARAMETER_NAMES`), then
+        ``"armature[<joint>]"`` per dof and, for a model with passive forces, ``"damping[<joint>]"``."""
+        from .rigid_body_regressor import PARAMETER_NAMES
+
+        names = [f"{b}.{k}" for b in self.body_names for k in PARAMETER_NAMES]
+        names += [f"armature[{j}]" for j in self.joint_names]
+        if self._regresses_damping():
+            names += [f"damping[{j}]" for j in self.joint_names]
+        return tuple(names)
+
+    def inertial_parameters(self) -> jax.Array:
+        """``theta``: each body's ten parameters ``(m, m c, I)`` in its link's frame (``I`` about
+        the frame's origin; :mod:`~netpbc.models.rigid_body_regressor`), the joints' armature
+        (kg m^2 or kg) and, with passive forces, their damping (N m s/rad or N s/m): ``(p,)`` with
+        ``p = 10 nb + n (+ n)``, ``(N, p)`` for per-agent masses or stacked models."""
+        from .rigid_body_regressor import body_parameters
+
+        tree = self._regressor_tree("inertial_parameters")
+        body = body_parameters(tree, self.body_mass, self.body_inertia)
+        batch = body.shape[:-2]
+        parts = [body.reshape(batch + (-1,)), jnp.broadcast_to(tree.armature, batch + (self.dim,))]
+        if self._regresses_damping():
+            parts.append(jnp.broadcast_to(tree.damping, batch + (self.dim,)))
+        return jnp.concatenate([jnp.asarray(x, body.dtype) for x in parts], axis=-1)
+
+    def regressor(self, q, v, a, w):
+        """``Y (n, p)``: ``Y @ theta = M(q) a + C(q, v) w + g(q) + D w`` (``M`` with the armature,
+        ``D = diag(damping)`` only for a model with passive forces). In ``Y``: the rigid bodies
+        (:func:`~netpbc.models.rigid_body_regressor.regressor`, one recursive pass), the armature
+        (``diag(a)``) and the linear joint dampers (``diag(w)``); not in ``Y``: the joint springs
+        ``-stiffness (q - springref)`` (:meth:`passive_outside_regressor`; their constants are
+        geometry, not parameters). One agent: ``q, v, a, w: (n,)``, unstacked geometry."""
+        from .rigid_body_regressor import regressor
+
+        tree = self._regressor_tree("regressor")
+        if tree.num_models is not None:
+            raise ValueError(f"{type(self).__name__}.regressor is for one agent; call it on model.agent(i) of "
+                             f"these {tree.num_models} stacked models (or inside the network's vmap).")
+        cols = [regressor(tree, q, v, a, w), jnp.diag(a)]
+        if self._regresses_damping():
+            cols.append(jnp.diag(w))
+        return jnp.concatenate(cols, axis=1)
+
+    def passive_outside_regressor(self, q, w):
+        """``passive(q, w) + D w``: the joint springs, the passive force :meth:`regressor` leaves out, ``(n,)``."""
+        if not self._regresses_damping():
+            return self.passive(q, w)
+        return self.passive(q, w) + self._tree().damping.astype(w.dtype) * w
+
+    def with_inertial_parameters(self, theta):
+        """Needs ``backend="tree"`` (:class:`~netpbc.models.tree_backend.TreeMJCFModel`): MJX's model holds
+        principal inertias, and a general ``theta`` has no principal form without an eigendecomposition."""
+        raise NotImplementedError(
+            f"{type(self).__name__}.with_inertial_parameters: MJCF model {self.name!r} runs on backend={self.backend!r}, "
+            "whose MJX model holds each body's inertia as principal moments and axes; load it with "
+            "from_mjcf(..., backend='tree') (the default) for models with other inertial parameters."
+        )
+
     def __repr__(self) -> str:
         per = self.num_agents_given()
         who = f", per-agent masses for N = {per}" if per else ""

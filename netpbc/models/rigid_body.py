@@ -303,10 +303,9 @@ class Kinematics(eqx.Module):
     Ibar: jax.Array
 
 
-def kinematics(tree: RigidBodyTree, q: jax.Array, body_mass: jax.Array, body_inertia: jax.Array) -> Kinematics:
-    """World poses at ``q (n,)`` (one loop over links), then subspaces and inertias in world
-    coordinates for all links at once; ``body_mass (nb,)``, ``body_inertia (nb, 3)``."""
-    tree = tree.astype(q.dtype)
+def frames(tree: RigidBodyTree, q: jax.Array):
+    """World poses of the links at ``q (n,)`` (one loop over links) and their motion subspaces in
+    world coordinates: ``(Rw (n, 3, 3), pw (n, 3), Sw (n, 3), Sv (n, 3))``; ``tree`` in ``q``'s dtype."""
     R, t = tree.transforms(q)
     Rw, pw = [None] * tree.nv, [None] * tree.nv
     for l, p in enumerate(tree.parent):  # R_w = R_w,parent R, p_w = R_w,parent t + p_w,parent
@@ -314,9 +313,20 @@ def kinematics(tree: RigidBodyTree, q: jax.Array, body_mass: jax.Array, body_ine
     Rw, pw = jnp.stack(Rw), jnp.stack(pw)
     sw, sv = tree.subspace()
     Sw = _mv(Rw, sw)
-    Sv = _mv(Rw, sv) + _cross(pw, Sw)  # velocity of the point at the world origin
-    inertia = tree.link_inertia(body_mass.astype(q.dtype), body_inertia.astype(q.dtype))
-    m, h, Ib = _inertia_to_parent(Rw, pw, inertia)
+    return Rw, pw, Sw, _mv(Rw, sv) + _cross(pw, Sw)  # Sv: velocity of the point at the world origin
+
+
+def kinematics(tree: RigidBodyTree, q: jax.Array, body_mass: jax.Array, body_inertia: jax.Array,
+               inertia=None) -> Kinematics:
+    """World poses at ``q (n,)`` (:func:`frames`), then subspaces and inertias in world
+    coordinates for all links at once; ``body_mass (nb,)``, ``body_inertia (nb, 3)``, or
+    ``inertia = (m (n,), h (n, 3), Ibar (n, 3, 3))`` each link's inertia about its origin in
+    its own frame (then the body arrays are not read)."""
+    tree = tree.astype(q.dtype)
+    Rw, pw, Sw, Sv = frames(tree, q)
+    if inertia is None:
+        inertia = tree.link_inertia(body_mass.astype(q.dtype), body_inertia.astype(q.dtype))
+    m, h, Ib = _inertia_to_parent(Rw, pw, tuple(x.astype(q.dtype) for x in inertia))
     return Kinematics(*_stage((Sw, Sv, m, h, Ib)))
 
 
@@ -409,9 +419,9 @@ def coriolis_matrix(tree, q, v, body_mass, body_inertia) -> jax.Array:
     return rnea(tree, kin, v, jnp.zeros_like(eye), eye, jnp.zeros((n,), q.dtype)).T
 
 
-def forward_dynamics(tree, q, v, tau, body_mass, body_inertia, passive: bool = True) -> jax.Array:
-    """``M^{-1} (tau + f_passive - C(q, v) v - g)``, ``(n,)``."""
-    kin = kinematics(tree, q, body_mass, body_inertia)
+def forward_dynamics(tree, q, v, tau, body_mass, body_inertia, passive: bool = True, kin=None) -> jax.Array:
+    """``M^{-1} (tau + f_passive - C(q, v) v - g)``, ``(n,)`` (``kin``: :func:`kinematics` at ``q``, if known)."""
+    kin = kinematics(tree, q, body_mass, body_inertia) if kin is None else kin
     h = rnea(tree, kin, v, jnp.zeros((1, tree.nv), q.dtype), v[None], _ones(1, q.dtype))[0]
     rhs = tau - h
     if passive:
@@ -455,14 +465,14 @@ def _rnea_torque_pair(tree: RigidBodyTree, kin: Kinematics, v: jax.Array, a: jax
     return tau + jnp.stack([tree.armature.astype(dtype) * a, jnp.zeros_like(a)])
 
 
-def computed_torque(tree, q, v, a_r, w, f, body_mass, body_inertia, passive: bool = True):
+def computed_torque(tree, q, v, a_r, w, f, body_mass, body_inertia, passive: bool = True, kin=None):
     """``(tau, a)`` with ``tau = M a_r + C(q, v) w + g + f``, ``a = a_r + M^{-1}(C(q, v)(w - v) + f_p + f)``.
 
     One kinematics pass, one two-column RNEA (``(a_r, w, g)`` and ``(0, w - v, 0)``, sharing
     their velocities: :func:`_rnea_torque_pair`), one :func:`crba` and one Cholesky solve. All
-    ``(n,)``; ``f_p`` the passive force.
+    ``(n,)``; ``f_p`` the passive force; ``kin``: :func:`kinematics` at ``q``, if known.
     """
-    kin = kinematics(tree, q, body_mass, body_inertia)
+    kin = kinematics(tree, q, body_mass, body_inertia) if kin is None else kin
     dt = q.dtype
     out = _rnea_torque_pair(tree, kin, v, a_r, w)
     rhs = out[1] + f
