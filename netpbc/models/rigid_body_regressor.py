@@ -24,9 +24,10 @@ velocity ``V = (omega, nu)``, the second velocity ``W = (varpi, u)`` (from ``w``
     m c_k:   n = e_k x f_m,         f = alpha x e_k + 1/2 [(omega . e_k) varpi + (varpi . e_k) omega] - (omega . varpi) e_k
     I_(kl):  n = E_kl alpha + 1/2 [omega x E_kl varpi + varpi x E_kl omega],    f = 0
 
-(``E_kl`` the symmetric unit matrix of entry ``kl``). Each column's force is mapped back to world
-coordinates (``f_w = R f``, ``n_o = R n + p x f_w``) and ``Y[j, (b, k)] = S_j . F_(l_b, k)`` for
-``j`` an ancestor of (or equal to) the body's link ``l_b``, zero otherwise: ``tau = Y pi``. One
+(``E_kl`` the symmetric unit matrix of entry ``kl``). ``Y[j, (b, k)] = S_j . F_(l_b, k)`` for ``j``
+an ancestor of (or equal to) the body's link ``l_b``, zero otherwise (``tau = Y pi``), with the
+subspace ``S_j`` expressed in link ``l``'s frame (``(R^T S_omega, R^T (S_v + S_omega x p))``, the dual
+of mapping the forces to the world), so that only the non-zero parts of the columns enter. One
 kinematics pass, one velocity / acceleration pass (as the RNEA's), ``O(n)`` column
 constructions and an ``O(n^2)`` projection, all as array operations over the links (no
 ``jacfwd`` over ``10 nb`` parameters).
@@ -106,22 +107,18 @@ def _sym_times(x):
 
 
 def _columns(V, W, Ap):
-    """The link force's ten columns in the link frame: moments and forces, each ``(n, 10, 3)``."""
+    """The link force's ten columns in the link frame, by their non-zero parts: the mass column's
+    force ``f_m (n, 3)``, the first moments' forces ``f_h (n, 3, 3)`` (``[l, k, :]``; their moments
+    are ``e_k x f_m``) and the inertia entries' moments ``n_I (n, 6, 3)`` (their forces are 0)."""
     om, nu = V
     vp, u = W
     al, be = Ap
-    fm = be + 0.5 * (rb._cross(om, u) + rb._cross(vp, nu))  # (n, 3)
+    fm = be + 0.5 * (rb._cross(om, u) + rb._cross(vp, nu))
     eye = jnp.asarray(rb._EYE3, om.dtype)
-    # m c_k: n = e_k x f_m; f = alpha x e_k + 1/2 [(omega . e_k) varpi + (varpi . e_k) omega] - (omega . varpi) e_k
-    n_h = rb._cross(eye[None], fm[:, None, :])
     f_h = (rb._cross(al[:, None, :], eye[None]) + 0.5 * (om[:, :, None] * vp[:, None, :] + vp[:, :, None] * om[:, None, :])
            - rb._dot(om, vp)[:, None, None] * eye)
-    # I_kl: n = E_kl alpha + 1/2 [omega x E_kl varpi + varpi x E_kl omega]
     n_I = _sym_times(al) + 0.5 * (rb._cross(om[:, None, :], _sym_times(vp)) + rb._cross(vp[:, None, :], _sym_times(om)))
-    zero = jnp.zeros_like(fm)[:, None, :]
-    N = jnp.concatenate([zero, n_h, n_I], axis=1)
-    F = jnp.concatenate([fm[:, None, :], f_h, jnp.zeros_like(n_I)], axis=1)
-    return N, F
+    return fm, f_h, n_I
 
 
 def regressor(tree: RigidBodyTree, q: jax.Array, v: jax.Array, a: jax.Array, w: jax.Array) -> jax.Array:
@@ -142,13 +139,21 @@ def regressor(tree: RigidBodyTree, q: jax.Array, v: jax.Array, a: jax.Array, w: 
     VxW = rb._cross_m(V, W)
     Ap = (A[0] - 0.5 * VxW[0], A[1] - 0.5 * VxW[1])
     local = rb._stage(tuple(_to_link(Rw, pw, X) for X in (V, W, Ap)))
-    N, F = rb._stage(_columns(*local))
-    # back to world coordinates (world origin), then project on every ancestor's subspace
-    Fw = rb._mv(Rw[:, None], F)
-    Nw = rb._mv(Rw[:, None], N) + rb._cross(pw[:, None, :], Fw)
-    G = (rb._dot(Sw[:, None, None, :], Nw[None]) + rb._dot(Sv[:, None, None, :], Fw[None]))  # (n_j, n_l, 10)
+    fm, f_h, n_I = rb._stage(_columns(*local))
+    # every subspace S_j in every link l's frame, (j, l, 3): the dual of mapping the forces to the world
+    RT = jnp.swapaxes(Rw, -1, -2)[None]
+    sw = rb._mv(RT, Sw[:, None, :])
+    sv = rb._mv(RT, Sv[:, None, :] + rb._cross(Sw[:, None, :], pw[None]))
+    Gm = rb._dot(sv, fm[None])  # the mass column: S_j . (0, f_m)
+    # first moments: sw . (e_k x f_m) + sv . f_h[k] = (f_m x sw)_k + sum_c f_h[k, c] sv_c
+    Gh = rb._cross(fm[None], sw) + sum(f_h[None, :, :, c] * sv[:, :, None, c] for c in range(3))
+    GI = sum(n_I[None, :, :, c] * sw[:, :, None, c] for c in range(3))  # inertia entries: sw . n_I
+    G = jnp.concatenate([Gm[..., None], Gh, GI], -1)  # (n_j, n_l, 10)
     anc = rb._ancestors(par)  # anc[l, j] = 1: j is l or one of its ancestors
     links = np.asarray([max(l, 0) for l in tree.body_link])
     mask = anc.T[:, links] * (np.asarray(tree.body_link) >= 0)[None, :]  # (n, nb)
-    Y = G[:, links, :] * jnp.asarray(mask, G.dtype)[:, :, None]
+    if np.array_equal(links, np.arange(tree.nv)):  # one body per link, in link order: no gather
+        Y = G * jnp.asarray(mask, G.dtype)[:, :, None]
+    else:
+        Y = G[:, links, :] * jnp.asarray(mask, G.dtype)[:, :, None]
     return Y.reshape(tree.nv, 10 * len(links))
