@@ -23,6 +23,7 @@ nav:
       - notebooks/02_heterogeneous_arms.ipynb
       - notebooks/03_gain_tuning.ipynb
       - notebooks/04_monte_carlo.ipynb
+      - notebooks/05_robustness.ipynb
   - API reference:
       - api/index.md
       - Networks and simulation: api/core.md
@@ -43,6 +44,13 @@ markdown_extensions:
   - tables
   - admonition
   - pymdownx.superfences
+  - pymdownx.arithmatex:  # $...$ and $$...$$ become maths, typeset by MathJax (docs/javascripts/mathjax.js)
+      generic: true
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+extra_css:
+  - stylesheets/extra.css
 plugins:
   - search
   - mkdocstrings:

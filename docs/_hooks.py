@@ -3,6 +3,9 @@ notebooks from ``notebooks/``, and links between repository files made links of 
 
 * ``index.md`` is generated from ``README.md``.
 * ``notebooks/*.ipynb`` are added to the site's files before mkdocs-jupyter renders them.
+* Sphinx roles the docstrings use (``:class:`~netpbc.Network```, ``:meth:`...```) become
+  cross-references of the API reference (a link where mkdocstrings knows the object, plain code
+  otherwise), not raw ``:meth:`` text.
 * A relative link of a page (README, ``docs/*.md``) to a page of ``docs/`` or a notebook becomes a link
   to that page of the site. A link to any other file of the repository (source, examples,
   benchmarks) becomes a link to the file on the repository host when ``repo_url`` is set, else
@@ -73,11 +76,30 @@ def on_page_markdown(markdown, page, config, files):
 _HREF = re.compile(r'href="([^"#:]+\.(?:md|ipynb))(#[^"]*)?"')
 
 
+# a Sphinx role as the docstrings' markdown renders it: :meth:<code>~pkg.Obj.name</code>, or :func:<code>title <target></code>
+_ROLE = re.compile(r":(?:py:)?(?:meth|func|class|attr|mod|data|exc|obj|const):<code>([^<]*)</code>")
+_ROLE_TEXT = re.compile(r":(?:py:)?(?:meth|func|class|attr|mod|data|exc|obj|const):`~?\.?([^`]+)`")  # in code blocks
+_TITLED = re.compile(r"^(.*?)\s*&lt;(.+)&gt;$")
+
+
+def _role(m):
+    text = m.group(1)
+    titled = _TITLED.match(text)
+    if titled:
+        title, target = titled.group(1), titled.group(2)
+    else:
+        target = text.lstrip("~.!")
+        title = target.rsplit(".", 1)[-1] if text.startswith("~") else target
+    ident = target.lstrip("~.!").removesuffix("()")
+    return f'<autoref identifier="{ident}" optional><code>{title}</code></autoref>'
+
+
 def on_page_content(html, page, config, files):
-    """Notebook pages (HTML from nbconvert, no markdown pass): their links to pages of ``docs/`` and to
-    other notebooks become links to those pages of the site."""
+    """Pages: Sphinx roles become optional cross-references (resolved by mkdocs-autorefs after every
+    page is rendered). Notebook pages (HTML from nbconvert, no markdown pass): their links to pages of
+    ``docs/`` and to other notebooks become links to those pages of the site."""
     if not page.file.src_uri.startswith("notebooks/"):
-        return html
+        return _ROLE_TEXT.sub(lambda m: m.group(1), _ROLE.sub(_role, html))
 
     def sub(m):
         rel = posixpath.normpath(posixpath.join("notebooks", m.group(1)))

@@ -34,7 +34,8 @@ class Graph(eqx.Module):
 
     Attributes:
         num_agents: ``N`` (static).
-        tail, head: ``(E,)`` int32 arrays of edge endpoints.
+        tail: ``(E,)`` int32 array of the edges' tails.
+        head: ``(E,)`` int32 array of the edges' heads.
         weights: ``(E,)`` float edge weights.
 
     Raises:

@@ -111,7 +111,8 @@ class RosenbrockW(Stepper):
     spacing), see the module docstring for the method, the W matrix and the shapes.
 
     Attributes:
-        rtol, atol: tolerances (traced: new values reuse the compiled rollout).
+        rtol: relative tolerance (traced: new values reuse the compiled rollout).
+        atol: absolute tolerance (traced, likewise).
         max_steps: step budget (accepted plus rejected) of the whole rollout, as for
             :class:`~netpbc.steppers.Diffrax` (checked after each block; a block itself may take
             up to ``max_steps``); a sample that runs out is flagged (status 1).

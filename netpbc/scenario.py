@@ -95,8 +95,11 @@ class Scenario:
         model: the agent model.
         reference: the :class:`~netpbc.reference.Reference`.
         laws: ``{law name: controller}`` in file order.
-        t_final, dt, save_every, check_dt, plant: simulation settings (``plant = "mjx"`` lets
-            MuJoCo MJX step the physics of an MJCF model).
+        t_final: simulation horizon (s).
+        dt: simulation step (s).
+        save_every: steps between saved points.
+        check_dt: the step-size check (``simulate(check_dt=...)``).
+        plant: ``"model"``, or ``"mjx"`` to let MuJoCo MJX step the physics of an MJCF model.
         initial: the ``[initial]`` table.
         raw: the parsed TOML (for subcommands' own sections such as ``[tuning]``).
         source: the TOML text it was parsed from (what :mod:`netpbc.io` embeds in a result).

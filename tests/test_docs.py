@@ -28,6 +28,7 @@ OLD_SPEC = "NOTES" + ".md"  # built so that this file does not cite it
 README_COMMANDS = [
     "python3 -m venv .venv && .venv/bin/pip install -q -e . && .venv/bin/netpbc paper",
     "python3 -m venv .venv && .venv/bin/pip install -q -e '.[test]' && .venv/bin/python -m pytest -n 2 -q --durations=20",
+    '.venv/bin/python -m pytest -n 2 -q -m "not slow"',  # the edit loop: the tests marked slow left out
 ]
 
 _FENCE = re.compile(r"^ {0,3}(`{3,}|~{3,})")

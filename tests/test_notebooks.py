@@ -1,8 +1,14 @@
-"""The notebooks run top to bottom on a fresh kernel, and are committed with outputs cleared."""
+"""The notebooks run top to bottom on a fresh kernel, and are committed with outputs cleared.
+
+The kernels run with ``NETPBC_NOTEBOOK_FAST=1``: each notebook reads it and takes fewer samples,
+optimiser steps and shorter horizons (every cell, figure and comparison still runs; the docs build
+runs the full ones). They share this worker's compilation cache (tests/conftest.py).
+"""
 
 import json
 from pathlib import Path
 
+import jax
 import pytest
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
@@ -15,10 +21,14 @@ def test_committed_without_outputs(path):
     assert not dirty, f"{path.name}: cells {dirty} carry outputs; clear them before committing"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_runs_top_to_bottom(path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel uses its inline backend, as in Jupyter
+    monkeypatch.setenv("NETPBC_NOTEBOOK_FAST", "1")
+    if jax.config.jax_compilation_cache_dir:  # the worker's own cache: a kernel runs while its worker waits
+        monkeypatch.setenv("NETPBC_CACHE_DIR", jax.config.jax_compilation_cache_dir)
     from nbclient import NotebookClient
 
     nb = nbformat.read(path, as_version=4)

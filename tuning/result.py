@@ -153,8 +153,10 @@ class TuneResult:
         gains: ``{name: array}`` tuned gains.
         initial_gains: ``{name: array}`` the starting gains.
         history: the per-step :class:`History`.
-        initial_cost, final_cost: training cost (the mean over ``q0, v0``) at the initial / tuned gains.
-        heldout_initial_cost, heldout_final_cost: the same on ``heldout`` (None without it).
+        initial_cost: training cost (the mean over ``q0, v0``) at the initial gains.
+        final_cost: the same at the tuned gains.
+        heldout_initial_cost: the initial cost on ``heldout`` (None without it).
+        heldout_final_cost: the final cost on ``heldout`` (None without it).
         refinement: ``{"initial": {...}, "final": {...}}`` with ``cost_dt``, ``cost_dt4`` and
             ``rel_diff = |J(dt) - J(dt/4)| / |J(dt/4)|``, or None when skipped.
         refinement_ok: every ``rel_diff < refine_rtol`` (None when skipped).

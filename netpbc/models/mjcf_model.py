@@ -58,7 +58,8 @@ class MJCFModel(Model):
             of mass (kg m^2).
         dim: ``n = nv`` (static).
         name: the MJCF model name (static).
-        joint_names, body_names: MuJoCo's names (world excluded; unnamed ones as ``#i``).
+        joint_names: MuJoCo's joint names (unnamed ones as ``#i``).
+        body_names: MuJoCo's body names (world excluded; unnamed ones as ``#i``).
         actuation: ``"actuators"`` or ``"generalized"`` (see :func:`from_mjcf`).
         undriven: names of the joints no actuator drives (static).
         integrator: the integrator ``plant="mjx"`` steps with: the MJCF's (``"euler"``, ``"rk4"``,

@@ -54,7 +54,9 @@ class Observation:
     Attributes:
         net: the network (inside a vmapped rollout: the network of this group of samples).
         k: step index (int32 scalar), ``t = t0 + k dt``.
-        t, t0, dt: time, initial time and step (s).
+        t: time (s).
+        t0: initial time (s).
+        dt: step (s).
         x: the :class:`~netpbc.State` (``q, v: (N, n, B)``, ``zeta: (E, n, B)`` or None).
         tau: the law's torque at ``(t, x)``, ``(N, n, B)``.
 
