@@ -6,12 +6,22 @@ The cache lives in ``.pytest_cache/jax-compilation-cache/<worker>`` (one folder 
 pytest-xdist worker: JAX writes an entry without a lock, and a worker must never read another's
 half-written file; ``main`` without xdist), or under ``$NETPBC_CACHE_DIR`` when set.
 ``NETPBC_COMPILATION_CACHE=0`` (or the older ``NETPBC_TEST_NO_JAX_CACHE=1``) turns it off.
+
+XLA compiles with LLVM's optimisations off (``FAST_COMPILE`` appended to ``XLA_FLAGS``, inherited by
+the notebook kernels and the command-line subprocesses): the suite is compile-bound, and on the
+four ``test_pure`` gradient tests this took 28 % less CPU time (129 s -> 93 s) for the same numbers
+(XLA's HLO passes still run; floating-point semantics are unchanged: no fast-math either way).
+``NETPBC_TEST_XLA_OPTIMIZE=1`` compiles as a user's program does.
 """
 
 import os
 from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if os.environ.get("NETPBC_TEST_XLA_OPTIMIZE", "") not in ("1", "true", "yes") and \
+        "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
 

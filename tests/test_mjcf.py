@@ -147,6 +147,7 @@ def _zoh_rk4(net, q0, v0, dt, steps):
     return jax.lax.scan(step, (q0, v0), jnp.arange(steps))[1]
 
 
+@pytest.mark.slow
 def test_mjx_plant_agrees_with_model_plant():
     m = npc.models.from_mjcf(TWO_LINK, body_mass=MASSES)
     assert m.integrator == "rk4" and m.num_constraints == 0 and not m.has_passive

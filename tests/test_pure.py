@@ -53,7 +53,8 @@ def _fd(f, x, h):
     return (f(x + h) - f(x - h)) / (2 * h)
 
 
-@pytest.mark.parametrize("B, method", [(1, "rk4"), (128, "rk4"), (1000, "rk4"), (128, "tsit5-per-sample")])
+@pytest.mark.parametrize("B, method", [(1, "rk4")] + [pytest.param(*bm, marks=pytest.mark.slow)
+                                       for bm in ((128, "rk4"), (1000, "rk4"), (128, "tsit5-per-sample"))])
 def test_grad_through_simulate_equals_finite_differences(B, method):
     """jax.jit(jax.grad) of a rollout cost of a ring of two-link arms w.r.t. the gain K, at batch
     sizes 1, 128 and 1000 (128 used to raise UnexpectedTracerError: threads inside simulate),
@@ -134,6 +135,7 @@ def test_jit_and_grad_of_every_linear_stepper(stepper):
         np.testing.assert_allclose(float(g[i]), _fd(lambda x: float(f(Pi0 + x * e / 1e-5)), 0.0, 1e-5), rtol=1e-7)
 
 
+@pytest.mark.slow
 def test_grad_through_an_mjcf_agent_equals_finite_differences():
     """A ring of three examples/two_link_arm.xml agents (the MJCF kernel on the nonlinear path):
     jit(grad) w.r.t. K and a body mass scale equals central differences (batch of 4)."""
@@ -243,6 +245,7 @@ def test_sub_batches_give_the_one_call_numbers():
         npc.simulate(net, q0, 0 * q0, sub_batch=3, **kw)
 
 
+@pytest.mark.slow
 def test_process_pool_equals_one_call():
     """netpbc.executors.ProcessPool: an odd batch of an edge-state law over 2 worker processes
     (fresh Pythons, single-threaded XLA, the parent's float64) gives the plain call's trajectory
@@ -272,6 +275,7 @@ def test_process_pool_equals_one_call():
         par.ProcessPool(0)
 
 
+@pytest.mark.slow
 def test_sharded_over_cpu_devices_equals_one_device():
     """netpbc.parallel: in a process given two CPU devices (use_cpu_devices before JAX starts),
     simulate_sharded of an odd batch equals the plain call sample by sample; with

@@ -270,6 +270,7 @@ print("finished", flush=True)
 """
 
 
+@pytest.mark.slow
 def test_killed_process_resumes_to_the_uninterrupted_table(tmp_path):
     num = 400  # 50 chunks: the process is killed right after its first chunk is on disk
     script = tmp_path / "run.py"

@@ -112,6 +112,7 @@ def check_gradients_and_shrinking(net, q0, v0, shape, sets=10, seed=0):
 
 
 # ---------------------------------------------------------------------- tests
+@pytest.mark.slow
 def test_paper_example_artificial_spring_improves_on_heldout_and_certifies(tmp_path):
     """netpbc paper's closing run: Pi, K of Prop. 1 from the paper's gains (K_zeta, the edge filter's
     bandwidth, has no interior optimum: docs/TUNING.md), 64 training and 64 held-out initial
@@ -149,6 +150,7 @@ def test_paper_example_artificial_spring_improves_on_heldout_and_certifies(tmp_p
     check_gradients_and_shrinking(SC.network("artificial_spring"), QP, VP, PAPER_SHAPE, seed=1)
 
 
+@pytest.mark.slow
 def test_paper_example_backstepping_via_cli(tmp_path, capsys):
     """`netpbc tune` on the paper's scenario: Pi, Delta, K of Prop. 2; writes the tuned scenario,
     tuning.png and the result; the held-out cost drops and the certificate holds; then Prop. 2's

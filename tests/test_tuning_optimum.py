@@ -280,6 +280,7 @@ def test_two_link_arm_ring_gradient_and_tuning():
     assert r.final_cost < r.initial_cost
 
 
+@pytest.mark.slow
 def test_mjcf_arm_ring_gradient():
     """A ring of three MJCF two-link arms (examples/two_link_arm.xml, the tree backend) under Prop. 2:
     the gradient of the tuning cost equals central differences (every gain, distinct initial
@@ -294,6 +295,7 @@ def test_mjcf_arm_ring_gradient():
     assert all(abs(float(v)) > 1e-6 * J for v in g.values())
 
 
+@pytest.mark.slow
 def test_per_agent_gains_do_not_collapse_in_the_reference_metric():
     """Per-agent gains (a Pi, K, Delta per agent, unequal masses): in the tuned gains' own metric
     (``objective="storage_own"``) the cost is minimised by shrinking some agents' Pi and Delta towards
