@@ -2,7 +2,8 @@
 notebooks from ``notebooks/``, and links between repository files made links of the site.
 
 * ``index.md`` is generated from ``README.md``.
-* ``notebooks/*.ipynb`` are added to the site's files before mkdocs-jupyter renders them.
+* ``notebooks/*.ipynb`` are added to the site's files before mkdocs-jupyter renders them, and each
+  one that the ``Notebooks`` section of mkdocs.yml's ``nav`` does not list is appended to it.
 * Sphinx roles the docstrings use (``:class:`~netpbc.Network```, ``:meth:`...```) become
   cross-references of the API reference (a link where mkdocstrings knows the object, plain code
   otherwise), not raw ``:meth:`` text.
@@ -24,6 +25,17 @@ from mkdocs.structure.files import File
 ROOT = Path(__file__).resolve().parent.parent
 _LINK = re.compile(r"(?<!!)\[([^\]]*)\]\(\s*<?([^)\s>]+)>?\s*\)")
 _FENCE = re.compile(r"^ {0,3}(`{3,}|~{3,})")
+
+
+def on_config(config):
+    """Append every notebook of ``notebooks/`` that the navigation's ``Notebooks`` section misses."""
+    for section in config["nav"] or []:
+        if isinstance(section, dict) and isinstance(section.get("Notebooks"), list):
+            listed = section["Notebooks"]
+            have = {e if isinstance(e, str) else next(iter(e.values())) for e in listed}
+            listed += [f"notebooks/{nb.name}" for nb in sorted((ROOT / "notebooks").glob("*.ipynb"))
+                       if f"notebooks/{nb.name}" not in have]
+    return config
 
 
 @event_priority(100)  # before mkdocs-jupyter wraps the notebooks

@@ -13,6 +13,7 @@ from netpbc.cli import main
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
+@pytest.mark.slow
 def test_paper_runs_all_four_laws_and_writes_figures(tmp_path, capsys):
     assert main(["paper", "--no-tune", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -29,6 +30,7 @@ def test_paper_runs_all_four_laws_and_writes_figures(tmp_path, capsys):
     assert float(cells[1]) < 1e-10  # q_i(10) = q_d
 
 
+@pytest.mark.slow
 def test_simulate_writes_npz(tmp_path, capsys):
     sc = tmp_path / "s.toml"
     text = (EXAMPLES / "paper_section5.toml").read_text().replace("t_final = 10.0", "t_final = 1.0")
@@ -201,6 +203,7 @@ def test_bad_flags_and_paths_exit_2_before_importing_jax(tmp_path, argv, says):
 
 
 # ---------------------------------------------------------------------- a user's law from the command line (item 7)
+@pytest.mark.slow
 def test_user_law_through_netpbc_simulate_and_the_cache_flag(tmp_path):
     """`netpbc simulate` runs a law defined in a module beside the scenario file (not on PYTHONPATH):
     the trajectory equals the one of the network built in Python. The run fills the compilation cache

@@ -89,6 +89,20 @@ def test_every_notebook_is_in_the_navigation(site):
         assert not missing, f"{page}: notebooks missing from the navigation: {missing}"
 
 
+def test_a_notebook_missing_from_mkdocs_yml_is_appended_to_the_navigation():
+    """docs/_hooks.py's on_config: a notebook that mkdocs.yml's nav does not list (a new one) is added."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_netpbc_docs_hooks", ROOT / "docs" / "_hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    nav = [{"Home": "index.md"}, {"Notebooks": [f"notebooks/{NOTEBOOKS[0]}.ipynb", {"Named": f"notebooks/{NOTEBOOKS[1]}.ipynb"}]}]
+    hooks.on_config({"nav": nav})
+    assert nav[1]["Notebooks"][:2] == [f"notebooks/{NOTEBOOKS[0]}.ipynb", {"Named": f"notebooks/{NOTEBOOKS[1]}.ipynb"}]
+    assert nav[1]["Notebooks"][2:] == [f"notebooks/{nb}.ipynb" for nb in NOTEBOOKS[2:]]
+    assert nav[0] == {"Home": "index.md"}
+
+
 def test_theory_maths_is_rendered_by_mathjax(site):
     html = (site / "THEORY" / "index.html").read_text()
     blocks = re.findall(r'<div class="arithmatex">\\\[(.*?)\\\]</div>', html, re.S)

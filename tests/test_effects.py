@@ -360,6 +360,7 @@ period = 0.02
 """
 
 
+@pytest.mark.slow
 def test_scenario_effects_table_and_cli(tmp_path, capsys):
     from pathlib import Path
 

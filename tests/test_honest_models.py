@@ -245,6 +245,7 @@ def test_arcak_on_two_rings_is_refused_naming_what_is_not_covered():
         npc.Network(TWO_RINGS, npc.models.PointMass(MASSES), C.ArtificialSpring())
 
 
+@pytest.mark.slow
 def test_mjcf_joint_dampers_are_credited_and_fluid_forces_are_not():
     """MuJoCo's ``qfrc_passive``: joint dampers are linear (credit ``diag(damping)``, equal to the
     Jacobian of the passive force, on both backends); with fluid forces the MJX passive force is not

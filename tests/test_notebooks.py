@@ -29,6 +29,8 @@ def test_runs_top_to_bottom(path, monkeypatch):
     monkeypatch.setenv("NETPBC_NOTEBOOK_FAST", "1")
     if jax.config.jax_compilation_cache_dir:  # the worker's own cache: a kernel runs while its worker waits
         monkeypatch.setenv("NETPBC_CACHE_DIR", jax.config.jax_compilation_cache_dir)
+    else:  # the suite's cache is off: so is the notebook's (never the user's ~/.cache from a test)
+        monkeypatch.setenv("NETPBC_COMPILATION_CACHE", "0")
     from nbclient import NotebookClient
 
     nb = nbformat.read(path, as_version=4)
