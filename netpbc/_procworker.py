@@ -12,7 +12,7 @@ import os
 
 SINGLE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 #: the :class:`~netpbc.simulation.Trajectory` fields a share returns (joined by ``netpbc.executors``)
-FIELDS = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time", "monitors")
+FIELDS = ("t", "dt", "q", "v", "zeta", "tau", "storage", "status", "failure_time", "monitors", "xi")
 
 
 def init(x64: bool, single_thread: bool) -> None:

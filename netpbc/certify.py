@@ -216,10 +216,18 @@ def check_trajectory(net: Network, traj: Trajectory) -> None:
         if tuple(got) != zw:
             what = f"{rows} = 2E edge-state copies" if rows != E else f"E = {E} edges"
             raise _shape_error("zeta", got, f"(..., T, rows, n) = {zw} ({what})")
+    has_agent = net.controller.has_agent_state
+    xi = getattr(traj, "xi", None)
+    if has_agent != (xi is not None):
+        have = "None" if xi is None else f"shape {tuple(np.shape(xi))}"
+        raise ValueError(f"traj.xi is {have} but {type(net.controller).__name__} "
+                         f"{'has' if has_agent else 'has no'} agent state: certify a trajectory with the network that produced it.")
+    if has_agent and tuple(np.shape(xi))[:len(batch) + 2] != batch + (T, N):
+        raise _shape_error("xi", np.shape(xi), f"(..., T, N, p) = {batch + (T, N)} + (p,)")
 
 
 @partial(jax.jit, static_argnames=("rtol", "floor"))
-def _scan(net: Network, t, q, v, zeta, tau, S, rtol: float, floor: float):
+def _scan(net: Network, t, q, v, zeta, tau, S, rtol: float, floor: float, xi=None):
     """One pass over the saved points (``(T, N, n, B)`` etc., ``S: (T, B)``): the shared
     accumulators of :mod:`netpbc.certificate_math` (``dS/dt`` by JVP against the law's closed
     form, the decay rate, the measured-rate fit), the effects' monitor, ``lambda_max(M)`` per
@@ -227,13 +235,13 @@ def _scan(net: Network, t, q, v, zeta, tau, S, rtol: float, floor: float):
     e = t - t[0]
 
     def at(k):
-        x = State(q[k], v[k], None if zeta is None else zeta[k])
+        x = State(q[k], v[k], None if zeta is None else zeta[k], None if xi is None else xi[k])
         dx, _ = net.vector_field(t[k], x)
         dSdt = jax.jvp(lambda tt, xx: net.storage(tt, xx), (t[k], x), (jnp.ones_like(t[k]), dx))[1]
         lam = agent_map(net, lambda m, qq: cm.mass_lambda(m, qq, exact=True), x.q)  # (N, B)
         return x, dSdt, net.storage_rate(t[k], x), net.storage(t[k], x), lam
 
-    x0 = State(q[0], v[0], None if zeta is None else zeta[0])
+    x0 = State(q[0], v[0], None if zeta is None else zeta[0], None if xi is None else xi[0])
     Sn0 = net.storage(t[0], x0)  # (the field and its JVP are traced once, in the scan's body)
     c0 = (cm.accumulate_init(S[0]), cm.rate_fit_init(S[0]), fxc.monitor_init(net, t[0], x0, tau[0], S[0]),
           jnp.full((q.shape[1], q.shape[-1]), -jnp.inf, q.dtype), jnp.zeros_like(Sn0), Sn0)
@@ -270,6 +278,15 @@ def _to_internal(traj: Trajectory):
     return conv(traj.q), conv(traj.v), conv(traj.zeta), conv(traj.tau), conv(traj.storage), batch, B
 
 
+def _to_internal_field(traj: Trajectory, x):
+    """One trajectory field ``(*batch, T, ...)`` as ``(T, ..., B)`` (None stays None)."""
+    if x is None:
+        return None
+    batch = traj.batch_shape
+    B = int(np.prod(batch)) if batch else 1
+    return jnp.moveaxis(jnp.reshape(x, (B,) + x.shape[len(batch):]), 0, -1)
+
+
 def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol: float | None = None,
             floor: float | None = None) -> Certificate:
     """Check the law's storage-function guarantee along a simulated trajectory.
@@ -304,8 +321,9 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
     t = jnp.asarray(traj.t, dtype=q.dtype)
     has_bound = mass_upper_bound(net.model, net.num_agents) is not None
     S = jnp.asarray(S, dtype=q.dtype)
+    xi = _to_internal_field(traj, traj.xi)
     out = {k: np.asarray(a) for k, a in _scan(net, t, q, v, zeta, jnp.asarray(tau, q.dtype), S, float(rtol),
-                                                float(floor)).items()}
+                                                float(floor), xi).items()}
     acc = {k: np.asarray(out[k], dtype=float) for k in ("min_decay_rate", "max_increase", "rate_residual")}
     S, tt = np.asarray(S, dtype=float), np.asarray(t - t[0], dtype=float)
     ok = np.asarray(traj.status).reshape(B) == Status.OK

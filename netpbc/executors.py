@@ -123,7 +123,7 @@ def join_trajectories(outs: list, B: int) -> Trajectory:
     """One :class:`~netpbc.simulation.Trajectory` from the shares' field dicts (batch axis 0),
     cut to ``B`` samples."""
     join = lambda *xs: None if xs[0] is None else jnp.concatenate([jnp.asarray(x) for x in xs], axis=0)[:B]  # noqa: E731
-    fields = {k: join(*(o[k] for o in outs)) for k in ("q", "v", "zeta", "tau", "storage", "status", "failure_time")}
+    fields = {k: join(*(o.get(k) for o in outs)) for k in ("q", "v", "zeta", "tau", "storage", "status", "failure_time", "xi")}
     mons = [o.get("monitors") for o in outs]
     monitors = None if mons[0] is None else {k: join(*(m[k] for m in mons)) for k in mons[0]}
     return Trajectory(t=jnp.asarray(outs[0]["t"]), dt=jnp.asarray(outs[0]["dt"]), monitors=monitors,  # t, dt: every share's

@@ -34,7 +34,7 @@ factored once per step (LAPACK LU of a small dense matrix per sample). Two choic
   ring of 7-joint arms (benchmarks/RESULTS.md, stiff_7joint): for networks too large for a
   dense per-sample solve.
 
-Edge states (``zeta``, the laws that have them) are treated explicitly (``T = 0`` in their
+Edge states (``zeta``, the laws that have them) and a law's agent state (``xi``) are treated explicitly (``T = 0`` in their
 rows and columns).
 
 Error estimate: the embedded difference filtered as in RADAU5 (Hairer & Wanner, Sec. IV.8):
@@ -178,7 +178,7 @@ class RosenbrockW(Stepper):
         JVPs, the same coordinate of all agents seeded at once). One ``vmap`` over the seeds of
         one JVP of the field (the primal is evaluated once)."""
         N, n, Bs = x.q.shape
-        accel = lambda q, v: net.vector_field(t, State(q, v, x.zeta))[0].v  # noqa: E731
+        accel = lambda q, v: net.vector_field(t, x._replace(q=q, v=v))[0].v  # noqa: E731
         if self.jacobian == "network":
             eye = jnp.eye(N * n, dtype=x.q.dtype).reshape(N * n, N, n, 1)
         else:
@@ -228,7 +228,7 @@ class RosenbrockW(Stepper):
         for _ in lead:
             solve = jax.vmap(solve)
         uv = self._unvec(solve(lu, piv, rhs), r.q.shape)
-        return State((r.q + uv) / c, uv, None if r.zeta is None else r.zeta / c)
+        return State((r.q + uv) / c, uv, None if r.zeta is None else r.zeta / c, None if r.xi is None else r.xi / c)
 
     def _step(self, net, t, x: State, h, jac):
         """One step of ``h`` (scalar or ``(B,)``): ``(x_1, err)``.

@@ -73,6 +73,8 @@ class Trajectory(eqx.Module):
             :class:`~netpbc.effects.Saturation` limit), ``max_torque_ratio`` (the largest
             ``tau / limit`` the law asked), ``messages``, ``messages_lost``
             (:class:`~netpbc.effects.PacketLoss`).
+        xi: ``(..., T, N, p)`` the law's agent state (the adaptive laws' estimate ``theta_hat``),
+            or None for laws without one (:attr:`Controller.has_agent_state`).
     """
 
     t: jax.Array
@@ -85,6 +87,7 @@ class Trajectory(eqx.Module):
     failure_time: jax.Array
     dt: jax.Array
     monitors: dict | None = None
+    xi: jax.Array | None = None
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -109,7 +112,8 @@ class Trajectory(eqx.Module):
         pick = lambda x: None if x is None else x[idx]  # noqa: E731
         return Trajectory(self.t, pick(self.q), pick(self.v), pick(self.zeta), pick(self.tau),
                           pick(self.storage), pick(self.status), pick(self.failure_time), self.dt,
-                          None if self.monitors is None else {k: pick(v) for k, v in self.monitors.items()})
+                          None if self.monitors is None else {k: pick(v) for k, v in self.monitors.items()},
+                          pick(self.xi))
 
 
 # ---------------------------------------------------------------------- public entry point
@@ -148,10 +152,11 @@ def prepare_state(net: Network, q0, v0, zeta0, init_edge_state: bool = True):
         q0, v0 = jnp.broadcast_to(q0, shape), jnp.broadcast_to(v0, shape)
     q, batch = _batch_last(q0, (N, n))
     v, _ = _batch_last(v0, (N, n))
+    xi = net.controller.init_agent_state(net, q) if net.controller.has_agent_state else None
     if not net.controller.has_edge_state or (zeta0 is None and not init_edge_state):
         if zeta0 is not None:
             raise ValueError(f"zeta0 was given but {type(net.controller).__name__} has no edge state; drop zeta0.")
-        return State(q, v, None), batch
+        return State(q, v, None, xi), batch
     if zeta0 is not None:
         zeta0 = as_float(zeta0, "zeta0")
         if zeta0.ndim < 2 or tuple(zeta0.shape[-2:]) != (E, n):
@@ -160,7 +165,7 @@ def prepare_state(net: Network, q0, v0, zeta0, init_edge_state: bool = True):
         zeta0 = jnp.broadcast_to(zeta0, batch + (E, n))
         zeta0, _ = _batch_last(zeta0, (E, n))
     zeta = effects.field.edge_state_copies(net, net.controller.init_edge_state(net, q, zeta0))
-    return State(q, v, zeta), batch
+    return State(q, v, zeta, xi), batch
 
 
 def _check_reference(net: Network, t0) -> None:
@@ -363,4 +368,5 @@ def simulate_with(execution: Execution, net: Network, q0: Any, v0: Any, t_final:
         failure_time=tfail.reshape(batch),
         dt=dt_arr,
         monitors=None if mon is None else {k: a.reshape(batch) for k, a in mon.items()},
+        xi=None if xs.xi is None else _batch_first(xs.xi, batch),
     )

@@ -30,7 +30,8 @@ K_AGENT = np.array([5.0, 20.0, 5.0, 20.0])
 
 # ---------------------------------------------------------------------- the interface
 def test_registry_holds_every_law_by_its_name_and_abstract_storage_is_enforced():
-    assert set(LAWS) == {"arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync", "passive_output_sync"}
+    assert set(LAWS) == {"arcak", "artificial_spring", "slotine_li_sync", "backstepping_sync", "passive_output_sync",
+                         "adaptive_slotine_li_sync", "adaptive_backstepping_sync"}
     assert all(cls.name == key for key, cls in LAWS.items())
     with pytest.raises(ValueError, match="unknown law 'nope'"):
         C.law_class("nope")

@@ -177,12 +177,13 @@ def tuning_storage(net: Network, traj: Trajectory, metric: str = "reference", fi
     if metric == "own" and not c.has_own_tuning_storage():
         return traj.storage[:, :k]
     z = None if traj.zeta is None else jnp.moveaxis(traj.zeta[:, :k], 0, -1)  # (T, E, n, B)
+    xi = None if getattr(traj, "xi", None) is None else jnp.moveaxis(traj.xi[:, :k], 0, -1)  # the law's agent state
 
-    def at(t, q, v, zeta):
-        return c.tuning_storage(mnet, t, q, v, zeta)
+    def at(t, q, v, zeta, xi):
+        return (c if xi is None else c.with_agent_state(xi)).tuning_storage(mnet, t, q, v, zeta)
 
-    V = jax.vmap(at, in_axes=(0, 0, 0, None if z is None else 0))(
-        traj.t[:k], jnp.moveaxis(traj.q[:, :k], 0, -1), jnp.moveaxis(traj.v[:, :k], 0, -1), z)  # (T, B)
+    V = jax.vmap(at, in_axes=(0, 0, 0, None if z is None else 0, None if xi is None else 0))(
+        traj.t[:k], jnp.moveaxis(traj.q[:, :k], 0, -1), jnp.moveaxis(traj.v[:, :k], 0, -1), z, xi)  # (T, B)
     return V.T
 
 

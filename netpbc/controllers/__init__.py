@@ -8,12 +8,16 @@ class                          paper                               edge state
 :class:`SlotineLiSync`         Corollary 1, eqs. (29)-(32)         none
 :class:`BacksteppingSync`      Proposition 2, eqs. (35)-(40)       none
 :class:`PassiveOutputSync`     Cor. 1 / Prop. 2 with ``u = -alpha(s)``  none
+:class:`AdaptiveSlotineLiSync`  adaptive Cor. 1 (Slotine-Li)     none; agent state ``theta_hat`` (N, p)
+:class:`AdaptiveBacksteppingSync`  adaptive Prop. 2               none; agent state ``theta_hat`` (N, p)
 =============================  ==================================  ===============
 
 :data:`LAWS` maps each law's ``name`` to its class (scenario files, the CLI); a new law joins it
 with ``@register``.
 """
 
+from .adaptive_backstepping_sync import AdaptiveBacksteppingSync
+from .adaptive_slotine_li_sync import AdaptiveSlotineLiSync
 from .arcak import ArcakDiffusive
 from .artificial_spring import ArtificialSpring
 from .backstepping_sync import BacksteppingSync
@@ -21,5 +25,5 @@ from .base import EXPONENTIAL, LAWS, NON_INCREASING, Controller, law_class, regi
 from .passive_output_sync import PassiveOutputSync
 from .slotine_li_sync import SlotineLiSync
 
-__all__ = ["EXPONENTIAL", "LAWS", "NON_INCREASING", "ArcakDiffusive", "ArtificialSpring", "BacksteppingSync",
+__all__ = ["EXPONENTIAL", "LAWS", "NON_INCREASING", "AdaptiveBacksteppingSync", "AdaptiveSlotineLiSync", "ArcakDiffusive", "ArtificialSpring", "BacksteppingSync",
            "Controller", "PassiveOutputSync", "SlotineLiSync", "law_class", "register"]

@@ -85,6 +85,9 @@ class Controller(eqx.Module):
         has_edge_state: the law integrates an edge state (``zeta`` or ``z``).
         needs_connected: its guarantee needs a connected graph.
         needs_edges: refuses an empty edge list.
+        has_agent_state: the law integrates a state of its own per agent, ``State.xi (N, p, B)``
+            (the adaptive laws' ``theta_hat``): :meth:`init_agent_state`, :meth:`with_agent_state`,
+            :meth:`agent_state_rate`.
     """
 
     name: ClassVar[str] = ""
@@ -98,6 +101,7 @@ class Controller(eqx.Module):
     has_edge_state: ClassVar[bool] = False
     needs_connected: ClassVar[bool] = False
     needs_edges: ClassVar[bool] = False
+    has_agent_state: ClassVar[bool] = False
 
     # ------------------------------------------------------------------ construction
     def _set_gains(self, **gains: Any) -> None:
@@ -176,6 +180,28 @@ class Controller(eqx.Module):
         """Initial edge state ``(E, n, B)`` from ``q0: (N, n, B)``; None for laws without one."""
         return None
 
+    # ------------------------------------------------------------------ the law's agent state
+    # A law with a state of its own per agent (the adaptive laws' parameter estimate) keeps every
+    # method's signature: the closed loop (netpbc.effects.field) first binds the current agent
+    # state with with_agent_state(x.xi), then calls computed_torque, storage, ... on that copy.
+    def init_agent_state(self, net: "Network", q0: jax.Array) -> jax.Array | None:
+        """Initial agent state ``(N, p, B)`` from ``q0: (N, n, B)``; None for laws without one."""
+        return None
+
+    def with_agent_state(self, xi: jax.Array | None) -> "Controller":
+        """A copy of the law holding the agent state ``xi (N, p, B)`` its methods then read.
+        Default: the law itself (no agent state)."""
+        return self
+
+    def bound_agent_state(self) -> jax.Array | None:
+        """The agent state bound by :meth:`with_agent_state`, ``(N, p, B)``, or None."""
+        return None
+
+    def agent_state_rate(self, net: "Network", t, q, v, zeta) -> jax.Array | None:
+        """``d xi / dt``, ``(N, p, B)``, of the bound agent state (:meth:`with_agent_state`) along
+        the closed loop; None for laws without one."""
+        return None
+
     def computed_torque(self, net: "Network", t, q, v, zeta):
         """``(a_r, w, f, dzeta/dt)`` when the law is ``tau = M a_r + C(q, v) w + g - f_p(q, w) + f``
         (``a_r, w, f: (N, n, B)``; ``f_p`` the model's passive force, compensated at the
@@ -202,7 +228,7 @@ class Controller(eqx.Module):
         Default (a law without a closed form): the JVP of :meth:`storage` along the vector field,
         exact but not an independent check (certify's ``rate_residual`` is then 0 by construction).
         """
-        x = State(q, v, zeta)
+        x = State(q, v, zeta, self.bound_agent_state())
         dx, _ = net.vector_field(t, x)
         return jax.jvp(lambda tt, xx: net.storage(tt, xx), (t, x), (jnp.ones_like(t), dx))[1]
 

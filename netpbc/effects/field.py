@@ -106,6 +106,23 @@ def law_network(net, t, gate=None, augment=True):
     return eqx.tree_at(lambda m: (m.graph, m.controller), net, (graph, _tile_controller(net.controller, nb)))
 
 
+def bind(net, x):
+    """``net`` with the law holding the agent state ``x.xi`` (:meth:`Controller.with_agent_state`);
+    ``net`` itself when the state has none."""
+    if x.xi is None:
+        return net
+    return eqx.tree_at(lambda m: m.controller, net, net.controller.with_agent_state(x.xi))
+
+
+def agent_rate(net, t, x, gate=None):
+    """``d xi / dt`` of the law's agent state (``(N, p, B)``; None without one), on the gated graph
+    with the undelayed neighbour values."""
+    if x.xi is None:
+        return None
+    lnet = law_network(net, t, gate, augment=False)
+    return lnet.controller.agent_state_rate(lnet, t, x.q, x.v, x.zeta)
+
+
 def law_terms(net, t, q, v, zeta, views=None, gate=None):
     """The law's ``computed_torque`` terms ``(a_r, w, f, dzeta/dt)`` for the ``N`` agents (None for
     a law without them), with switching and the received neighbour values ``views``."""
@@ -140,6 +157,7 @@ def _actuate(net, t, q, v, tau, a=None):
 def law_output(net, t, x, views=None, gate=None, asked: bool = False):
     """The applied torque ``(N, n, B)`` (after every effect on the actuators) and ``dzeta/dt`` of
     the law at ``(t, x)``; with ``asked``, also the law's own torque before them (the monitors)."""
+    net = bind(net, x)
     ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
         lnet = law_network(net, t, gate)
@@ -154,7 +172,11 @@ def law_output(net, t, x, views=None, gate=None, asked: bool = False):
 def vector_field(net, t, x, views=None, held=None, gate=None):
     """``(dx/dt, tau)`` of a network with effects; ``held = (tau, dzeta/dt)`` under sampled data,
     ``gate (E,)`` the edge weights held over the step (Switching)."""
+    net = bind(net, x)
     if held is not None:
+        if x.xi is not None:
+            raise ValueError(f"{type(net.controller).__name__} has an agent state, which SampledData and "
+                             "MeasurementNoise do not hold yet; drop the effect or use a law without one.")
         tau, zeta_dot = held
         a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
         return State(x.v, a, zeta_dot), tau
@@ -164,19 +186,19 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
         tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
         tau, _ = _actuate(net, t, x.q, x.v, tau)
         a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
-        return State(x.v, a, zeta_dot), tau
+        return State(x.v, a, zeta_dot, agent_rate(net, t, x, gate)), tau
     a_r, w, f, zeta_dot = ct
     f = compensated_feedback(net, x.q, w, f)
     tau, a = agent_map(net, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
                        x.q, x.v, a_r, w, f)
     tau, a = _actuate(net, t, x.q, x.v, tau, a)
-    return State(x.v, a, zeta_dot), tau
+    return State(x.v, a, zeta_dot, agent_rate(net, t, x, gate)), tau
 
 
 def storage_parts(net, t, x, gate=None):
     """``(network, state)`` the law's storage is evaluated on: the graph gated at ``t`` and one edge
-    state per edge."""
-    return law_network(net, t, gate, augment=False), nominal_state(net, x)
+    state per edge, the law holding the agent state ``x.xi``."""
+    return law_network(bind(net, x), t, gate, augment=False), nominal_state(net, x)
 
 
 def nominal_state(net, x):
