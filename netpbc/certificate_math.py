@@ -169,10 +169,23 @@ def bound_violation(guarantee: str, elapsed: np.ndarray, S: np.ndarray, beta) ->
     return np.nanmax(S - bound, axis=0) / ref
 
 
+def last_quarter_max(x: np.ndarray) -> np.ndarray:
+    """``max x`` over the last quarter of the saved points (at least one), ``x: (T, B)`` to ``(B,)``."""
+    x = np.asarray(x, dtype=float)
+    T = x.shape[0]
+    with np.errstate(invalid="ignore"):
+        return np.nanmax(x[T - max(T // 4, 1):], axis=0)
+
+
 def ultimate_storage(S: np.ndarray) -> np.ndarray:
     """A measurement, not a bound: ``max S / S_ref`` over the last quarter of the saved points
     (at least one), ``S: (T, B)`` to ``(B,)``."""
     S = np.asarray(S, dtype=float)
-    T = S.shape[0]
     with np.errstate(invalid="ignore"):
-        return np.nanmax(S[T - max(T // 4, 1):], axis=0) / storage_ref(S[0])
+        return last_quarter_max(S) / storage_ref(S[0])
+
+
+def tracking_error(err: np.ndarray) -> np.ndarray:
+    """A measurement, not a bound: the tracking error ``max_{i,d} |q_i,d - q_d,d(t)|`` (``err:
+    (T, B)``, rad or m, per saved point) at its largest over the last quarter of the run, ``(B,)``."""
+    return last_quarter_max(err)

@@ -82,7 +82,8 @@ class Certificate:
     sample), ``max_violation``, ``rate_residual``, ``storage_mismatch``. Measurements (numbers
     read off the trajectory, claimed by no theorem; listed in :attr:`MEASUREMENTS`):
     ``measured_rate``, ``lambda_max_M``, ``min_decay_rate`` and, with effects,
-    ``ultimate_storage``.
+    ``ultimate_storage`` (and ``tracking_error``, ``max |q - q_d|`` over the last quarter, when
+    an effect replaces the plant: :class:`~netpbc.effects.ModelError`).
     """
 
     law: str
@@ -103,8 +104,10 @@ class Certificate:
     lambda_bound_M: np.ndarray | None = None
     covered: np.ndarray | None = None
     ultimate_storage: np.ndarray | None = None
+    tracking_error: np.ndarray | None = None
 
-    MEASUREMENTS: ClassVar[tuple[str, ...]] = ("measured_rate", "lambda_max_M", "min_decay_rate", "ultimate_storage")
+    MEASUREMENTS: ClassVar[tuple[str, ...]] = ("measured_rate", "lambda_max_M", "min_decay_rate", "ultimate_storage",
+                                               "tracking_error")
 
     @property
     def all_hold(self) -> bool:
@@ -161,6 +164,9 @@ class Certificate:
         if self.ultimate_storage is not None:
             lines.append(f"  ultimate S/S(0) = {f(self.ultimate_storage, np.max, '.3g')} (a measurement: max over the "
                          "last quarter of the run, not a bound)")
+        if self.tracking_error is not None:
+            lines.append(f"  tracking error = {f(self.tracking_error, np.max, '.3g')} (a measurement: max |q - q_d| over "
+                         "the last quarter of the run, the plant not the law's model)")
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -332,6 +338,7 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
     mismatch = np.where(np.isfinite(mismatch), mismatch, np.inf)
     holds = v_["holds"] & (mismatch <= rtol)
     ultimate = None if covered is None else cm.ultimate_storage(S)
+    tracking = fxc.tracking_error(net, t, q)
     notes += fx_notes
     if guarantee != EXPONENTIAL:
         notes.append(f"{type(law).__name__} certifies no exponential rate: the certificate is that S never increases.")
@@ -373,4 +380,5 @@ def certify(net: Network, traj: Trajectory, rtol: float | None = None, rate_rtol
         lambda_bound_M=shape(lam_used),
         covered=None if covered is None else shape(covered),
         ultimate_storage=None if ultimate is None else shape(ultimate),
+        tracking_error=None if tracking is None else shape(tracking),
     )

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .effects.field import plant_model
 from .network import Network, State
 from .reference import Constant
 
@@ -36,9 +37,12 @@ def is_affine(net: Network) -> bool:
     """The whole closed loop is affine in the state: agents declared linear by the class that defines
     their dynamics (:meth:`Model.affine_dynamics`: a ``PointMass`` subclass that overrides
     ``passive``, ``mass``, ``inverse_dynamics``, ... is not, unless its own body says
-    ``is_linear = True``) and an affine law (:meth:`Controller.is_affine`)."""
-    affine = getattr(net.model, "affine_dynamics", None)
-    return bool(affine is not None and affine()) and net.controller.is_affine()
+    ``is_linear = True``) and an affine law (:meth:`Controller.is_affine`). With an effect that
+    replaces the plant (:class:`~netpbc.effects.ModelError`) the plant's model must be linear too:
+    the closed loop is then still affine (its Jacobian is taken of the network's own field)."""
+    models = (net.model, plant_model(net))
+    affine = all(getattr(m, "affine_dynamics", None) is not None and m.affine_dynamics() for m in models)
+    return affine and net.controller.is_affine()
 
 
 def flatten(x: State) -> jax.Array:

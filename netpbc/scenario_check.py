@@ -69,6 +69,7 @@ EFFECT_KEYS: dict[str, frozenset[str]] = {
     "measurement_noise": frozenset({"q_std", "v_std", "period"}),
     "packet_loss": frozenset({"p", "period", "recover"}),
     "switching": frozenset({"times", "on"}),
+    "model_error": frozenset({"mass_scale"}),
 }
 _CLASS_PATH = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 
@@ -308,3 +309,17 @@ def _check_effects(ctx: _Ctx, table: dict) -> None:
             if key not in EFFECT_KEYS[name]:
                 cls = "".join(w.title() for w in name.split("_"))  # the effect's class: sampled_data -> SampledData
                 raise ctx.fail(f"effects.{name}", key, f"unknown key {key!r}; {cls} takes {sorted(EFFECT_KEYS[name])}")
+        if name == "model_error":
+            _check_mass_scale(ctx, value)
+
+
+def _check_mass_scale(ctx: _Ctx, table: dict) -> None:
+    """``[effects.model_error]``: ``mass_scale`` a number > 0 or a list of them (one per agent)."""
+    if "mass_scale" not in table:
+        raise ctx.fail("effects.model_error", None, "give mass_scale = <number> (the plant's masses and inertias "
+                                                    "times it) or a list, one per agent")
+    val = table["mass_scale"]
+    vals = val if isinstance(val, list) else [val]
+    if not vals or not all(isinstance(x, NUM) and not isinstance(x, bool) and x > 0 and x < float("inf") for x in vals):
+        raise ctx.fail("effects.model_error", "mass_scale", f"expected a finite number > 0 or a list of them (one per "
+                                                            f"agent), got {val!r}")

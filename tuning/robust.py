@@ -14,7 +14,11 @@ All draws run in one program (``jax.vmap`` over the draws' leading axis, inside 
 ``tau0`` stays the nominal network's (gain- and draw-independent).
 
 ``draws`` is any PyTree whose array leaves carry a leading draw axis, and ``apply_draw(net, draw)
--> Network`` installs one draw (default :func:`replace_model`: ``net.replace(model=draw)``). That
+-> Network`` installs one draw (default :func:`replace_model`: ``net.replace(model=draw)``, so the
+law knows each draw's model exactly). A robust gain for a law whose model is wrong is tuned over
+plant draws with the law kept on the nominal model: ``apply_draw=replace_plant`` (model draws
+as the plant, :class:`netpbc.effects.ModelError`) or ``apply_draw=scale_plant`` with ``draws``
+the plant's mass scales, ``(D,)`` or ``(D, N)``. That
 is the hook for perturbations other than model parameters (the effects of issue 13: pass their
 parameters as ``draws`` and a function that builds the perturbed network as ``apply_draw``; a
 module-level function, so that it hashes the same in every call).
@@ -35,6 +39,23 @@ RISKS = ("mean", "cvar", "worst")
 def replace_model(net, draw):
     """The default ``apply_draw``: ``net`` with its model replaced by ``draw`` (one draw of :func:`sample_models`)."""
     return net.replace(model=draw)
+
+
+def replace_plant(net, draw):
+    """``apply_draw`` for robust tuning with a fixed nominal law: the plant follows ``draw`` (one
+    draw of :func:`sample_models`), the law keeps the network's model
+    (:func:`netpbc.effects.with_plant`, a :class:`~netpbc.effects.ModelError`)."""
+    from netpbc.effects import with_plant
+
+    return with_plant(net, draw)
+
+
+def scale_plant(net, draw):
+    """``apply_draw`` over plant mass scales: ``draws`` ``(D,)`` or ``(D, N)``, the plant's masses and
+    inertias times ``draw`` (:func:`netpbc.effects.with_mass_scale`), the law on the nominal model."""
+    from netpbc.effects import with_mass_scale
+
+    return with_mass_scale(net, draw)
 
 
 def sample_models(model, num_agents: int, num: int, seed: int = 0, scale: dict[str, float] | None = None,

@@ -12,9 +12,10 @@ levels reuse the compiled rollout.
 :class:`Delay`                per-edge communication delay (constant or bounded time-varying)
 :class:`PacketLoss`           lost messages (independent or Gilbert-Elliott bursts), last value held
 :class:`Switching`            edges on and off over time
+:class:`ModelError`           the plant follows another model than the law's (masses, payloads)
 ============================  ==============================================================
 
-Saturation and Switching act in :meth:`netpbc.Network.vector_field` (every stepper that
+Saturation, Switching and ModelError act in :meth:`netpbc.Network.vector_field` (every stepper that
 evaluates it: RK4, the adaptive diffrax solvers); the others need a state between steps and run
 in :class:`~netpbc.effects.stepper.EffectRK4`, which ``simulate`` picks for ``method="rk4"``
 (with Switching too: it holds the schedule over each step).
@@ -31,11 +32,13 @@ from .base import (
     EFFECTS, Delay, Effect, MeasurementNoise, PacketLoss, SampledData, Saturation, Switching, actuator_limits, find,
     resolve_effects,
 )
+from .model_error import InertiaScaled, ModelError, with_mass_scale, with_plant
 from .stepper import EffectRK4, sample_keys
 
 __all__ = [
-    "Delay", "Effect", "EffectRK4", "MeasurementNoise", "PacketLoss", "SampledData", "Saturation", "Switching",
-    "actuator_limits", "configure", "has_effects", "is_random", "nominal", "stepper_level",
+    "Delay", "Effect", "EffectRK4", "InertiaScaled", "MeasurementNoise", "ModelError", "PacketLoss", "SampledData",
+    "Saturation", "Switching", "actuator_limits", "configure", "has_effects", "is_random", "nominal", "stepper_level",
+    "with_mass_scale", "with_plant",
 ]
 
 
@@ -55,11 +58,14 @@ def is_random(net) -> bool:
 
 
 def nominal(net, x=None):
-    """The network without its effects (the theorem's closed loop), and ``x`` with one edge state
-    per edge (the mean of the endpoints' copies under Delay / PacketLoss); ``x`` None: the network."""
+    """The network without its effects (the theorem's closed loop; the effects that replace the
+    plant kept, since the stepper integrates the true plant: :class:`ModelError`), and ``x`` with
+    one edge state per edge (the mean of the endpoints' copies under Delay / PacketLoss); ``x``
+    None: the network."""
     from .field import nominal_state
 
-    bare = net.replace(effects=()) if net.effects else net
+    kept = tuple(e for e in net.effects if e.replaces_plant)
+    bare = net.replace(effects=kept) if len(kept) != len(net.effects) else net
     return bare if x is None else (bare, nominal_state(net, x))
 
 
@@ -80,12 +86,21 @@ def configure(net, stepper, dt, key, batch_size: int, num_steps: int | None = No
     The stepper is asked what it can run (:class:`netpbc.steppers.Stepper`'s declarations): one
     that hosts carried effects (:class:`~netpbc.steppers.RK4`) is replaced by :class:`EffectRK4`
     when the network has effects that need a state between steps; a network without effects gets
-    ``stepper`` back unchanged.
+    ``stepper`` back unchanged. Effects that only replace the plant's model (:class:`ModelError`)
+    run on every stepper whose ``plant`` is ``"model"`` (they act in the vector field it
+    integrates; ``TransitionMatrix`` and ``Exact`` check that the plant is affine too) and are
+    refused by another plant (``plant="mjx"`` steps the network's own model).
     """
     import jax
 
     if not net.effects:
         return stepper
+    plant_fx = ", ".join(e.name for e in net.effects if e.replaces_plant)
+    if plant_fx and stepper.plant != "model":
+        raise ValueError(f"{plant_fx} makes the plant another model than the law's, but plant={stepper.plant!r} steps "
+                         f"the network's own model ({stepper.name}); use plant='model' (the default).")
+    if all(e.replaces_plant for e in net.effects):
+        return stepper  # the plant's model enters through the vector field that every model stepper evaluates
     names = ", ".join(e.name for e in net.effects)
     if not stepper.field_effects:
         raise ValueError(stepper.effects_refusal(names))

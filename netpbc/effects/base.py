@@ -39,7 +39,11 @@ class Effect(eqx.Module):
       it at every evaluation);
     * ``random``: it draws random numbers and needs ``simulate(..., key=...)``;
     * ``acts_on_torque``: it maps the law's torque to the plant's (:meth:`torque`);
-    * ``voids_theorem``: the certificate claims no theorem under it (default True).
+    * ``voids_theorem``: the certificate claims no theorem under it (default True);
+    * ``replaces_plant``: the plant follows another model than the law's (:meth:`plant_model`;
+      :class:`~netpbc.effects.ModelError`): the field then evaluates the law's torque on the
+      network's model and the acceleration by the plant's ``forward_dynamics``, never the fused
+      computed-torque pass.
     """
 
     stepper_level: ClassVar[bool] = False
@@ -49,6 +53,7 @@ class Effect(eqx.Module):
     # the certificate: True (default, and for any effect of a user's own) claims no theorem on any
     # sample; False: netpbc.effects.certificate decides per sample (Saturation, Switching)
     voids_theorem: ClassVar[bool] = True
+    replaces_plant: ClassVar[bool] = False
 
     def resolve(self, graph, model) -> "Effect":
         """This effect checked against the network (shapes; defaults taken from the model)."""
@@ -61,6 +66,17 @@ class Effect(eqx.Module):
         computed-torque law is corrected by ``M^{-1}`` of the difference), so a new effect on the
         actuators is this one method (docs/EXTENDING.md)."""
         return tau
+
+    def plant_model(self, model):
+        """The model the plant follows when the law's model is ``model`` (a one-agent
+        :class:`~netpbc.models.base.Model`, parameters shared or ``(N, ...)``); only called when
+        ``replaces_plant`` is True. Default: ``model``."""
+        return model
+
+    def certificate_note(self) -> str | None:
+        """What the certificate says about this effect (one sentence; None: the generic note of
+        an effect that voids the theorems)."""
+        return None
 
     @property
     def name(self) -> str:

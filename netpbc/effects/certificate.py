@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import certificate_math as cm
 from ..certificate_math import storage_ref
 from . import field
 from ..state import State
@@ -51,31 +52,64 @@ def edge_state_rows(net) -> int:
 
 
 ALIASES = {"delay": ("Delay", "seconds"), "loss": ("PacketLoss", "p"), "q_std": ("MeasurementNoise", "q_std"),
-           "v_std": ("MeasurementNoise", "v_std"), "sample_period": ("SampledData", "period")}
+           "v_std": ("MeasurementNoise", "v_std"), "sample_period": ("SampledData", "period"),
+           "mass_scale": ("ModelError", "mass_scale")}
+PLANT_PREFIX = "plant_"  #: ``plant_<field>``: a parameter of the true model of an effect that replaces the plant
+
+
+def _get(obj, path: str):
+    for part in path.split("."):
+        obj = getattr(obj, part, None)
+    return obj
 
 
 def parameter(net, name: str):
-    """``(index, field)`` of a sample name ``<Effect>_<field>`` (or an alias of :data:`ALIASES`)
-    among the network's effects; None when it names none."""
+    """``(index, field)`` of a sample name ``<Effect>_<field>`` (or an alias of :data:`ALIASES`;
+    or ``plant_<field>``, a parameter of the true model that an effect which ``replaces_plant``
+    holds, field ``"plant.<field>"``, by its field or constructor name) among the network's
+    effects; None when it names none."""
     cls, _, fld = name.partition("_")
     cls, fld = ALIASES.get(name, (cls, fld))
     for i, e in enumerate(net.effects):
         if type(e).__name__ == cls and fld and isinstance(getattr(e, fld, None), jax.Array):
             return i, fld
+    if name.startswith(PLANT_PREFIX):
+        want = name[len(PLANT_PREFIX):]
+        for i, e in enumerate(net.effects):
+            plant = getattr(e, "plant", None) if e.replaces_plant else None
+            if plant is None:
+                continue
+            names = {plant.arg_names.get(f, f): f for f in plant._param_fields()}
+            fld = want if want in plant._param_fields() else names.get(want)
+            if fld is not None:
+                return i, f"plant.{fld}"
     return None
 
 
 def parameter_value(net, index: int, fld: str):
-    """``(effect name, value)`` of the network's effect ``index``'s field ``fld``."""
+    """``(effect name, value)`` of the network's effect ``index``'s field ``fld`` (a dotted path
+    for a plant parameter, ``"plant.m1"``)."""
     e = net.effects[index]
-    return type(e).__name__, getattr(e, fld)
+    return type(e).__name__, _get(e, fld)
 
 
 def with_parameter(net, index: int, fld: str, value):
-    """``net`` with its effect ``index``'s field ``fld`` set to ``value``."""
+    """``net`` with its effect ``index``'s field ``fld`` (or dotted path) set to ``value``."""
     import equinox as eqx
 
-    return eqx.tree_at(lambda n: getattr(n.effects[index], fld), net, value)
+    return eqx.tree_at(lambda n: _get(n.effects[index], fld), net, value)
+
+
+def tracking_error(net, t, q):
+    """``(B,)`` or None: where an effect makes the plant another model than the law's
+    (``replaces_plant``), the tracking error ``max_{i,d} |q - q_d(t)|`` (rad or m) at its largest
+    over the last quarter of the saved points (:func:`netpbc.certificate_math.tracking_error`), a
+    measurement; None otherwise. ``t (T,)``, ``q (T, N, n, B)``."""
+    if not field.replaces_plant(net):
+        return None
+    qd = jax.vmap(lambda tt: net.reference.derivatives(tt, net.dim)[0])(jnp.asarray(t))  # (T, n)
+    e = jnp.abs(jnp.asarray(q) - qd[:, None, :, None])
+    return cm.tracking_error(np.asarray(e.max(axis=(1, 2))))
 
 
 def _hit(net, tau):
@@ -166,13 +200,17 @@ def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol
     B = saturated.shape[0]
     covered = np.ones(B, bool)
     notes = []
-    carried = [e.name for e in net.effects if e.carried and e.voids_theorem]
+    carried = [e.name for e in net.effects if e.carried and e.voids_theorem and not e.certificate_note()]
     if carried:
         covered[:] = False
         notes.append(f"{', '.join(carried)}: the law acts on held, noisy, old or missing values, which the theorems do "
                      "not cover; no rate is claimed; checked instead: S non-increasing at the saved points. "
                      "ultimate_storage (max S/S(0) over the last quarter) is a measurement, not a bound.")
-    other = [e.name for e in net.effects if e.voids_theorem and not e.carried]
+    own = [e.certificate_note() for e in net.effects if e.voids_theorem and e.certificate_note()]
+    other = [e.name for e in net.effects if e.voids_theorem and not e.carried and not e.certificate_note()]
+    if own:
+        covered[:] = False
+        notes += own
     if other:
         covered[:] = False
         notes.append(f"{', '.join(other)}: outside the theorems' assumptions; no rate is claimed; checked instead: S "

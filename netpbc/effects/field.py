@@ -14,6 +14,9 @@ network with effects; the laws are unchanged.
 * Saturation (any effect that ``acts_on_torque``): ``tau`` is clipped; a computed-torque law's fused
   acceleration gets ``M^{-1} (tau_sat - tau)``.
 * Sampled data / noise: the torque and the edge-state rate are ``held`` (given by the stepper).
+* ModelError (any effect that ``replaces_plant``): the law's torque comes from the network's
+  (nominal) model, the acceleration from the plant's ``forward_dynamics`` of the applied torque
+  (:func:`plant_model`); the fused computed-torque pass is not taken.
 """
 
 from __future__ import annotations
@@ -123,6 +126,26 @@ def law_terms(net, t, q, v, zeta, views=None, gate=None):
     return a_r[:N], w[:N], f[:N], zeta_dot
 
 
+def replaces_plant(net) -> bool:
+    """An effect of the network makes the plant follow another model than the law's."""
+    return any(e.replaces_plant for e in net.effects)
+
+
+def plant_model(net):
+    """The model the plant follows: the network's, through every effect that ``replaces_plant``."""
+    model = net.model
+    for e in net.effects:
+        if e.replaces_plant:
+            model = e.plant_model(model)
+    return model
+
+
+def plant_acceleration(net, q, v, tau):
+    """``dv/dt`` ``(N, n, B)`` of the plant (:func:`plant_model`) under the applied torque ``tau``."""
+    pnet = eqx.tree_at(lambda m: m.model, net, plant_model(net)) if replaces_plant(net) else net
+    return agent_map(pnet, lambda m, q, v, u: m.forward_dynamics(q, v, u), q, v, tau)
+
+
 def _actuate(net, t, q, v, tau, a=None):
     """The torque the plant receives (every effect that ``acts_on_torque``, in order) and, for a
     fused computed-torque pass, its acceleration corrected by ``M^{-1} (tau_applied - tau)``."""
@@ -156,8 +179,10 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
     ``gate (E,)`` the edge weights held over the step (Switching)."""
     if held is not None:
         tau, zeta_dot = held
-        a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
-        return State(x.v, a, zeta_dot), tau
+        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
+    if replaces_plant(net):  # the law on the nominal model, the plant's own forward dynamics
+        tau, zeta_dot = law_output(net, t, x, views, gate)
+        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
     ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
         lnet = law_network(net, t, gate)

@@ -16,8 +16,11 @@
     [effects.switching]              # times = [...], on = [[1, 0, ...], ...] (one row per time)
     times = [0.0, 2.0]
     on = [[1, 1, 1], [1, 0, 1]]
+    [effects.model_error]            # the plant's masses and inertias times mass_scale (scalar or one per agent)
+    mass_scale = 1.4                 # (or model_error = { mass_scale = [1.3, 1.5, 1.6] })
 
-Every sub-table's keys are the arguments of the effect's constructor.
+Every sub-table's keys are the arguments of the effect's constructor (``model_error`` takes
+``mass_scale``: a true model of another class is built in Python, ``ModelError(plant=...)``).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from __future__ import annotations
 from typing import Any
 
 from .base import Delay, MeasurementNoise, PacketLoss, SampledData, Saturation, Switching
+from .model_error import ModelError
 
 TABLES = {
     "saturation": (Saturation, {"limit", "low", "high"}),
@@ -33,6 +37,7 @@ TABLES = {
     "measurement_noise": (MeasurementNoise, {"q_std", "v_std", "period"}),
     "packet_loss": (PacketLoss, {"p", "period", "recover"}),
     "switching": (Switching, {"times", "on"}),
+    "model_error": (ModelError, {"mass_scale"}),
 }
 
 

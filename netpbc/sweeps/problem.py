@@ -85,6 +85,9 @@ def _resolve(net: Network, samples: SampleSet) -> dict:
                                  f"has shape {tuple(old.shape)} in this network (set its shape there, e.g. per edge).")
             if np.any(arr < 0):
                 raise ValueError(f"samples[{name!r}] must be >= 0 ({effect}.{fx[1]}).")
+            if fx[1] == "mass_scale" and np.any(arr <= 0):
+                raise ValueError(f"samples[{name!r}] must be > 0 ({effect}.mass_scale: the plant's masses and inertias "
+                                 "times it).")
             kinds[name] = ("effect", fx)
             continue
         if name in INITIAL_KEYS:
@@ -113,7 +116,8 @@ def _resolve(net: Network, samples: SampleSet) -> dict:
                 raise ValueError(
                     f"sample name {name!r} is neither an initial condition {INITIAL_KEYS}, a gain of "
                     f"{type(ctrl).__name__} {gains}, a parameter of {type(model).__name__} {tuple(fields)}, nor an "
-                    "effect parameter <Effect>_<field> of the network's effects (e.g. Delay_seconds, PacketLoss_p)."
+                    "effect parameter <Effect>_<field> of the network's effects (e.g. Delay_seconds, PacketLoss_p, "
+                    "mass_scale, or plant_<field> of a ModelError's plant)."
                 )
             probe = eqx.tree_at(lambda m, f=field: getattr(m, f), model, jnp.asarray(arr[0]))
             try:

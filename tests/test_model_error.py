@@ -1,0 +1,222 @@
+"""ModelError: the plant is another model than the law's (netpbc.effects.model_error).
+
+References: the closed loop written by hand in numpy (the law's torque from the nominal
+:class:`_reference.SpongArms`, Spong's closed-form ``M``, ``C``, ``g``; the acceleration from
+arms with heavier links), integrated by ``scipy.integrate.solve_ivp(DOP853, rtol = atol = 1e-11)``;
+central differences for ``jax.grad``; the invariance ``ModelError(plant=nominal) == no effect``.
+RK4 at ``dt = 1e-3`` over 0.6 s has a truncation error below 1e-9 rad on these arms (halving dt
+divides it by 16, as in tests/test_arm_solve_ivp.py); a wrong plant (nominal instead of true)
+is off by > 1e-2.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import netpbc as npc
+from _reference import NumpyNetwork, SpongArms, sinusoid
+from netpbc.effects import Delay, ModelError, Saturation
+
+N, n = 2, 2
+EDGES = [(0, 1)]
+T_FINAL, DT, SAVE = 0.6, 1e-3, 100
+REF = dict(amplitude=np.array([0.4, 0.3]), omega=np.array([1.3, 2.1]), phase=np.array([0.2, -0.5]),
+           offset=np.array([0.3, 0.5]))
+NOMINAL = dict(m1=np.array([1.0, 1.1]), m2=np.array([0.8, 0.9]), l1=1.0, l2=0.9, lc1=0.5, lc2=0.45,
+               I1=np.array([0.08, 0.09]), I2=0.07, gravity=9.81)
+# the true arms: links 30-60 % heavier than the law's model (per agent), inertias alike
+TRUE = dict(NOMINAL, m1=NOMINAL["m1"] * np.array([1.3, 1.45]), m2=NOMINAL["m2"] * np.array([1.6, 1.5]),
+            I1=NOMINAL["I1"] * np.array([1.3, 1.45]), I2=0.07 * np.array([1.6, 1.5]))
+GAINS = dict(Pi=np.array([2.0, 2.5]), Delta=0.8, K=np.array([2.5, 3.0]))
+Q0 = np.array([[0.6, -0.2], [-0.3, 0.9]])
+V0 = np.array([[0.1, 0.0], [0.0, -0.2]])
+
+
+def network(effects=()):
+    return npc.Network(npc.Graph(N, EDGES), npc.models.TwoLinkArm(**NOMINAL), npc.controllers.SlotineLiSync(**GAINS),
+                       reference=npc.reference.Sinusoid(**REF), effects=effects)
+
+
+def true_arm(**over):
+    return npc.models.TwoLinkArm(**dict(TRUE, **over))
+
+
+def run(net, method="rk4", t_final=T_FINAL):
+    return npc.simulate(net, Q0, V0, t_final=t_final, dt=DT, save_every=SAVE, method=method)
+
+
+def reference_solution(true_params, limit=None, t_final=T_FINAL):
+    """The hand-written closed loop: Cor. 1's torque on the nominal arms, clipped to ``limit``,
+    driving the true arms; ``q (T, N, n)`` at the saved times."""
+    law = NumpyNetwork("slotine_li_sync", SpongArms(N, **NOMINAL), EDGES, GAINS,
+                       lambda t: sinusoid(t, n=n, **REF))
+    plant = SpongArms(N, **true_params)
+
+    def rhs(t, x):
+        q, v = x[:N * n].reshape(N, n), x[N * n:].reshape(N, n)
+        tau, _ = law.control(t, q, v, None)
+        if limit is not None:
+            tau = np.clip(tau, -limit, limit)
+        rhs_ = tau - np.einsum("nij,nj->ni", plant.C(q, v), v) - plant.g_vec(q)
+        a = np.linalg.solve(plant.M(q), rhs_[..., None])[..., 0]
+        return np.concatenate([v.ravel(), a.ravel()])
+
+    ts = np.linspace(0.0, t_final, int(round(t_final / (DT * SAVE))) + 1)
+    sol = solve_ivp(rhs, (0.0, t_final), np.concatenate([Q0.ravel(), V0.ravel()]), method="DOP853", t_eval=ts,
+                    rtol=1e-11, atol=1e-11)
+    assert sol.success
+    return sol.y[:N * n].T.reshape(-1, N, n)
+
+
+@pytest.fixture(scope="module")
+def heavy():
+    """The RK4 trajectory of the nominal law on the true arms, and the hand-written reference."""
+    net = network((ModelError(plant=true_arm()),))
+    return net, run(net), reference_solution(TRUE)
+
+
+def test_plant_equal_to_model_is_no_effect():
+    """ModelError(plant=the network's model) is the network without it (unfused vs fused pass)."""
+    base = run(network())
+    same = run(network((ModelError(plant=npc.models.TwoLinkArm(**NOMINAL)),)))
+    for f in ("q", "v", "tau", "storage"):
+        np.testing.assert_allclose(np.asarray(getattr(same, f)), np.asarray(getattr(base, f)), rtol=0, atol=1e-12)
+    # mass_scale = 1 (the InertiaScaled plant) at random states: the same field to round-off
+    net, net1 = network(), network((ModelError(mass_scale=np.ones(N)),))
+    rng = np.random.default_rng(1)
+    x = npc.State(jnp.asarray(rng.normal(size=(N, n, 3))), jnp.asarray(rng.normal(size=(N, n, 3))), None)
+    (dx, tau), (dx1, tau1) = net.vector_field(0.3, x), net1.vector_field(0.3, x)
+    np.testing.assert_allclose(np.asarray(dx1.v), np.asarray(dx.v), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(tau1), np.asarray(tau), rtol=0, atol=1e-12)
+
+
+def test_heavier_arms_against_solve_ivp(heavy):
+    net, traj, ref = heavy
+    q = np.asarray(traj.q)
+    np.testing.assert_allclose(q, ref, rtol=0, atol=2e-9)
+    nominal_plant = reference_solution(NOMINAL)  # the error is the model's, not the integrator's
+    assert np.abs(nominal_plant - ref).max() > 1e-2
+    # mass_scale: every mass and inertia times s is the arm built with scaled parameters
+    s = np.array([1.3, 1.45])
+    scaled = dict(NOMINAL, m1=NOMINAL["m1"] * s, m2=NOMINAL["m2"] * s, I1=NOMINAL["I1"] * s, I2=0.07 * s)
+    np.testing.assert_allclose(np.asarray(run(network((ModelError(mass_scale=s),))).q), reference_solution(scaled),
+                               rtol=0, atol=2e-9)
+
+
+def test_certificate_says_what_is_not_covered(heavy):
+    net, traj, ref = heavy
+    cert = npc.certify(net, traj)
+    assert not np.any(cert.covered)
+    assert any(note.startswith("ModelError:") and "mismatch torque" in note for note in cert.notes)
+    assert "tracking error" in cert.summary()
+    qd = np.stack([sinusoid(t, n=n, **REF)[0] for t in np.asarray(traj.t)])
+    err = np.abs(np.asarray(traj.q) - qd[:, None, :]).max(axis=(1, 2))
+    np.testing.assert_allclose(cert.tracking_error, err[len(err) - max(len(err) // 4, 1):].max(), rtol=1e-12)
+    assert npc.certify(network(), run(network())).tracking_error is None  # no model error: not measured
+
+
+def test_composes_with_saturation_and_delay(heavy):
+    """On EffectRK4 (the torque limit recorded, the delay buffer): clipped torques drive the true
+    arms as in the hand-written loop; Delay(0) is the undelayed loop, a delay acts."""
+    _, plain, _ = heavy
+    lim = 12.0
+
+    def with_delay(seconds):
+        return run(network((Saturation(lim), Delay(seconds, max_seconds=0.05), ModelError(plant=true_arm()))))
+
+    sat = with_delay(0.0)
+    np.testing.assert_allclose(np.asarray(sat.q), reference_solution(TRUE, limit=lim), rtol=0, atol=1e-8)
+    assert np.asarray(sat.monitors["saturated_steps"]).max() > 0  # the limit acted
+    late = with_delay(0.03)  # the same compiled program (a delay is traced)
+    assert np.abs(np.asarray(late.q) - np.asarray(sat.q)).max() > 1e-3
+    assert np.abs(np.asarray(sat.q) - np.asarray(plain.q)).max() > 1e-3  # the limit changed the run
+
+
+@pytest.mark.parametrize("method", ["tsit5", "rosw", "kvaerno5"])
+def test_every_stepper(heavy, method):
+    net, _, ref = heavy
+    t_final = 0.1
+    traj = npc.simulate(net, Q0, V0, t_final=t_final, dt=DT, save_every=SAVE, method=method)
+    np.testing.assert_allclose(np.asarray(traj.q), ref[: int(round(t_final / (DT * SAVE))) + 1], rtol=0, atol=1e-6)
+
+
+def test_sweep_samples_mass_scale():
+    net = network((ModelError(mass_scale=np.ones(N)),))
+    scales = np.array([[1.3, 1.45], [0.9, 1.6]])
+    samples = npc.sampling.from_arrays(mass_scale=scales, q0=np.stack([Q0, Q0]), v0=np.stack([V0, V0]))
+    df = npc.sweep(net, samples, t_final=0.3, dt=DT, metrics=["final_error"], progress=False)
+    for i, s in enumerate(scales):
+        traj = npc.simulate(network((ModelError(mass_scale=s),)), Q0, V0, t_final=0.3, dt=DT, save_every=300)
+        qd = sinusoid(0.3, n=n, **REF)[0]
+        np.testing.assert_allclose(df["final_error"].iloc[i], np.abs(np.asarray(traj.q)[-1] - qd).max(), rtol=1e-10)
+    with pytest.raises(ValueError, match="mass_scale"):
+        npc.sweep(net, npc.sampling.from_arrays(mass_scale=np.zeros((1, N)), q0=Q0[None]), t_final=0.3, dt=DT,
+                  progress=False)
+
+
+def test_grad_through_the_plant_against_central_differences():
+    def final(s):
+        net = network((ModelError(mass_scale=s),))
+        traj = npc.simulate(net, Q0, V0, num_steps=200, dt=DT, save_every=200, check_dt="off", check_memory="off")
+        return jnp.sum(traj.q[-1] ** 2)
+
+    s0 = jnp.array([1.3, 1.45])
+    g = jax.grad(final)(s0)
+    h = 1e-5
+    fd = [(final(s0.at[i].add(h)) - final(s0.at[i].add(-h))) / (2 * h) for i in range(N)]
+    np.testing.assert_allclose(np.asarray(g), np.asarray(fd), rtol=1e-6)
+    assert np.all(np.abs(np.asarray(g)) > 1e-6)
+
+
+def test_validation_before_tracing():
+    with pytest.raises(ValueError, match="ModelError: pass"):
+        ModelError()
+    with pytest.raises(ValueError, match="plant must be a netpbc model"):
+        ModelError(plant={"m1": 1.4})
+    nan_arm = eqx.tree_at(lambda m: m.m1, npc.models.TwoLinkArm(), jnp.array([1.0, jnp.nan]))
+    with pytest.raises(ValueError, match=r"ModelError: plant.m1 is not finite"):
+        ModelError(plant=nan_arm)
+    with pytest.raises(ValueError, match="mass_scale must be finite and > 0"):
+        ModelError(mass_scale=np.nan)
+    with pytest.raises(ValueError, match="mass_scale must be finite and > 0"):
+        ModelError(mass_scale=[1.2, -1.0])
+    with pytest.raises(ValueError, match="n = 1 dofs"):
+        network((ModelError(plant=npc.models.PointMass(2.0)),))
+    with pytest.raises(ValueError, match=r"ModelError: plant: .*N = 2"):
+        network((ModelError(plant=npc.models.TwoLinkArm(m1=np.ones(3))),))
+    with pytest.raises(ValueError, match=r"mass_scale has shape \(3,\)"):
+        network((ModelError(mass_scale=np.ones(3)),))
+    with pytest.raises(ValueError, match="two ModelError"):
+        network((ModelError(mass_scale=1.2), ModelError(mass_scale=1.3)))
+    with pytest.raises(ValueError, match="plant='model'"):
+        npc.simulate(network((ModelError(mass_scale=1.2),)), Q0, V0, t_final=0.1, method=npc.steppers.Plant("mjx"))
+
+
+def test_scenario_table_and_tuning_hooks(tmp_path):
+    from netpbc.effects.scenario import from_table
+    from netpbc.scenario_check import EFFECT_KEYS
+    from tuning.robust import replace_plant, scale_plant
+
+    def fail(table, key, msg):
+        return ValueError(f"{table}.{key}: {msg}")
+
+    (e,), _ = from_table({"model_error": {"mass_scale": [1.3, 1.5]}}, fail)
+    np.testing.assert_allclose(np.asarray(e.mass_scale), [1.3, 1.5])
+    assert EFFECT_KEYS["model_error"] == {"mass_scale"}
+    with pytest.raises(ValueError, match="mass_scale must be finite and > 0"):
+        from_table({"model_error": {"mass_scale": -1.0}}, fail)
+    # robust tuning's draws: the law keeps the nominal model, the plant takes the draw
+    net = network()
+    heavy_net = replace_plant(net, true_arm())
+    np.testing.assert_allclose(np.asarray(heavy_net.model.m1), NOMINAL["m1"])
+    x = npc.State(jnp.asarray(Q0[..., None]), jnp.asarray(V0[..., None]), None)
+    via_draws = jax.vmap(lambda s: scale_plant(net, s).vector_field(0.1, x)[0].v)(jnp.array([[1.3, 1.45], [1.0, 1.0]]))
+    np.testing.assert_allclose(np.asarray(via_draws[1]), np.asarray(net.vector_field(0.1, x)[0].v), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(via_draws[0]),
+                               np.asarray(network((ModelError(mass_scale=np.array([1.3, 1.45])),)).vector_field(0.1, x)[0].v),
+                               atol=1e-12)
