@@ -112,6 +112,7 @@ class AdaptiveSlotineLiSync(SlotineLiSync):
     node_gains = ("Pi", "K", "Gamma")
     reference_gains = {"Pi": 3.5, "Delta": 1.0, "K": 12.0, "Gamma": 1.0}
     has_agent_state: ClassVar[bool] = True
+    covers_plant_error: ClassVar[bool] = True
 
     def __init__(self, Pi=3.5, Delta=1.0, K=12.0, Gamma=1.0, theta0=None):
         self._set_gains(Pi=Pi, Delta=Delta, K=K, Gamma=Gamma)

@@ -88,6 +88,9 @@ class Controller(eqx.Module):
         has_agent_state: the law integrates a state of its own per agent, ``State.xi (N, p, B)``
             (the adaptive laws' ``theta_hat``): :meth:`init_agent_state`, :meth:`with_agent_state`,
             :meth:`agent_state_rate`.
+        covers_plant_error: the law's theorem holds when the plant's inertial parameters differ from
+            its model's (an effect that ``replaces_plant``, :class:`~netpbc.effects.ModelError`, with
+            a true model of the same structure): the adaptive laws.
     """
 
     name: ClassVar[str] = ""
@@ -102,6 +105,7 @@ class Controller(eqx.Module):
     needs_connected: ClassVar[bool] = False
     needs_edges: ClassVar[bool] = False
     has_agent_state: ClassVar[bool] = False
+    covers_plant_error: ClassVar[bool] = False
 
     # ------------------------------------------------------------------ construction
     def _set_gains(self, **gains: Any) -> None:

@@ -206,8 +206,15 @@ def coverage(net, saturated, storage_jump, rate_residual, rtol: float, rate_rtol
         notes.append(f"{', '.join(carried)}: the law acts on held, noisy, old or missing values, which the theorems do "
                      "not cover; no rate is claimed; checked instead: S non-increasing at the saved points. "
                      "ultimate_storage (max S/S(0) over the last quarter) is a measurement, not a bound.")
-    own = [e.certificate_note() for e in net.effects if e.voids_theorem and e.certificate_note()]
-    other = [e.name for e in net.effects if e.voids_theorem and not e.carried and not e.certificate_note()]
+    # a law whose theorem holds with another plant of its model's structure (the adaptive laws) covers those effects
+    adapts = [e for e in net.effects if e.replaces_plant and net.controller.covers_plant_error]
+    if adapts:
+        notes.append(f"{', '.join(e.name for e in adapts)}: {type(net.controller).__name__} estimates the plant's "
+                     "parameters, and its theorem (S with the parameter error non-increasing) covers the model error.")
+    skip = {id(e) for e in adapts}
+    own = [e.certificate_note() for e in net.effects if e.voids_theorem and e.certificate_note() and id(e) not in skip]
+    other = [e.name for e in net.effects if e.voids_theorem and not e.carried and not e.certificate_note()
+             and id(e) not in skip]
     if own:
         covered[:] = False
         notes += own

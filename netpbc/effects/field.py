@@ -204,7 +204,7 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
         return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
     if replaces_plant(net):  # the law on the nominal model, the plant's own forward dynamics
         tau, zeta_dot = law_output(net, t, x, views, gate)
-        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
+        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot, agent_rate(net, t, x, gate)), tau
     ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
         lnet = law_network(net, t, gate)

@@ -128,6 +128,17 @@ class InertiaScaled(Model):
             raise ValueError(f"ModelError: mass_scale has shape {tuple(self.scale.shape)}; expected a scalar or "
                              f"(N,) = ({N},), one per agent.")
 
+    def inertial_parameters(self):
+        """``s theta_b`` (the base's parameters scaled: ``Y`` is the base's), ``(p,)`` or ``(N, p)``."""
+        th = self.base.inertial_parameters()
+        return (self.scale if self.scale.ndim == 0 else self.scale.reshape(self.scale.shape + (1,) * (th.ndim - 1))) * th
+
+    def inertial_parameter_names(self):
+        return self.base.inertial_parameter_names()
+
+    def regressor(self, q, v, a, w):
+        return self.base.regressor(q, v, a, w)
+
     def broadcast_agents(self, N: int) -> "InertiaScaled":
         return eqx.tree_at(lambda m: (m.base, m.scale), self,
                            (self.base.broadcast_agents(N), jnp.broadcast_to(self.scale, (N,))))
