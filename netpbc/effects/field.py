@@ -14,6 +14,9 @@ network with effects; the laws are unchanged.
 * Saturation (any effect that ``acts_on_torque``): ``tau`` is clipped; a computed-torque law's fused
   acceleration gets ``M^{-1} (tau_sat - tau)``.
 * Sampled data / noise: the torque and the edge-state rate are ``held`` (given by the stepper).
+* ModelError (any effect that ``replaces_plant``): the law's torque comes from the network's
+  (nominal) model, the acceleration from the plant's ``forward_dynamics`` of the applied torque
+  (:func:`plant_model`); the fused computed-torque pass is not taken.
 """
 
 from __future__ import annotations
@@ -106,6 +109,23 @@ def law_network(net, t, gate=None, augment=True):
     return eqx.tree_at(lambda m: (m.graph, m.controller), net, (graph, _tile_controller(net.controller, nb)))
 
 
+def bind(net, x):
+    """``net`` with the law holding the agent state ``x.xi`` (:meth:`Controller.with_agent_state`);
+    ``net`` itself when the state has none."""
+    if x.xi is None:
+        return net
+    return eqx.tree_at(lambda m: m.controller, net, net.controller.with_agent_state(x.xi))
+
+
+def agent_rate(net, t, x, gate=None):
+    """``d xi / dt`` of the law's agent state (``(N, p, B)``; None without one), on the gated graph
+    with the undelayed neighbour values."""
+    if x.xi is None:
+        return None
+    lnet = law_network(net, t, gate, augment=False)
+    return lnet.controller.agent_state_rate(lnet, t, x.q, x.v, x.zeta)
+
+
 def law_terms(net, t, q, v, zeta, views=None, gate=None):
     """The law's ``computed_torque`` terms ``(a_r, w, f, dzeta/dt)`` for the ``N`` agents (None for
     a law without them), with switching and the received neighbour values ``views``."""
@@ -121,6 +141,26 @@ def law_terms(net, t, q, v, zeta, views=None, gate=None):
                          "implements closed_loop only. Drop the effect or give the law a computed_torque.")
     a_r, w, f, zeta_dot = ct
     return a_r[:N], w[:N], f[:N], zeta_dot
+
+
+def replaces_plant(net) -> bool:
+    """An effect of the network makes the plant follow another model than the law's."""
+    return any(e.replaces_plant for e in net.effects)
+
+
+def plant_model(net):
+    """The model the plant follows: the network's, through every effect that ``replaces_plant``."""
+    model = net.model
+    for e in net.effects:
+        if e.replaces_plant:
+            model = e.plant_model(model)
+    return model
+
+
+def plant_acceleration(net, q, v, tau):
+    """``dv/dt`` ``(N, n, B)`` of the plant (:func:`plant_model`) under the applied torque ``tau``."""
+    pnet = eqx.tree_at(lambda m: m.model, net, plant_model(net)) if replaces_plant(net) else net
+    return agent_map(pnet, lambda m, q, v, u: m.forward_dynamics(q, v, u), q, v, tau)
 
 
 def _actuate(net, t, q, v, tau, a=None):
@@ -140,6 +180,7 @@ def _actuate(net, t, q, v, tau, a=None):
 def law_output(net, t, x, views=None, gate=None, asked: bool = False):
     """The applied torque ``(N, n, B)`` (after every effect on the actuators) and ``dzeta/dt`` of
     the law at ``(t, x)``; with ``asked``, also the law's own torque before them (the monitors)."""
+    net = bind(net, x)
     ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
         lnet = law_network(net, t, gate)
@@ -154,29 +195,35 @@ def law_output(net, t, x, views=None, gate=None, asked: bool = False):
 def vector_field(net, t, x, views=None, held=None, gate=None):
     """``(dx/dt, tau)`` of a network with effects; ``held = (tau, dzeta/dt)`` under sampled data,
     ``gate (E,)`` the edge weights held over the step (Switching)."""
+    net = bind(net, x)
     if held is not None:
+        if x.xi is not None:
+            raise ValueError(f"{type(net.controller).__name__} has an agent state, which SampledData and "
+                             "MeasurementNoise do not hold yet; drop the effect or use a law without one.")
         tau, zeta_dot = held
-        a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
-        return State(x.v, a, zeta_dot), tau
+        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
+    if replaces_plant(net):  # the law on the nominal model, the plant's own forward dynamics
+        tau, zeta_dot = law_output(net, t, x, views, gate)
+        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot, agent_rate(net, t, x, gate)), tau
     ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
     if ct is None:
         lnet = law_network(net, t, gate)
         tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
         tau, _ = _actuate(net, t, x.q, x.v, tau)
         a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
-        return State(x.v, a, zeta_dot), tau
+        return State(x.v, a, zeta_dot, agent_rate(net, t, x, gate)), tau
     a_r, w, f, zeta_dot = ct
     f = compensated_feedback(net, x.q, w, f)
     tau, a = agent_map(net, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
                        x.q, x.v, a_r, w, f)
     tau, a = _actuate(net, t, x.q, x.v, tau, a)
-    return State(x.v, a, zeta_dot), tau
+    return State(x.v, a, zeta_dot, agent_rate(net, t, x, gate)), tau
 
 
 def storage_parts(net, t, x, gate=None):
     """``(network, state)`` the law's storage is evaluated on: the graph gated at ``t`` and one edge
-    state per edge."""
-    return law_network(net, t, gate, augment=False), nominal_state(net, x)
+    state per edge, the law holding the agent state ``x.xi``."""
+    return law_network(bind(net, x), t, gate, augment=False), nominal_state(net, x)
 
 
 def nominal_state(net, x):
