@@ -27,6 +27,10 @@ A model MJX cannot step (a collision pair MJX lacks, such as cylinder-box, ...) 
 :func:`check_plant` before anything is traced, with MJX's message and the fix
 (:meth:`~netpbc.models.MJCFModel.require_mjx`); ``plant="model"`` and the laws do not need MJX.
 
+An effect that makes the plant another model than the law's (:class:`~netpbc.effects.ModelError`)
+is refused with ``plant="mjx"`` (MJX steps the network's own MJCF model): use ``plant="model"``,
+which integrates the true model's ODE.
+
 The ``dt`` stability check of :func:`~netpbc.simulate` uses RK4's region, which is slightly
 wider than semi-implicit Euler's; with ``integrator="Euler"`` keep ``dt`` well inside it.
 """

@@ -12,7 +12,13 @@ axis of length ``S``. A name is one of
   checked symmetric positive definite;
 * a parameter of the agent model, by field name (``m``, ``length``, ``m1``, ...) or by the
   constructor's name where it differs (``mass`` for ``m``, ``gravity`` for ``g0``): ``(S,)``
-  shared by all agents or ``(S, N)`` one per agent.
+  shared by all agents or ``(S, N)`` one per agent;
+* a parameter of the true plant under :class:`~netpbc.effects.ModelError` (the law keeps the
+  network's model): ``mass_scale`` (every mass and inertia of the plant times it; the shape of
+  the effect's ``mass_scale``: ``(S,)`` for a scalar, ``(S, N)`` per agent), or ``plant_<field>``
+  for a field of its ``plant=`` model (``plant_m2``, ``plant_body_mass``), e.g.
+  ``uniform(1000, mass_scale=(1.3, 1.6), shape=(N,))``;
+* any other effect parameter as ``<Effect>_<field>`` (``Delay_seconds``, ``PacketLoss_p``).
 
 The names are resolved against the network when the sweep runs (so one sample set serves any
 law that has those gains), and :func:`netpbc.sweep` refuses a name the network does not have.

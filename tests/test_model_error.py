@@ -11,6 +11,8 @@ is off by > 1e-2.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -145,32 +147,76 @@ def test_every_stepper(heavy, method):
     np.testing.assert_allclose(np.asarray(traj.q), ref[: int(round(t_final / (DT * SAVE))) + 1], rtol=0, atol=1e-6)
 
 
-def test_sweep_samples_mass_scale():
-    net = network((ModelError(mass_scale=np.ones(N)),))
+def _final(s, m2=None):
+    """``(q(T), max |q~(T)|)`` on the true arms (``plant_m2 = m2``) with masses times ``s`` (0.3 s)."""
+    net = network((ModelError(plant=true_arm() if m2 is None else true_arm(m2=m2), mass_scale=s),))
+    traj = npc.simulate(net, Q0, V0, num_steps=300, dt=DT, save_every=300, check_dt="off", check_memory="off")
+    qd = npc.reference.Sinusoid(**REF).derivatives(jnp.asarray(0.3), n)[0]
+    return traj.q[-1], jnp.abs(traj.q[-1] - qd).max()
+
+
+def test_sweep_samples_plant_parameters():
+    """The sweep samples ``mass_scale`` (per agent) and ``plant_m2`` (the true model's field)
+    like gains: each row is the run of that plant with the law unchanged."""
+    net = network((ModelError(plant=true_arm(), mass_scale=np.ones(N)),))
     scales = np.array([[1.3, 1.45], [0.9, 1.6]])
-    samples = npc.sampling.from_arrays(mass_scale=scales, q0=np.stack([Q0, Q0]), v0=np.stack([V0, V0]))
+    m2 = np.array([[1.2, 1.5], [1.0, 1.4]])
+    samples = npc.sampling.from_arrays(mass_scale=scales, plant_m2=m2, q0=np.stack([Q0, Q0]), v0=np.stack([V0, V0]))
     df = npc.sweep(net, samples, t_final=0.3, dt=DT, metrics=["final_error"], progress=False)
-    for i, s in enumerate(scales):
-        traj = npc.simulate(network((ModelError(mass_scale=s),)), Q0, V0, t_final=0.3, dt=DT, save_every=300)
-        qd = sinusoid(0.3, n=n, **REF)[0]
-        np.testing.assert_allclose(df["final_error"].iloc[i], np.abs(np.asarray(traj.q)[-1] - qd).max(), rtol=1e-10)
+    for i in range(2):
+        np.testing.assert_allclose(df["final_error"].iloc[i], float(_final(scales[i], m2[i])[1]), rtol=1e-10)
+    assert abs(df["final_error"].iloc[0] - df["final_error"].iloc[1]) > 1e-4
     with pytest.raises(ValueError, match="mass_scale"):
         npc.sweep(net, npc.sampling.from_arrays(mass_scale=np.zeros((1, N)), q0=Q0[None]), t_final=0.3, dt=DT,
                   progress=False)
 
 
-def test_grad_through_the_plant_against_central_differences():
-    def final(s):
-        net = network((ModelError(mass_scale=s),))
-        traj = npc.simulate(net, Q0, V0, num_steps=200, dt=DT, save_every=200, check_dt="off", check_memory="off")
-        return jnp.sum(traj.q[-1] ** 2)
+def _point_masses(s):
+    return npc.Network(npc.Graph(N, EDGES), npc.models.PointMass(np.array([1.0, 2.0]), dim=1),
+                       npc.controllers.SlotineLiSync(**GAINS), reference=0.2, effects=(ModelError(mass_scale=s),))
 
-    s0 = jnp.array([1.3, 1.45])
-    g = jax.grad(final)(s0)
+
+def test_grad_through_the_plant_against_central_differences():
+    """``jax.grad`` of a rollout with respect to the plant's (traced, per agent) mass scale."""
+    q0, v0 = np.array([[0.5], [-0.4]]), np.array([[0.0], [0.3]])
+
+    def loss(s):
+        traj = npc.simulate(_point_masses(s), q0, v0, num_steps=300, dt=DT, save_every=300, method=npc.steppers.RK4(),
+                            check_dt="off", check_memory="off")
+        return jnp.sum(traj.q[-1] ** 2) + jnp.sum(traj.v[-1] ** 2)
+
+    s0 = jnp.array([1.3, 0.7])
+    g = jax.grad(loss)(s0)
     h = 1e-5
-    fd = [(final(s0.at[i].add(h)) - final(s0.at[i].add(-h))) / (2 * h) for i in range(N)]
+    fd = [(loss(s0.at[i].add(h)) - loss(s0.at[i].add(-h))) / (2 * h) for i in range(N)]
     np.testing.assert_allclose(np.asarray(g), np.asarray(fd), rtol=1e-6)
-    assert np.all(np.abs(np.asarray(g)) > 1e-6)
+    assert np.all(np.abs(np.asarray(g)) > 1e-4)
+
+
+def test_linear_plants_keep_the_exact_steppers():
+    """Point masses: the closed loop with a heavier plant is still affine, so method="exact" (expm)
+    takes it, and agrees with RK4; a nonlinear plant is refused there."""
+    masses = np.array([1.0, 2.0])
+    net = _point_masses(np.array([1.5, 0.7]))
+    q0, v0 = np.array([[0.5], [-0.4]]), np.array([[0.0], [0.3]])
+    exact = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=250, method="exact")
+    rk4 = npc.simulate(net, q0, v0, t_final=1.0, dt=1e-3, save_every=250)
+    np.testing.assert_allclose(np.asarray(exact.q), np.asarray(rk4.q), rtol=0, atol=1e-11)
+    # the hand-written loop: m_p q'' = m (v_r' - K/m s) with v_r = q_d' - A q~ (Cor. 1), here q_d = 0.2
+    A = np.diag(GAINS["Pi"]) + GAINS["Delta"] * np.array([[1.0, -1.0], [-1.0, 1.0]])
+    mp = masses * np.array([1.5, 0.7])
+
+    def rhs(t, x):
+        q, v = x[:2], x[2:]
+        s_ = v + A @ (q - 0.2)
+        tau = masses * (-(A @ v)) - GAINS["K"] * s_
+        return np.concatenate([v, tau / mp])
+
+    sol = solve_ivp(rhs, (0, 1.0), np.concatenate([q0[:, 0], v0[:, 0]]), t_eval=np.linspace(0, 1, 5), rtol=1e-12,
+                    atol=1e-12, method="DOP853")
+    np.testing.assert_allclose(np.asarray(exact.q)[..., 0], sol.y[:2].T, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="affine"):
+        npc.simulate(network((ModelError(mass_scale=1.2),)), Q0, V0, t_final=0.1, method="exact")
 
 
 def test_validation_before_tracing():
@@ -197,19 +243,19 @@ def test_validation_before_tracing():
         npc.simulate(network((ModelError(mass_scale=1.2),)), Q0, V0, t_final=0.1, method=npc.steppers.Plant("mjx"))
 
 
-def test_scenario_table_and_tuning_hooks(tmp_path):
-    from netpbc.effects.scenario import from_table
-    from netpbc.scenario_check import EFFECT_KEYS
+def test_scenario_table_and_tuning_hooks():
+    from netpbc.scenario_check import ScenarioError
     from tuning.robust import replace_plant, scale_plant
 
-    def fail(table, key, msg):
-        return ValueError(f"{table}.{key}: {msg}")
-
-    (e,), _ = from_table({"model_error": {"mass_scale": [1.3, 1.5]}}, fail)
-    np.testing.assert_allclose(np.asarray(e.mass_scale), [1.3, 1.5])
-    assert EFFECT_KEYS["model_error"] == {"mass_scale"}
-    with pytest.raises(ValueError, match="mass_scale must be finite and > 0"):
-        from_table({"model_error": {"mass_scale": -1.0}}, fail)
+    text = (Path(__file__).parent.parent / "examples" / "arms_ring.toml").read_text()
+    sc = npc.scenario.loads(text + "\n[effects]\nmodel_error = { mass_scale = [1.3, 1.4, 1.5, 1.6, 1.3, 1.4] }\n")
+    (e,) = sc.network("slotine_li_sync").effects
+    assert e.name == "ModelError" and e.replaces_plant
+    np.testing.assert_allclose(np.asarray(e.mass_scale), [1.3, 1.4, 1.5, 1.6, 1.3, 1.4])
+    with pytest.raises(ScenarioError, match=r"effects.model_error.mass_scale.*finite number > 0"):
+        npc.scenario.loads(text + "\n[effects.model_error]\nmass_scale = -1.0\n")
+    with pytest.raises(ScenarioError, match=r"mass_scale has shape \(2,\)"):
+        npc.scenario.loads(text + "\n[effects.model_error]\nmass_scale = [1.2, 1.3]\n")
     # robust tuning's draws: the law keeps the nominal model, the plant takes the draw
     net = network()
     heavy_net = replace_plant(net, true_arm())
