@@ -22,6 +22,7 @@ from scipy.integrate import solve_ivp
 
 import netpbc as npc
 from _reference import NumpyNetwork, SpongArms, sinusoid
+from netpbc.controllers.base import reference_torque
 from netpbc.effects import Delay, ModelError, Saturation
 
 N, n = 2, 2
@@ -37,6 +38,17 @@ TRUE = dict(NOMINAL, m1=NOMINAL["m1"] * np.array([1.3, 1.45]), m2=NOMINAL["m2"] 
 GAINS = dict(Pi=np.array([2.0, 2.5]), Delta=0.8, K=np.array([2.5, 3.0]))
 Q0 = np.array([[0.6, -0.2], [-0.3, 0.9]])
 V0 = np.array([[0.1, 0.0], [0.0, -0.2]])
+
+
+class ClosedLoopSync(npc.controllers.SlotineLiSync):
+    """Cor. 1 given as a torque (``closed_loop``) instead of computed-torque terms."""
+
+    def computed_torque(self, net, t, q, v, zeta):
+        return None
+
+    def closed_loop(self, net, t, q, v, zeta):
+        a_r, w, f, _ = npc.controllers.SlotineLiSync.computed_torque(self, net, t, q, v, zeta)
+        return reference_torque(net, q, v, a_r, w) + f, None
 
 
 def network(effects=()):
@@ -95,6 +107,13 @@ def test_plant_equal_to_model_is_no_effect():
     (dx, tau), (dx1, tau1) = net.vector_field(0.3, x), net1.vector_field(0.3, x)
     np.testing.assert_allclose(np.asarray(dx1.v), np.asarray(dx.v), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(tau1), np.asarray(tau), rtol=0, atol=1e-12)
+    # a law given as a torque (closed_loop) on the true plant: the same field as the computed-torque terms
+    fx = (ModelError(plant=true_arm()),)
+    cl = npc.Network(net.graph, net.model, ClosedLoopSync(**GAINS), net.reference, effects=fx)
+    (dxc, tauc), (dxt, taut) = cl.vector_field(0.3, x), network(fx).vector_field(0.3, x)
+    np.testing.assert_allclose(np.asarray(dxc.v), np.asarray(dxt.v), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(taut), np.asarray(tau), rtol=0, atol=1e-12)  # the law's torque: nominal
+    assert np.abs(np.asarray(dxt.v) - np.asarray(dx.v)).max() > 1e-2
 
 
 def test_heavier_arms_against_solve_ivp(heavy):

@@ -180,16 +180,12 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
     if held is not None:
         tau, zeta_dot = held
         return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
-    if replaces_plant(net):  # the law on the nominal model, the plant's own forward dynamics
+    # a closed_loop law, or a plant other than the law's model: the law's applied torque, then the
+    # plant's forward dynamics; else the fused computed-torque pass over the network's model
+    ct = None if replaces_plant(net) else law_terms(net, t, x.q, x.v, x.zeta, views, gate)
+    if ct is None:
         tau, zeta_dot = law_output(net, t, x, views, gate)
         return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
-    ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
-    if ct is None:
-        lnet = law_network(net, t, gate)
-        tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
-        tau, _ = _actuate(net, t, x.q, x.v, tau)
-        a = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), x.q, x.v, tau)
-        return State(x.v, a, zeta_dot), tau
     a_r, w, f, zeta_dot = ct
     f = compensated_feedback(net, x.q, w, f)
     tau, a = agent_map(net, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
