@@ -189,3 +189,22 @@ dt = 1e-3
     assert net.controller.K.inertia_scaled and float(net.controller.K.k) == 12.0
     with pytest.raises(Exception, match="inertia_scaled"):
         loads(text.replace("inertia_scaled = 12.0", "inertia = 12.0"))
+
+
+def test_per_agent_k_under_a_communication_effect_and_in_a_sweep():
+    """Delay(0) is a no-op with a per-agent InertiaScaled(k) (the law's view agents carry their k), and
+    a sweep that samples K on an inertia-scaled law sets k and keeps the form k M(q)."""
+    from netpbc.sweeps.fields import _replace_fields
+
+    k = np.array([3.0, 5.0, 7.0])
+    net = npc.Network(npc.Graph.ring(N), ARM, npc.controllers.SlotineLiSync(Pi=2.0, Delta=0.7, K=InertiaScaled(k)), 0.3)
+    Q, V = _states(seed=3, B=2)
+    plain = npc.simulate(net, Q, V, t_final=0.2, dt=2e-3)
+    delayed = npc.simulate(net.replace(effects=(npc.effects.Delay(0.0),)), Q, V, t_final=0.2, dt=2e-3)
+    np.testing.assert_allclose(np.asarray(delayed.q), np.asarray(plain.q), rtol=0, atol=1e-12)
+    swept = _replace_fields(net, {"K": ("gain", "K")}, {"K": jnp.asarray(9.0)})
+    assert getattr(swept.controller.K, "inertia_scaled", False) and float(swept.controller.K.k) == 9.0
+    x = npc.State(jnp.asarray(Q[0][..., None]), jnp.asarray(V[0][..., None]), None)
+    expect = npc.Network(net.graph, ARM, npc.controllers.SlotineLiSync(Pi=2.0, Delta=0.7, K=InertiaScaled(9.0)), 0.3)
+    np.testing.assert_allclose(np.asarray(swept.vector_field(0.1, x)[0].v), np.asarray(expect.vector_field(0.1, x)[0].v),
+                               rtol=1e-13, atol=1e-13)

@@ -100,7 +100,7 @@ def test_plant_equal_to_model_is_no_effect():
     same = run(network((ModelError(plant=npc.models.TwoLinkArm(**NOMINAL)),)))
     for f in ("q", "v", "tau", "storage"):
         np.testing.assert_allclose(np.asarray(getattr(same, f)), np.asarray(getattr(base, f)), rtol=0, atol=1e-12)
-    # mass_scale = 1 (the InertiaScaled plant) at random states: the same field to round-off
+    # mass_scale = 1 (the MassScaled plant) at random states: the same field to round-off
     net, net1 = network(), network((ModelError(mass_scale=np.ones(N)),))
     rng = np.random.default_rng(1)
     x = npc.State(jnp.asarray(rng.normal(size=(N, n, 3))), jnp.asarray(rng.normal(size=(N, n, 3))), None)

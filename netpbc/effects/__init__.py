@@ -32,11 +32,11 @@ from .base import (
     EFFECTS, Delay, Effect, MeasurementNoise, PacketLoss, SampledData, Saturation, Switching, actuator_limits, find,
     resolve_effects,
 )
-from .model_error import InertiaScaled, ModelError, with_mass_scale, with_plant
+from .model_error import MassScaled, ModelError, with_mass_scale, with_plant
 from .stepper import EffectRK4, sample_keys
 
 __all__ = [
-    "Delay", "Effect", "EffectRK4", "InertiaScaled", "MeasurementNoise", "ModelError", "PacketLoss", "SampledData",
+    "Delay", "Effect", "EffectRK4", "MassScaled", "MeasurementNoise", "ModelError", "PacketLoss", "SampledData",
     "Saturation", "Switching", "actuator_limits", "configure", "has_effects", "is_random", "nominal", "stepper_level",
     "with_mass_scale", "with_plant",
 ]

@@ -73,8 +73,12 @@ def current_views(net, q, v):
     return q[nb], v[nb]
 
 
-def _tile_controller(c, nb):
+def _tile_controller(c, nb, n_agents):
+
     def node(g):
+        if getattr(g, "inertia_scaled", False):  # K = InertiaScaled(k): tile k, keep the form
+            per_agent = g.k.ndim == 2 or (g.k.ndim == 1 and g.k.shape[0] == n_agents)
+            return eqx.tree_at(lambda s: s.k, g, node(g.k)) if per_agent else g
         return g if g.ndim == 0 else jnp.concatenate([g, g[nb]], axis=0)
 
     def edge(g, setpoint=False):
@@ -106,7 +110,7 @@ def law_network(net, t, gate=None, augment=True):
     fields = dict(num_agents=N + 2 * E, tail=jnp.concatenate([g.tail, views[E:]]),
                   head=jnp.concatenate([views[:E], g.head]), weights=jnp.concatenate([g.weights, g.weights]))
     graph = _raw(Graph, **fields) if gate is None else _raw(GatedGraph, gate=jnp.concatenate([gate, gate]), **fields)
-    return eqx.tree_at(lambda m: (m.graph, m.controller), net, (graph, _tile_controller(net.controller, nb)))
+    return eqx.tree_at(lambda m: (m.graph, m.controller), net, (graph, _tile_controller(net.controller, nb, N)))
 
 
 def bind(net, x):

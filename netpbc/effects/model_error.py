@@ -15,7 +15,7 @@ Two ways to give the plant, both traced (new values reuse the compiled rollout, 
   ``n`` (another class too: a Lagrangian or MJCF model), parameters shared or per agent
   ``(N, ...)`` like the network's model;
 * ``ModelError(mass_scale=1.4)`` (scalar or ``(N,)``): the network's model (or ``plant``) with
-  every mass and inertia times ``s`` and the geometry kept (:class:`InertiaScaled`): ``M``,
+  every mass and inertia times ``s`` and the geometry kept (:class:`MassScaled`): ``M``,
   ``C``, ``g`` times ``s``, exact for any rigid-body or Lagrangian model since inverse dynamics
   is linear in the inertial parameters; passive forces (dampers, springs, armature-free) are
   not scaled. This is the parameter a sweep samples (``mass_scale``, ``(S,)`` or ``(S, N)``)
@@ -49,7 +49,7 @@ from ..models.base import Model, solve_spd
 from .base import Effect
 
 
-class InertiaScaled(Model):
+class MassScaled(Model):
     """``base`` with every mass and inertia times ``scale`` and its geometry kept: ``M = s M_b``,
     ``C = s C_b``, ``g = s g_b``; the passive force is ``base``'s (not scaled).
 
@@ -139,7 +139,7 @@ class InertiaScaled(Model):
     def regressor(self, q, v, a, w):
         return self.base.regressor(q, v, a, w)
 
-    def broadcast_agents(self, N: int) -> "InertiaScaled":
+    def broadcast_agents(self, N: int) -> "MassScaled":
         return eqx.tree_at(lambda m: (m.base, m.scale), self,
                            (self.base.broadcast_agents(N), jnp.broadcast_to(self.scale, (N,))))
 
@@ -147,14 +147,14 @@ class InertiaScaled(Model):
         axes = jax.tree_util.tree_map(lambda _: 0, self)
         return eqx.tree_at(lambda m: m.base, axes, self.base.agent_axes())
 
-    def agent(self, i: int) -> "InertiaScaled":
+    def agent(self, i: int) -> "MassScaled":
         s = self.scale if self.scale.ndim == 0 else self.scale[i]
         return eqx.tree_at(lambda m: (m.base, m.scale), self, (self.base.agent(i), s))
 
     def __repr__(self) -> str:
         s = self.scale
-        return f"InertiaScaled({self.base!r}, scale={float(s):g})" if is_concrete(s) and s.size == 1 else \
-            f"InertiaScaled({self.base!r}, scale=<{tuple(s.shape)}>)"
+        return f"MassScaled({self.base!r}, scale={float(s):g})" if is_concrete(s) and s.size == 1 else \
+            f"MassScaled({self.base!r}, scale=<{tuple(s.shape)}>)"
 
 
 def _check_finite_params(model: Model, what: str) -> None:
@@ -173,7 +173,7 @@ class ModelError(Effect):
         plant: the true one-agent model (a :mod:`netpbc.models` object of the network's ``n``;
             parameters shared or ``(N, ...)``); None: the network's model.
         mass_scale: every mass and inertia of the plant times this (scalar or ``(N,)``, > 0;
-            :class:`InertiaScaled`); None: unscaled.
+            :class:`MassScaled`); None: unscaled.
 
     ``ModelError(plant=net.model)`` (or ``mass_scale=1``) is the network without it, to round-off
     (the unfused evaluation). Traced: the plant's parameters and ``mass_scale``.
@@ -221,7 +221,7 @@ class ModelError(Effect):
 
     def plant_model(self, model):
         base = model if self.plant is None else self.plant
-        return base if self.mass_scale is None else InertiaScaled(base, self.mass_scale)
+        return base if self.mass_scale is None else MassScaled(base, self.mass_scale)
 
     def certificate_note(self) -> str:
         return ("ModelError: the law cancels its nominal model's M, C, g, not the plant's, so the closed loop carries "
@@ -254,4 +254,4 @@ def _set(net, field: str, value):
     return net.replace(effects=tuple(effects))
 
 
-__all__ = ["InertiaScaled", "ModelError", "with_mass_scale", "with_plant"]
+__all__ = ["MassScaled", "ModelError", "with_mass_scale", "with_plant"]

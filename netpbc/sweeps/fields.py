@@ -17,7 +17,10 @@ def _replace_fields(net: Network, kinds: dict, values: dict) -> Network:
     """``net`` with the sampled ``values`` set: ``kinds`` maps a sample name to ``("gain" | "model" |
     "effect", field)`` (other kinds are left out)."""
     for name, (kind, field) in kinds.items():
-        if kind == "gain":
+        if kind == "gain" and getattr(getattr(net.controller, field), "inertia_scaled", False):
+            # K = InertiaScaled(k): the sample sets k and the gain keeps its form (k M(q))
+            net = eqx.tree_at(lambda n, f=field: getattr(n.controller, f).k, net, values[name])
+        elif kind == "gain":
             net = eqx.tree_at(lambda n, f=field: getattr(n.controller, f), net, values[name])
         elif kind == "model":
             net = eqx.tree_at(lambda n, f=field: getattr(n.model, f), net, values[name])
