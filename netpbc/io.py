@@ -9,6 +9,7 @@ a plain numeric or string array, so ``np.load(path, allow_pickle=False)`` reads 
     <law>/t                     (T,) saved times (s)
     <law>/q, <law>/v, <law>/tau (..., T, N, n) positions, velocities, torques (units in the header)
     <law>/zeta                  (..., T, E, n) edge state (laws with one)
+    <law>/xi                    (..., T, N, p) the law's agent state (the adaptive laws' theta_hat)
     <law>/storage               (..., T) the law's storage S (J)
     <law>/status                (...,) 0 ok, 1 diverged, 2 non-finite
     <law>/failure_time, <law>/dt
@@ -53,7 +54,9 @@ FORMAT = "netpbc-result"
 VERSION = 1
 HEADER = "__header__"
 PARQUET_KEY = b"netpbc"
-TRAJECTORY_FIELDS = ("t", "q", "v", "zeta", "tau", "storage", "status", "failure_time", "dt")
+#: the saved :class:`~netpbc.Trajectory` fields, each under its own name (read back by name, so a
+#: file written before a field existed loads with that field None: ``xi`` joined in issue 27)
+TRAJECTORY_FIELDS = ("t", "q", "v", "zeta", "tau", "storage", "status", "failure_time", "dt", "xi")
 
 
 class ResultFormatError(ValueError):
@@ -174,7 +177,8 @@ def write_npz(path: str | Path, header: dict, arrays: Mapping[str, Any]) -> Path
 
 
 def trajectory_arrays(traj, prefix: str = "") -> dict[str, np.ndarray]:
-    """``{prefix + field: array}`` of a :class:`~netpbc.Trajectory` (no ``zeta`` without an edge state)."""
+    """``{prefix + field: array}`` of a :class:`~netpbc.Trajectory` (no ``zeta`` without an edge state,
+    no ``xi`` without an agent state)."""
     return {prefix + k: np.asarray(getattr(traj, k)) for k in TRAJECTORY_FIELDS if getattr(traj, k) is not None}
 
 
@@ -416,7 +420,7 @@ def load(path: str | Path) -> Saved:
 
         for name in header["trajectories"]:
             p = f"{name}/"
-            out.trajectories[name] = Trajectory(*(arrays.get(p + k) for k in TRAJECTORY_FIELDS))
+            out.trajectories[name] = Trajectory(**{k: arrays.get(p + k) for k in TRAJECTORY_FIELDS})
             if name in header.get("certificates", {}):
                 head = dict(header["certificates"][name])
                 fields = {f.name for f in dataclasses.fields(Certificate)}

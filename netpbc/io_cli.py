@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-FIELDS = ("q", "v", "tau", "storage", "zeta")
+FIELDS = ("q", "v", "tau", "storage", "zeta", "xi")  # xi: the law's agent state (theta_hat)
 
 
 def register(subparsers, add_common) -> None:

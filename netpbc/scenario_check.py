@@ -60,6 +60,8 @@ LAW_KEYS: dict[str, tuple[tuple[str, ...], dict[str, type]]] = {
     "slotine_li_sync": (("Pi", "K", "Delta"), {}),
     "backstepping_sync": (("Pi", "K", "Delta"), {}),
     "passive_output_sync": (("Pi", "K", "Gamma", "Delta"), {"backstepping": bool}),
+    "adaptive_slotine_li_sync": (("Pi", "K", "Gamma", "Delta"), {}),
+    "adaptive_backstepping_sync": (("Pi", "K", "Gamma", "Delta"), {}),
 }
 #: ``{[effects.<name>]: its keys}`` (checked against :data:`netpbc.effects.scenario.TABLES` by the tests).
 EFFECT_KEYS: dict[str, frozenset[str]] = {
