@@ -21,7 +21,7 @@ from netpbc.cli import main
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "uncertain_ring.toml"
 LAW = "adaptive_slotine_li_sync"
-KW = dict(t_final=0.4, dt=4e-3, save_every=5)
+KW = dict(t_final=0.4, dt=2e-3, save_every=10)  # the example's dt and save_every
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +69,8 @@ def test_a_file_written_before_xi_was_saved_still_loads_with_xi_none(run, tmp_pa
 
 
 # ---------------------------------------------------------------------- 2. tuning
-def test_gradient_in_Gamma_matches_central_differences_and_tune_runs(run):
-    import tuning
+def test_gradient_in_Gamma_matches_central_differences(run):
+    """The compiled ``value_and_grad`` rollout that ``tune`` steps with, against central differences."""
     from tuning.compiled import cost_and_grad
 
     net, q0, v0, _ = run
@@ -85,11 +85,6 @@ def test_gradient_in_Gamma_matches_central_differences_and_tune_runs(run):
         central = (Jp - Jm) / (2 * h)
         assert abs(float(g[name])) > 1e-6
         np.testing.assert_allclose(float(g[name]), central, rtol=1e-6, err_msg=name)
-    res = tuning.tune(net, q0, v0, params=("Gamma", "K"), t_final=KW["t_final"], dt=KW["dt"], steps=3,
-                      bounds={"K": (0, 20.0)},  # K = 4 is above the default dt rule's cap at dt = 4 ms
-                      rollout=tuning.Rollout(tau0=1.0, refine=False), progress=False)
-    assert res.initial_cost == pytest.approx(J, rel=1e-12)
-    assert res.final_cost <= res.initial_cost and set(res.gains) == {"Gamma", "K"}
 
 
 def test_robust_tuning_over_plant_mass_draws_with_the_law_on_the_nominal_model(run):
@@ -98,13 +93,15 @@ def test_robust_tuning_over_plant_mass_draws_with_the_law_on_the_nominal_model(r
 
     net, q0, v0, _ = run
     draws = np.array([[1.3, 1.45, 1.6], [1.6, 1.3, 1.45]])  # (D, N) plant mass scales
-    res = tuning.tune(net, q0[None], v0[None], params=("Gamma",), t_final=KW["t_final"], dt=KW["dt"], steps=2,
+    res = tuning.tune(net, q0[None], v0[None], params=("Gamma", "K"), t_final=KW["t_final"], dt=KW["dt"], steps=2,
                       rollout=tuning.Rollout(tau0=1.0, refine=False), progress=False,
                       robust=tuning.Robust(draws=draws, risk="worst", apply_draw=scale_plant))
-    assert np.isfinite(res.final_cost) and res.final_cost <= res.initial_cost
-    # the worst draw's cost is the robust cost: the per-draw costs by tuning.cost on each plant
-    per_draw = [float(tuning.cost(scale_plant(net, d), q0[None], v0[None], t_final=KW["t_final"], dt=KW["dt"],
-                                  tau0=1.0)) for d in draws]
+    assert np.isfinite(res.final_cost) and res.final_cost <= res.initial_cost and set(res.gains) == {"Gamma", "K"}
+    # the worst draw's cost is the robust cost (risk "worst"): the per-draw nominal costs on each plant
+    from tuning.compiled import cost_and_grad
+
+    per_draw = [cost_and_grad(scale_plant(net, d), q0[None], v0[None], params=("Gamma", "K"), t_final=KW["t_final"],
+                              dt=KW["dt"], tau0=1.0)[0] for d in draws]
     assert res.initial_cost == pytest.approx(max(per_draw), rel=1e-10)
 
 
@@ -118,7 +115,7 @@ def test_sweep_rows_equal_per_sample_simulate_and_certify(run):
                    metrics=["final_error", "storage_ratio", "certificate_holds"], progress=False)
     for i in range(2):
         one = npc.effects.with_mass_scale(net.replace(Gamma=gammas[i]), scales[i])
-        tr = npc.simulate(one, q0, v0, t_final=KW["t_final"], dt=KW["dt"], save_every=1)
+        tr = npc.simulate(one, q0, v0, **KW)
         cert = npc.certify(one, tr)
         S = np.asarray(tr.storage)  # the storage with the parameter error
         assert bool(df["certificate_holds"].iloc[i]) == bool(np.all(cert.holds)) is True
