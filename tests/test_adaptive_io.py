@@ -28,7 +28,7 @@ KW = dict(t_final=0.4, dt=2e-3, save_every=10)  # the example's dt and save_ever
 def short(tmp_path_factory):
     """The example with a 0.4 s horizon (same dt and save_every): its path and the Scenario."""
     path = tmp_path_factory.mktemp("adio") / "uncertain_ring.toml"
-    path.write_text(EXAMPLE.read_text().replace("t_final = 12.0", "t_final = 0.4"))
+    path.write_text(EXAMPLE.read_text().replace("t_final = 15.0", "t_final = 0.4"))
     return path, scenario_file.load(path)
 
 
