@@ -105,27 +105,7 @@ def test_robust_tuning_over_plant_mass_draws_with_the_law_on_the_nominal_model(r
     assert res.initial_cost == pytest.approx(max(per_draw), rel=1e-10)
 
 
-# ---------------------------------------------------------------------- 3. sweeps
-def test_sweep_rows_equal_per_sample_simulate_and_certify(run):
-    net, q0, v0, _ = run
-    scales = np.array([[1.3, 1.45, 1.6], [1.6, 1.6, 1.6]])
-    gammas = np.array([4.0, 12.0])
-    samples = npc.sampling.from_arrays(mass_scale=scales, Gamma=gammas, q0=np.stack([q0, q0]), v0=np.stack([v0, v0]))
-    df = npc.sweep(net, samples, t_final=KW["t_final"], dt=KW["dt"],
-                   metrics=["final_error", "storage_ratio", "certificate_holds"], progress=False)
-    for i in range(2):
-        one = npc.effects.with_mass_scale(net.replace(Gamma=gammas[i]), scales[i])
-        tr = npc.simulate(one, q0, v0, **KW)
-        cert = npc.certify(one, tr)
-        S = np.asarray(tr.storage)  # the storage with the parameter error
-        assert bool(df["certificate_holds"].iloc[i]) == bool(np.all(cert.holds)) is True
-        np.testing.assert_allclose(df["storage_ratio"].iloc[i], S[-1] / S[0], rtol=1e-10)
-        qd = np.asarray(net.reference(np.full(2, KW["t_final"])))
-        np.testing.assert_allclose(df["final_error"].iloc[i], np.abs(np.asarray(tr.q)[-1] - qd).max(), rtol=1e-10)
-    assert abs(df["storage_ratio"].iloc[0] - df["storage_ratio"].iloc[1]) > 1e-3  # the samples differ
-
-
-# ---------------------------------------------------------------------- 4. scenario file and CLI
+# ---------------------------------------------------------------------- 3., 4. the scenario file: certify and sweep from the CLI
 def test_cli_certify_on_the_uncertain_ring(short, capsys):
     path, sc = short
     assert set(sc.laws) == {"slotine_li_sync", LAW} and [e.name for e in sc.effects] == ["ModelError"]
@@ -136,3 +116,26 @@ def test_cli_certify_on_the_uncertain_ring(short, capsys):
     main(["certify", str(path), "--law", "slotine_li_sync"])
     out = capsys.readouterr().out
     assert "tracking error" in out and "the theorems do not cover" in out
+
+
+def test_sweep_rows_equal_per_sample_simulate_and_certify(short, tmp_path):
+    """``netpbc sweep`` (:func:`netpbc.sweep`) on the example's ``[sweep.grid]``, ``Gamma`` x the
+    plants' per-agent ``mass_scale``: each row is a ``simulate`` + ``certify`` of that gain on that
+    plant (the storage with the parameter error, its certificate, the final error)."""
+    path, sc = short
+    main(["sweep", str(path), "--samples", "1", "--t-final", str(KW["t_final"]), "--out", str(tmp_path), "--quiet"])
+    df = io.load(tmp_path / "sweep.parquet").sweep
+    assert len(df) == 4
+    assert set(zip(df["Gamma"], df["mass_scale[0]"])) == {(5.0, 1.3), (5.0, 1.6), (15.0, 1.3), (15.0, 1.6)}
+    qd = np.asarray(sc.reference(np.full(2, KW["t_final"])))
+    for _, row in df.iterrows():
+        net = npc.effects.with_mass_scale(sc.network(LAW).replace(Gamma=row["Gamma"]),
+                                          np.array([row[f"mass_scale[{i}]"] for i in range(3)]))
+        q0, v0 = (np.array([[row[f"{x}[{i},{j}]"] for j in range(2)] for i in range(3)]) for x in ("q0", "v0"))
+        tr = npc.simulate(net, q0, v0, **KW)
+        cert = npc.certify(net, tr)
+        S = np.asarray(tr.storage)  # the storage with the parameter error
+        assert bool(row["certificate_holds"]) == bool(np.all(cert.holds)) is True
+        np.testing.assert_allclose(row["storage_ratio"], S[-1] / S[0], rtol=1e-10)
+        np.testing.assert_allclose(row["final_error"], np.abs(np.asarray(tr.q)[-1] - qd).max(), rtol=1e-10)
+    assert np.ptp(df["storage_ratio"]) > 1e-3  # the rows differ
