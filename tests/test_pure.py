@@ -193,12 +193,12 @@ def test_threaded_executor_equals_one_call():
 
     net = npc.Network(npc.Graph.ring(3), npc.models.Pendulum(), npc.controllers.ArtificialSpring(), 0.1)
     rng = np.random.default_rng(1)
-    q0 = rng.uniform(-1, 1, (7, 3, 1))
-    v0 = rng.uniform(-1, 1, (7, 3, 1))
+    q0 = rng.uniform(-1, 1, (11, 3, 1))  # (a batch no other test uses: its shares' program is new here)
+    v0 = rng.uniform(-1, 1, (11, 3, 1))
     a = npc.simulate(net, q0, v0, t_final=0.2, dt=1e-2, save_every=5)
     before = npc.trace_count()
     b = par.simulate_threaded(net, q0, v0, t_final=0.2, dt=1e-2, save_every=5, workers=2)
-    assert npc.trace_count() - before == 1  # both threads share the shape (4 samples each)
+    assert npc.trace_count() - before == 1  # both threads share the shape (6 samples each)
     for name in ("q", "v", "zeta", "tau", "storage", "status"):
         np.testing.assert_array_equal(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), err_msg=name)
     np.testing.assert_array_equal(np.asarray(b.t), np.asarray(a.t))
