@@ -7,11 +7,11 @@ pytest-xdist worker: JAX writes an entry without a lock, and a worker must never
 half-written file; ``main`` without xdist), or under ``$NETPBC_CACHE_DIR`` when set.
 ``NETPBC_COMPILATION_CACHE=0`` (or the older ``NETPBC_TEST_NO_JAX_CACHE=1``) turns it off.
 
-XLA compiles with LLVM's optimisations off (``FAST_COMPILE`` appended to ``XLA_FLAGS``, inherited by
-the notebook kernels and the command-line subprocesses): the suite is compile-bound, and on the
-four ``test_pure`` gradient tests this took 28 % less CPU time (129 s -> 93 s) for the same numbers
-(XLA's HLO passes still run; floating-point semantics are unchanged: no fast-math either way).
-``NETPBC_TEST_XLA_OPTIMIZE=1`` compiles as a user's program does.
+``NETPBC_TEST_FAST_COMPILE=1`` compiles with LLVM's optimisations off (``FAST_COMPILE`` appended to
+``XLA_FLAGS``, inherited by the notebook kernels and the command-line subprocesses): about 28 % less
+CPU time on the compile-bound gradient tests. It is off by default: with it, XLA's backend compile
+crashed (a segmentation fault inside ``backend_compile_and_load``) on a tuning gradient program in two
+clean-clone CI runs out of two, on different tests, while no earlier CI without it ever crashed.
 """
 
 import os
@@ -19,7 +19,7 @@ from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-if os.environ.get("NETPBC_TEST_XLA_OPTIMIZE", "") not in ("1", "true", "yes") and \
+if os.environ.get("NETPBC_TEST_FAST_COMPILE", "") in ("1", "true", "yes") and \
         "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
