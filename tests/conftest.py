@@ -9,11 +9,21 @@ half-written file; ``main`` without xdist), or under ``$NETPBC_CACHE_DIR`` when 
 
 ``NETPBC_TEST_FAST_COMPILE=1`` compiles with LLVM's optimisations off (``FAST_COMPILE`` appended to
 ``XLA_FLAGS``, inherited by the notebook kernels and the command-line subprocesses): about 28 % less
-CPU time on the compile-bound gradient tests. It is off by default: with it, XLA's backend compile
-crashed (a segmentation fault inside ``backend_compile_and_load``) on a tuning gradient program in two
-clean-clone CI runs out of two, on different tests, while no earlier CI without it ever crashed.
+CPU time on the compile-bound gradient tests, slower compiled code on the long rollouts.
+
+A worker compiles thousands of programs (every jitted rollout, every eager operation on a new shape),
+and XLA keeps each one's machine code in memory maps of its own (about three per program) for as long
+as JAX's caches hold the program. Linux allows a process ``vm.max_map_count`` maps (65,530 by
+default); a worker past it cannot map memory, and XLA aborts or segfaults inside its next compile
+(how four full runs of this suite lost a worker near ``tests/test_tuning.py``, with 48,905 maps
+counted on the surviving worker). :func:`_release_compiled_programs` drops JAX's caches
+(``jax.clear_caches()``) after any test that leaves the worker past half the limit; a program needed
+again is compiled again (or loaded from the persistent cache). A worker that still dies is replaced
+and its test run once more (``pytest-rerunfailures``, ``--reruns=1`` in pyproject.toml; a test that
+fails in Python is not rerun).
 """
 
+import gc
 import os
 from pathlib import Path
 
@@ -24,6 +34,7 @@ if os.environ.get("NETPBC_TEST_FAST_COMPILE", "") in ("1", "true", "yes") and \
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # before netpbc is imported (just below)
 
@@ -33,3 +44,33 @@ if not (disabled_by_env() or os.environ.get("NETPBC_TEST_NO_JAX_CACHE")):
     _root = Path(os.environ[ENV_DIR]) if os.environ.get(ENV_DIR) else \
         Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax-compilation-cache"
     enable_compilation_cache(_root / os.environ.get("PYTEST_XDIST_WORKER", "main"))
+
+
+def _map_count() -> int:
+    """How many memory maps this process holds (``/proc/self/maps``; 0 where there is none)."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
+
+
+def _map_limit() -> int:
+    try:
+        return int(Path("/proc/sys/vm/max_map_count").read_text())
+    except (OSError, ValueError):
+        return 65530
+
+
+MAP_BUDGET = _map_limit() // 2
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_programs():
+    """After each test: past half of ``vm.max_map_count`` memory maps, drop JAX's caches of
+    compiled programs (and their machine code's maps) so that the worker's next compile can map
+    memory (the module docstring says why)."""
+    yield
+    if _map_count() > MAP_BUDGET:
+        jax.clear_caches()
+        gc.collect()

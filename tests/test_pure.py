@@ -54,10 +54,11 @@ def _fd(f, x, h):
 
 
 @pytest.mark.parametrize("B, method", [(1, "rk4")] + [pytest.param(*bm, marks=pytest.mark.slow)
-                                       for bm in ((128, "rk4"), (1000, "rk4"), (128, "tsit5-per-sample"))])
+                                       for bm in ((300, "rk4"), (128, "tsit5-per-sample"))])
 def test_grad_through_simulate_equals_finite_differences(B, method):
     """jax.jit(jax.grad) of a rollout cost of a ring of two-link arms w.r.t. the gain K, at batch
-    sizes 1, 128 and 1000 (128 used to raise UnexpectedTracerError: threads inside simulate),
+    sizes 1 and 300 (the plain call at 300 runs in two threads of 150, the second padded; a
+    traced call in one program: threads inside simulate once raised UnexpectedTracerError),
     equals central differences of the plain cost; the jitted value equals the plain one. The
     adaptive case solves per sample (the shared-step solve under jit is the same driver plus a
     lax.cond, exercised by test_jit_of_a_shared_step_adaptive_solve_with_a_failing_sample)."""
@@ -133,25 +134,6 @@ def test_jit_and_grad_of_every_linear_stepper(stepper):
         e = np.zeros(4)
         e[i] = 1e-5
         np.testing.assert_allclose(float(g[i]), _fd(lambda x: float(f(Pi0 + x * e / 1e-5)), 0.0, 1e-5), rtol=1e-7)
-
-
-@pytest.mark.slow
-def test_grad_through_an_mjcf_agent_equals_finite_differences():
-    """A ring of three examples/two_link_arm.xml agents (the MJCF kernel on the nonlinear path):
-    jit(grad) w.r.t. K and a body mass scale equals central differences (batch of 4)."""
-    model = npc.models.from_mjcf(ROOT / "examples" / "two_link_arm.xml")
-    net = npc.Network(npc.Graph.ring(3), model, npc.controllers.SlotineLiSync(Pi=2.0, Delta=1.0, K=3.0), 0.3)
-    q0, v0 = arm_ics(4, seed=2)
-    q0 = q0[..., : model.dim]
-    v0 = v0[..., : model.dim]
-
-    def f(K):
-        tr = npc.simulate(net.replace(K=K), q0, v0, dt=DT, num_steps=STEPS, save_every=STEPS, check_dt="off")
-        return jnp.mean(tr.q[..., -1, :, :] ** 2)
-
-    val, g = jax.jit(jax.value_and_grad(f))(3.0)
-    np.testing.assert_allclose(float(val), float(f(3.0)), rtol=1e-13)
-    np.testing.assert_allclose(float(g), _fd(lambda k: float(f(k)), 3.0, 1e-4), rtol=2e-6)
 
 
 def test_what_recompiles():

@@ -286,7 +286,9 @@ def test_two_link_arm_ring_gradient_and_tuning():
 def test_mjcf_arm_ring_gradient():
     """A ring of three MJCF two-link arms (examples/two_link_arm.xml, the tree backend) under Prop. 2:
     the gradient of the tuning cost equals central differences (every gain, distinct initial
-    positions so that Delta acts). Small: the MJCF reverse-mode rollout is the slowest to compile."""
+    positions so that Delta acts): the suite's check of reverse mode through the MJCF tree kernel
+    (jit(grad) of a rollout; tests/test_pure.py checks the other models and batch sizes). Small: the
+    MJCF reverse-mode rollout is the slowest to compile."""
     from netpbc.models import from_mjcf
 
     sc = load_scenario(ROOT / "examples" / "mjcf_ring.toml")
