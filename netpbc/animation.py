@@ -1,4 +1,6 @@
-"""Animations of a network moving (matplotlib; GIF always, MP4 where ffmpeg is installed).
+"""Animations of a network moving (GIF always, MP4 where ffmpeg is installed): MuJoCo's own
+renderer for MJCF/URDF networks where OpenGL works (:mod:`netpbc.mujoco_render`), matplotlib's
+drawings always (``renderer=``).
 
 :func:`animate` draws one sample of a trajectory, a frame per saved point (at most
 ``max_frames``, evenly subsampled):
@@ -307,8 +309,53 @@ def _point_scene(fig, net, q, qd, tk, colors, unit, title, show_ghost=True):
     return update
 
 
+RENDERERS = ("auto", "matplotlib", "mujoco")
+_WARNED: set = set()
+
+
+def _image_scene(fig, frames, tk, title):
+    """The frames MuJoCo rendered, one image per frame, with the time stamp."""
+    ax = fig.add_axes([0, 0, 1, 0.92])
+    ax.set_axis_off()
+    img = ax.imshow(frames[0], interpolation="nearest")
+    fig.suptitle(title, fontsize=9, y=0.985)
+    txt = ax.text(0.02, 0.96, "", transform=ax.transAxes, fontsize=9, va="top", color="white",
+                  bbox=dict(facecolor="black", alpha=0.4, lw=0, pad=2))
+
+    def update(k):
+        img.set_data(frames[k])
+        txt.set_text(f"t = {tk[k]:.2f} s")
+        return [img, txt]
+
+    return update
+
+
+def _mujoco_frames(renderer: str, net, q, qd, size):
+    """MuJoCo's frames, or None where ``renderer="auto"`` falls back to matplotlib (warned once)."""
+    import warnings
+
+    from .mujoco_render import RendererUnavailable, render_frames, why_not
+
+    reason = why_not(net.model)
+    if reason is not None:
+        if renderer == "mujoco":
+            raise ValueError(f"renderer = 'mujoco': {reason}; use renderer='matplotlib' (or 'auto').")
+        return None
+    try:
+        return render_frames(net, q, qd, size=size)
+    except RendererUnavailable as err:
+        if renderer == "mujoco":
+            raise RuntimeError(f"renderer = 'mujoco': {err}") from err
+        if "auto" not in _WARNED:
+            _WARNED.add("auto")
+            warnings.warn(f"animate: MuJoCo's renderer is unavailable ({err}); drawing with matplotlib. "
+                          "Pass renderer='matplotlib' to choose it.", RuntimeWarning, stacklevel=3)
+        return None
+
+
 def animate(net, traj, path: str | Path, sample: int = 0, fps: float = 15, max_frames: int = MAX_FRAMES,
-            figsize=(6.0, 4.8), dpi: int = 80, ghost: bool = True, title: str | None = None) -> Path:
+            figsize=(6.0, 4.8), dpi: int = 80, ghost: bool = True, title: str | None = None,
+            renderer: str = "auto") -> Path:
     """Write an animation of one sample of ``traj`` (a GIF, or an MP4 where ffmpeg is installed).
 
     Args:
@@ -323,16 +370,26 @@ def animate(net, traj, path: str | Path, sample: int = 0, fps: float = 15, max_f
         figsize, dpi: the frame's size (inches) and resolution.
         ghost: draw ``q_d(t)``'s ghost.
         title: the frames' title (default: the law and the sample).
+        renderer: ``"mujoco"``: MuJoCo's own OpenGL renderer (MJCF/URDF networks with one model
+            for every agent; :mod:`netpbc.mujoco_render`: EGL, OSMesa or a display); ``"matplotlib"``:
+            the drawings of the module docstring (every model, no OpenGL); ``"auto"`` (default):
+            MuJoCo's where it can draw the network and an OpenGL backend works, else matplotlib
+            (warned once per process when OpenGL fails).
 
     Returns:
         The path written.
 
     Raises:
-        ValueError: a bad ``path`` suffix, ``sample``, ``max_frames``, or a model with more than
-            3 dofs and no kinematic chain to draw.
+        ValueError: a bad ``path`` suffix, ``sample``, ``max_frames`` or ``renderer``, a model with
+            more than 3 dofs and no kinematic chain to draw, or ``renderer="mujoco"`` for a model
+            MuJoCo cannot draw.
+        RuntimeError: ``renderer="mujoco"`` and no OpenGL backend works (the message says how to
+            get one).
     """
     from matplotlib import animation
 
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer = {renderer!r}: expected one of {', '.join(map(repr, RENDERERS))}.")
     path = Path(path)
     writer = _writer(path, fps)
     sample = check_sample(traj, sample)
@@ -344,10 +401,16 @@ def animate(net, traj, path: str | Path, sample: int = 0, fps: float = 15, max_f
     F, N, n = q.shape
     colors = agent_colors(N)
     title = title or f"{law_title(net)} ({sample_label(traj, sample)})"
+    frames = None
+    if renderer != "matplotlib":
+        frames = _mujoco_frames(renderer, net, q, qd if ghost else None,
+                                (int(round(figsize[1] * dpi * 0.92)), int(round(figsize[0] * dpi))))
     plt = _plt()
     fig = plt.figure(figsize=figsize, dpi=dpi)
-    arm = chain(net.model, q)
-    if arm is not None:
+    arm = None if frames is not None else chain(net.model, q)
+    if frames is not None:
+        update = _image_scene(fig, frames, tk, title)
+    elif arm is not None:
         pts, segments, up = arm
         gpts = chain(net.model, np.broadcast_to(qd[:, None, :], q.shape))[0] if ghost else None
         update = _arm_scene(fig, net, pts, gpts, segments, up, tk, colors, title)

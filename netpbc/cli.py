@@ -135,7 +135,7 @@ def _simulate(args) -> str:
     if animate_to is not None:
         for name in laws:
             path = animate_to if len(laws) == 1 else animate_to.with_name(f"{animate_to.stem}_{name}{animate_to.suffix}")
-            files.append(plotting.animate(sc.network(name), trajs[name], path, sample=args.sample))
+            files.append(plotting.animate(sc.network(name), trajs[name], path, sample=args.sample, renderer=args.renderer))
     holds = all(c.all_hold for *_, c in runs.values())
     return f"simulate: {len(laws)} law(s), certificates {'hold' if holds else 'FAIL'}; wrote {out / 'trajectory.npz'} and {len(files)} figures"
 
@@ -192,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--animate", nargs="?", const="", default=None, metavar="PATH",
                            help="also write an animation of the network moving, of --sample K (.gif; .mp4 where ffmpeg "
                                 "is installed; default OUT/animation.gif; one file PATH_<law> per law when several)")
+            p.add_argument("--renderer", choices=("auto", "matplotlib", "mujoco"), default="auto",
+                           help="who draws --animate: MuJoCo's OpenGL renderer (MJCF/URDF models; EGL, OSMesa or a "
+                                "display), matplotlib (every model), or auto (default: MuJoCo where it works)")
         p.set_defaults(func=func)
 
     for mod in SUBCOMMAND_MODULES:

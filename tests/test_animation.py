@@ -125,7 +125,61 @@ def test_mjcf_arms_gif(tmp_path, arms):
     closed form's: the same arm, no MJCF compile in the test)."""
     net, traj = arms
     mjcf = net.replace(model=npc.models.from_mjcf(str(EXAMPLES / "two_link_arm.xml")))
-    p = plotting.animate(mjcf, traj, _out(tmp_path, "mjcf2.gif"), sample=1, max_frames=5, figsize=(3, 3), dpi=50)
+    p = plotting.animate(mjcf, traj, _out(tmp_path, "mjcf2.gif"), sample=1, max_frames=5, figsize=(3, 3), dpi=50,
+                         renderer="matplotlib")
     _check(p, 5)
     with pytest.raises(ValueError, match="sample = 2"):
         plotting.animate(mjcf, traj, tmp_path / "y.gif", sample=2)
+
+
+# ---------------------------------------------------------------------- MuJoCo's own renderer
+def _mujoco_or_skip(net, q, qd=None):
+    from netpbc.mujoco_render import RendererUnavailable, render_frames
+
+    try:
+        return render_frames(net, q, qd, size=(120, 160))
+    except RendererUnavailable as err:
+        pytest.skip(f"no OpenGL backend for MuJoCo here: {err}")
+
+
+def test_mujoco_renderer_draws_the_arms_their_ghost_and_writes_the_gif(tmp_path, arms):
+    """renderer="mujoco" on the MJCF twin of the ring: a GIF of max_frames frames that differ; each
+    frame is MuJoCo's picture (robots on the backdrop); the ghost at q_d adds pixels, moving one agent
+    changes the picture, and the same q gives the same picture (a deterministic render)."""
+    net, traj = arms
+    mjcf = net.replace(model=npc.models.from_mjcf(str(EXAMPLES / "two_link_arm.xml")))
+    q = np.asarray(traj.q)[0, [0, -1]]  # (2, N, n)
+    plain = _mujoco_or_skip(mjcf, q)
+    assert plain.shape == (2, 120, 160, 3) and plain.dtype == np.uint8
+    again = _mujoco_or_skip(mjcf, q)
+    np.testing.assert_array_equal(plain, again)
+    backdrop = plain[0, 0, 0]
+    drawn = lambda f: int((np.abs(f.astype(int) - backdrop).sum(-1) > 60).sum())  # noqa: E731 - pixels off the backdrop
+    assert drawn(plain[0]) > 100
+    ghost = _mujoco_or_skip(mjcf, q, np.zeros((2, 2)))
+    assert drawn(ghost[0]) > drawn(plain[0])
+    moved = q.copy()
+    moved[0, 0] += np.array([1.0, -1.0])
+    assert np.abs(_mujoco_or_skip(mjcf, moved)[0].astype(int) - plain[0]).sum() > 0
+    p = plotting.animate(mjcf, traj, _out(tmp_path, "mjcf_mujoco.gif"), max_frames=6, figsize=(3, 2.4), dpi=50,
+                         renderer="mujoco")
+    _check(p, 6)
+
+
+def test_renderer_choice_is_checked_and_auto_falls_back_to_matplotlib(tmp_path, arms, monkeypatch):
+    """A bad renderer= is refused by name; renderer="mujoco" on a library model is refused with the
+    fix; without a working OpenGL backend (MUJOCO_GL set to a value MuJoCo refuses) "mujoco" raises
+    and names the fix, and "auto" warns once and draws with matplotlib."""
+    net, traj = arms
+    with pytest.raises(ValueError, match="renderer = 'blender'"):
+        plotting.animate(net, traj, tmp_path / "a.gif", renderer="blender")
+    with pytest.raises(ValueError, match="not an MJCF/URDF model.*renderer='matplotlib'"):
+        plotting.animate(net, traj, tmp_path / "a.gif", renderer="mujoco")
+    mjcf = net.replace(model=npc.models.from_mjcf(str(EXAMPLES / "two_link_arm.xml")))
+    monkeypatch.setenv("MUJOCO_GL", "no-such-backend")
+    with pytest.raises(RuntimeError, match="MUJOCO_GL=no-such-backend.*MUJOCO_GL=egl or osmesa"):
+        plotting.animate(mjcf, traj, tmp_path / "b.gif", max_frames=3, renderer="mujoco")
+    monkeypatch.setattr(animation, "_WARNED", set())
+    with pytest.warns(RuntimeWarning, match="drawing with matplotlib"):
+        p = plotting.animate(mjcf, traj, tmp_path / "c.gif", max_frames=4, figsize=(3, 3), dpi=50)
+    _check(p, 4)

@@ -54,13 +54,16 @@ class StaticMJX:
     so the same MJCF loaded twice reuses compilations.
     """
 
-    __slots__ = ("model", "error", "_digest")
+    __slots__ = ("model", "error", "_digest", "mjb")
 
-    def __init__(self, mx: Any, error: str | None = None):
+    def __init__(self, mx: Any, error: str | None = None, mjb: bytes | None = None):
         import hashlib
 
         self.model = None if mx is None else jax.tree_util.tree_map(np.asarray, mx)
         self.error = error
+        #: the compiled ``mujoco.MjModel`` in MuJoCo's binary format (what MuJoCo's renderer loads,
+        #: :mod:`netpbc.mujoco_render`), or None; not part of the equality (``model`` is)
+        self.mjb = mjb
         h = hashlib.sha256()
         _digest(self.model, h)
         h.update(repr(error).encode())
@@ -195,8 +198,9 @@ def put_mjx(mj, desc: str) -> tuple[StaticMJX, list]:
             "implicit joint damping, without the velocity derivatives of the Coriolis forces); set "
             "<option integrator=\"implicitfast\"/> (or \"RK4\") in the MJCF to make this explicit"
         )
+    mjb = model_binary(mj)
     try:
-        return StaticMJX(mjx.put_model(mj, impl="jax")), notes
+        return StaticMJX(mjx.put_model(mj, impl="jax"), mjb=mjb), notes
     except Exception as err:  # NotImplementedError for features MJX lacks
         reason = f"{type(err).__name__}: {err}"
     error = f"MJX cannot step {desc} ({reason}); {_mjx_fix(reason)}."
@@ -209,7 +213,19 @@ def put_mjx(mj, desc: str) -> tuple[StaticMJX, list]:
         + ("" if mx is not None else " and so is backend='mjx'")
         + "; the laws and plant='model' do not need MJX"
     )
-    return StaticMJX(mx, error), notes
+    return StaticMJX(mx, error, mjb=mjb), notes
+
+
+def model_binary(mj) -> bytes | None:
+    """``mj`` (a ``mujoco.MjModel``) in MuJoCo's binary format (MJB), or None if MuJoCo cannot save it."""
+    import mujoco
+
+    try:
+        buf = np.empty(int(mujoco.mj_sizeModel(mj)), np.uint8)
+        mujoco.mj_saveModel(mj, None, buf)
+    except Exception:  # noqa: BLE001 - the renderer is optional; the model works without it
+        return None
+    return buf.tobytes()
 
 
 def _mjx_fix(reason: str) -> str:
