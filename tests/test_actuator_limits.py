@@ -94,6 +94,7 @@ def test_saturation_warns_or_refuses_on_a_position_servo():
         npc.effects.Saturation().resolve(npc.Graph.path(2), model(servos_only))
 
 
+@pytest.mark.slow
 def test_simulate_warns_once_when_the_law_exceeds_a_forcerange():
     """At rest at the set point a computed-torque law asks the gravity torque g(q); MuJoCo's
     qfrc_bias at rest is g(q). With the shoulder's range below it, simulate warns once, naming

@@ -42,6 +42,7 @@ def runs():
     return adaptive, npc.simulate(nominal, Q0, None, **kw), npc.simulate(adaptive, Q0, None, **kw)
 
 
+@pytest.mark.slow
 def test_adaptive_law_drives_the_tracking_error_below_a_tenth_of_the_nominal_laws(runs):
     adaptive, nom, ada = runs
     e_nom, e_ada = tracking_error(nom, 10.0), tracking_error(ada, 10.0)

@@ -41,6 +41,7 @@ def run(short):
 
 
 # ---------------------------------------------------------------------- 1. results files
+@pytest.mark.slow
 def test_save_load_round_trip_keeps_the_estimate_exactly(run, short, tmp_path):
     net, q0, v0, traj = run
     assert traj.xi is not None and traj.xi.shape == (traj.t.shape[0], 3, 6)  # theta_hat (T, N, p)
@@ -69,6 +70,7 @@ def test_a_file_written_before_xi_was_saved_still_loads_with_xi_none(run, tmp_pa
 
 
 # ---------------------------------------------------------------------- 2. tuning
+@pytest.mark.slow
 def test_gradient_in_Gamma_matches_central_differences(run):
     """The compiled ``value_and_grad`` rollout that ``tune`` steps with, against central differences."""
     from tuning.compiled import cost_and_grad
@@ -87,6 +89,7 @@ def test_gradient_in_Gamma_matches_central_differences(run):
         np.testing.assert_allclose(float(g[name]), central, rtol=1e-6, err_msg=name)
 
 
+@pytest.mark.slow
 def test_robust_tuning_over_plant_mass_draws_with_the_law_on_the_nominal_model(run):
     import tuning
     from tuning.robust import scale_plant
@@ -106,6 +109,7 @@ def test_robust_tuning_over_plant_mass_draws_with_the_law_on_the_nominal_model(r
 
 
 # ---------------------------------------------------------------------- 3., 4. the scenario file: certify and sweep from the CLI
+@pytest.mark.slow
 def test_cli_certify_on_the_uncertain_ring(short, capsys):
     path, sc = short
     assert set(sc.laws) == {"slotine_li_sync", LAW} and [e.name for e in sc.effects] == ["ModelError"]
@@ -118,6 +122,7 @@ def test_cli_certify_on_the_uncertain_ring(short, capsys):
     assert "tracking error" in out and "the theorems do not cover" in out
 
 
+@pytest.mark.slow
 def test_sweep_rows_equal_per_sample_simulate_and_certify(short, tmp_path):
     """``netpbc sweep`` (:func:`netpbc.sweep`) on the example's ``[sweep.grid]``, ``Gamma`` x the
     plants' per-agent ``mass_scale``: each row is a ``simulate`` + ``certify`` of that gain on that

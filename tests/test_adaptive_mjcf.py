@@ -33,6 +33,7 @@ def _states(n, p, seed):
 
 @pytest.mark.parametrize("pair", [(SlotineLiSync, AdaptiveSlotineLiSync), (BacksteppingSync, AdaptiveBacksteppingSync)],
                          ids=["cor1", "prop2"])
+@pytest.mark.slow
 def test_adaptive_field_at_the_true_parameters_is_the_nominal_laws(arm, pair):
     nominal_law, adaptive_law = pair
     n = arm.dim
@@ -48,6 +49,7 @@ def test_adaptive_field_at_the_true_parameters_is_the_nominal_laws(arm, pair):
     np.testing.assert_allclose(np.asarray(dx_ada.v), np.asarray(dx_nom.v), rtol=0, atol=1e-12 * scale)
 
 
+@pytest.mark.slow
 def test_dS_dt_under_a_payload_against_a_central_difference_along_the_field(arm):
     """The plant's last link 1.6-2.5 times as heavy (``ModelError(plant=...)``), the estimate wrong."""
     n = arm.dim

@@ -114,6 +114,7 @@ def arms():
     return net, _sim(net, q0, np.zeros_like(q0))
 
 
+@pytest.mark.slow
 def test_ring_of_two_link_arms_gif(tmp_path, arms):
     net, traj = arms
     p = plotting.animate(net, traj, _out(tmp_path, "arms2.gif"), max_frames=8, figsize=(3, 3), dpi=50)

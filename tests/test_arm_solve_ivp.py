@@ -89,6 +89,7 @@ def rel(a, b):
 
 
 @pytest.mark.parametrize("law", LAWS)
+@pytest.mark.slow
 def test_arm_network_matches_solve_ivp(law):
     """q, v, zeta, tau and S of a 4-arm network (batch of 2) vs DOP853 of the numpy reference."""
     c = arm_case(law)
@@ -128,6 +129,7 @@ def test_arcak_default_edge_state_is_relative_position():
 
 
 @pytest.mark.parametrize("law", LAWS)
+@pytest.mark.slow
 def test_laws_are_distributed(law):
     """Issue 2 item 4: agent i's torque depends only on its own (q, v), its neighbours' (sync laws:
     through ``A q~`` and ``A v``) and its incident edges' states. The Jacobian of the law's torque

@@ -33,6 +33,7 @@ def _run(env):
     return dict(line.split(": ", 1) for line in r.stdout.splitlines() if ": " in line)
 
 
+@pytest.mark.slow
 def test_second_process_loads_the_first_ones_programs(tmp_path):
     cache = tmp_path / "cache"
     first = _run({"NETPBC_CACHE_DIR": str(cache)})
@@ -44,6 +45,7 @@ def test_second_process_loads_the_first_ones_programs(tmp_path):
     assert cache_entries(cache) == n  # every program was found: nothing compiled (and written) again
 
 
+@pytest.mark.slow
 def test_the_environment_variable_turns_it_off(tmp_path):
     cache = tmp_path / "cache"
     out = _run({"NETPBC_CACHE_DIR": str(cache), "NETPBC_COMPILATION_CACHE": "0"})

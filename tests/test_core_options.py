@@ -41,6 +41,7 @@ def net_with(**gains):
                        npc.reference.Constant(np.array([0.2, -0.1])))
 
 
+@pytest.mark.slow
 def test_shared_matrix_gain_equals_the_tiled_one():
     shared = net_with(Pi=PI1[None], K=K1[None], Delta=0.7)
     tiled = net_with(Pi=np.tile(PI1, (N, 1, 1)), K=np.tile(K1, (N, 1, 1)), Delta=0.7)
@@ -67,6 +68,7 @@ def test_bare_square_matrix_gain_is_refused_with_the_fix():
 NET = net_with(Pi=1.5, K=6.0, Delta=0.7)
 
 
+@pytest.mark.slow
 def test_sweep_samples_matrix_gains_like_simulate_and_certify():
     Ks = np.stack([np.tile(spd(RNG, 3.0, 8.0), (N, 1, 1)) for _ in range(2)])  # (S, N, n, n)
     ics = sampling.initial_conditions(NET, num=2, q_range=(-1, 1), v_range=(-0.5, 0.5), seed=1)

@@ -70,6 +70,7 @@ def splits(monkeypatch):
 
 
 @pytest.mark.parametrize("B", [1, 2, 7])
+@pytest.mark.slow
 def test_default_split_equals_one_thread(B, splits):
     """B = 1 (not split), 2 and 7 (odd: the last share padded) over two threads by default, and 7
     over three: the one-thread call's trajectory, status and saved times bit for bit."""
@@ -88,6 +89,7 @@ def test_default_split_equals_one_thread(B, splits):
         np.testing.assert_array_equal(np.asarray(single.q), np.asarray(one.q[3]))
 
 
+@pytest.mark.slow
 def test_random_effects_draw_the_same_numbers_split_or_not(splits):
     """Measurement noise (one stream per sample: its keys are sliced with the shares) on sampled
     data, saturated: the split gives the one-thread call's numbers and monitors."""
@@ -105,6 +107,7 @@ def test_random_effects_draw_the_same_numbers_split_or_not(splits):
     assert not np.array_equal(np.asarray(other.q[0]), np.asarray(a.q[4]))  # sample index picks the stream
 
 
+@pytest.mark.slow
 def test_jit_grad_vmap_through_simulate_are_not_split(splits):
     """Traced inputs run the plain pure program: jit equals the (split) plain call, grad of the
     final storage in K equals central differences, vmap over K equals a loop; no split."""
@@ -152,6 +155,7 @@ def test_what_is_never_split(splits):
         Execution(threads=0)
 
 
+@pytest.mark.slow
 def test_process_workers_inherit_the_compilation_cache_setting(tmp_path, monkeypatch):
     """ProcessPool workers use the parent's cache directory (and store what they compile there),
     or none when the parent has it off, whatever the environment says."""

@@ -60,6 +60,7 @@ def site(tmp_path_factory):
     return site
 
 
+@pytest.mark.slow
 def test_site_builds_strict(site):
     # the docs pages, the README as home page, the notebooks
     for page in ("THEORY", "ARCHITECTURE", "EXTENDING", "TUNING", "SWEEPS"):

@@ -76,6 +76,7 @@ def test_delay_margin_matches_characteristic_roots(delayed_pair):
     assert npc.trace_count() - before <= 1  # a new delay value reuses the compiled rollout
 
 
+@pytest.mark.slow
 def test_zero_delay_all_on_and_loose_limits_are_the_nominal_loop(delayed_pair):
     q0, v0 = np.array([[0.5], [-0.5]]), np.array([[0.1], [0.0]])
     nom = npc.simulate(delayed_pair, q0, v0, t_final=0.5, dt=1e-2, method=npc.steppers.RK4())
@@ -131,6 +132,7 @@ def _plant(npn, q, v, tau):
     return np.linalg.solve(ag.M(q), (tau - np.einsum("ijk,ik->ij", ag.C(q, v), v) - ag.g_vec(q))[..., None])[..., 0]
 
 
+@pytest.mark.slow
 def test_saturation_against_solve_ivp(arm_case):
     net, npn, q0, v0 = arm_case
     N, n = 2, 2
@@ -230,6 +232,7 @@ def test_noise_stationary_covariance_against_discrete_lyapunov():
     assert np.all(np.abs(S - P) <= 5 * se)
 
 
+@pytest.mark.slow
 def test_key_determinism_and_independent_samples():
     net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.ArcakDiffusive(K=2.0, K_z=1.0),
                       effects=(fx.MeasurementNoise(0.02, 0.02, period=1e-2), fx.PacketLoss(0.3, 0.02)))
@@ -295,6 +298,7 @@ def test_saturation_defaults_to_mjcf_actuator_ranges():
 
 
 # ---------------------------------------------------------------------- certificates
+@pytest.mark.slow
 def test_certificate_claims_no_rate_where_an_effect_voids_the_theorem():
     spring = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0, dim=1), npc.controllers.ArtificialSpring())
     q0 = np.array([[[1.0], [0.0], [-0.5]], [[0.01], [0.0], [-0.005]]])  # the second stays inside the limits
@@ -325,6 +329,7 @@ def test_certificate_claims_no_rate_where_an_effect_voids_the_theorem():
 
 
 # ---------------------------------------------------------------------- sweeps sample effect parameters
+@pytest.mark.slow
 def test_sweep_samples_effect_parameters_like_gains():
     from netpbc import sampling
 
@@ -390,6 +395,7 @@ def test_scenario_effects_table_and_cli(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------- the tuning cost
+@pytest.mark.slow
 def test_tuning_cost_with_effects_has_the_finite_difference_gradient():
     import tuning
 

@@ -35,6 +35,7 @@ def _late_rms(net, dt, key, t_final=3.0):
     return float(np.sqrt(np.mean(np.asarray(tr.q)[:, tr.t.shape[0] // 2:] ** 2)))
 
 
+@pytest.mark.slow
 def test_noise_statistics_do_not_change_with_dt():
     """Cor. 1 (Pi 3.5, Delta 1, K 12) on four unit masses, a 1 kHz sensor with q_std = 1e-2: the
     late RMS tracking error at dt = 1e-3 and dt/4 agrees sample path by sample path (the same
@@ -51,6 +52,7 @@ def test_noise_statistics_do_not_change_with_dt():
         npc.simulate(_sync((fx.MeasurementNoise(q_std=1e-2),)), Q0, None, t_final=0.1, dt=1e-3, key=jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_neighbours_receive_the_measured_values():
     """Noise plus a zero delay, or plus packet loss that loses nothing, is the noisy loop: every
     value the law reads from a sensor, its own and its neighbours', carries that sensor's noise."""
@@ -92,6 +94,7 @@ def _arcak_dde(T, K, Kz, q0, v0, t_end, history):
     return np.array(ts), np.array(qs), x[2:4]
 
 
+@pytest.mark.slow
 def test_delay_history_is_consistent():
     """Two unit masses under Arcak (K 1, K_z 5), Delay(0.1), v0 = (1, 0): with the default
     history (at rest at q0 before t0) the rollout is the hand-written DDE's (method of steps),
@@ -127,6 +130,7 @@ def _peaks():
     return net, np.zeros((2, 1)), np.full((2, 1), 6.0)
 
 
+@pytest.mark.slow
 def test_saturation_is_recorded_at_every_step():
     """Two unit masses under Prop. 2 on the sinusoid q_d = sin(6t), started on it: the law asks
     m q_d'' = -36 sin(6t), clipped by Saturation(35.99) only around its first peak (t = 0.262 s),

@@ -58,6 +58,7 @@ def test_fifth_law_simulates_and_certifies(backstepping):
     assert cert.rate_residual <= 1e-10  # the closed form -s^T K s - s^T Gamma tanh(s) [- |A q~|^2]
 
 
+@pytest.mark.slow
 def test_fifth_law_tunes_and_sweeps():
     net = net_of(backstepping=True)
     rng = np.random.default_rng(1)

@@ -44,6 +44,7 @@ def _visible(fig):
     return [ax for ax in fig.axes if ax.get_visible()]
 
 
+@pytest.mark.slow
 def test_positions_one_panel_per_law_and_dof_of_the_named_sample(runs):
     fig = plotting.plot_positions(runs, sample=1)
     axes = _visible(fig)

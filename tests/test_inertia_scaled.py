@@ -56,6 +56,7 @@ def test_equals_the_explicit_matrix_gain_per_state(law, k):
                                    rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_cor1_storage_decays_at_exactly_2k_and_certify_reports_it():
     """Along a Cor. 1 run each agent's S_i = 1/2 s_i^T M_i s_i is S_i(0) exp(-2 k_i t) (RK4 at dt 1e-3,
     1e-9 relative), the storage's central difference is the closed-form rate -2 sum k_i S_i, and
@@ -90,6 +91,7 @@ def _iiwa():
     return npc.models.from_mjcf(rigid_body.iiwa14(), warn_constraints=False)
 
 
+@pytest.mark.slow
 def test_check_dt_accepts_1e3_at_k12_on_a_ring_of_7_joint_arms_where_K12_is_refused():
     """A ring of six iiwa14-like arms: InertiaScaled(12) has fastest rate 12 at the equilibrium
     (closed form, no Jacobian), so dt = 1e-3 passes; K = 12 limits dt to about 2e-4."""
@@ -127,6 +129,7 @@ def test_suggest_hits_the_target_rate_of_the_jacobian(law):
     assert s.dt_max > 1e-3 and s.gains["k"] > 0
 
 
+@pytest.mark.slow
 def test_tuning_gradient_in_k_matches_central_differences_and_tune_moves_k():
     """tuning.cost_and_grad (what tune steps with) w.r.t. log k of an inertia-scaled K against central
     differences of tuning.cost; the default bounds cap k by the rate k (margin / (2 dt)), not by
@@ -191,6 +194,7 @@ dt = 1e-3
         loads(text.replace("inertia_scaled = 12.0", "inertia = 12.0"))
 
 
+@pytest.mark.slow
 def test_per_agent_k_under_a_communication_effect_and_in_a_sweep():
     """Delay(0) is a no-op with a per-agent InertiaScaled(k) (the law's view agents carry their k), and
     a sweep that samples K on an inertia-scaled law sets k and keeps the form k M(q)."""

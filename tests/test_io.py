@@ -28,6 +28,7 @@ def simulated(tmp_path_factory):
     return d, sc
 
 
+@pytest.mark.slow
 def test_trajectory_file_is_plain_arrays_with_a_json_header(simulated):
     d, sc = simulated
     path = d / "artificial_spring" / "trajectory.npz"

@@ -110,6 +110,7 @@ def test_custom_convex_potential_certifies_s_non_increasing():
 
 
 @pytest.mark.parametrize("law", sorted(LAWS))
+@pytest.mark.slow
 def test_a_run_that_starts_at_equilibrium_holds(law):
     net = npc.Network(npc.Graph.ring(3), npc.models.PointMass(1.0), LAWS[law](), npc.reference.Constant(0.3))
     eq = net.controller.equilibrium(net, 0.0)
@@ -228,6 +229,7 @@ def damped_two_link(frictionloss: float = 0.0) -> str:
                        f'armature="0"{extra}')
 
 
+@pytest.mark.slow
 def test_damped_arms_track_and_certify_with_k_plus_d():
     """Three damped, sprung MJCF arms under Cor. 1 at the README gains: the rollout equals a
     solve_ivp reference of ``M v' + C v + g = tau - D v - k (q - q_ref)`` with the law's torque
@@ -289,6 +291,7 @@ def test_friction_loss_warns_at_network_construction():
 
 
 # ---------------------------------------------------------------------- scale
+@pytest.mark.slow
 def test_certify_a_ring_of_three_link_arms_over_many_saved_points():
     """certify of six 3-joint MJCF arms over 400 saved points runs (no batched LAPACK in its
     program: unrolled Cholesky solves, host eigenvalues) and holds."""
@@ -312,6 +315,7 @@ def test_network_replace_keeps_matrix_gains():
     assert eqx.tree_equal(net2.replace(K=12.0).controller, net.controller)
 
 
+@pytest.mark.slow
 def test_storage_rate_autodiff_fallback_for_a_law_without_closed_form():
     """A law that gives no ``storage_rate`` gets the JVP of its storage along the vector field:
     on Cor. 1 it equals the closed form ``-s^T K s``; certify notes that the residual is not independent."""
@@ -332,6 +336,7 @@ def test_storage_rate_autodiff_fallback_for_a_law_without_closed_form():
     assert cert.holds and any("no closed-form dS/dt" in s for s in cert.notes)
 
 
+@pytest.mark.slow
 def test_a_user_model_with_a_passive_force_is_compensated():
     """A model that overrides ``passive`` (a linear damper ``-d v`` on a point mass) is compensated
     by every law: Cor. 1's closed loop is ``m s' = -(K + d) s`` exactly, so ``S_s`` decays at

@@ -216,6 +216,7 @@ CASE_IDS = [(law, i) for law in LAWS for i in range(len(GROUPS[law]))]
 
 
 @pytest.mark.parametrize("law,group", CASE_IDS, ids=[f"{l}-{g}" for l, g in CASE_IDS])
+@pytest.mark.slow
 def test_point_mass_network_matches_exact_solution(law, group):
     """netpbc's RK4 rollout (dt = 1e-3, 1 s) vs expm / DOP853 of the numpy closed loop: q, v,
     zeta, tau and the storage function, <= 1e-8 relative, on every graph of the case."""

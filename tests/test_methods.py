@@ -61,6 +61,7 @@ def test_transition_matrix_rollout_is_the_sparse_rollout(law):
     np.testing.assert_allclose(np.asarray(fast.q), ref, rtol=0, atol=1e-9)  # RK4's own error at dt = 1e-3
 
 
+@pytest.mark.slow
 def test_transition_matrix_rollout_with_a_time_varying_reference():
     ref = npc.reference.Sinusoid(amplitude=0.5, omega=2.0, phase=0.3)
     net = point_mass_net("backstepping_sync", ref)
@@ -94,6 +95,7 @@ def test_exact_method_refuses_what_is_not_exact():
 
 
 @pytest.mark.parametrize("method", ["dopri8", "tsit5"])
+@pytest.mark.slow
 def test_adaptive_methods_meet_their_tolerance(method):
     """Two-link arms, Prop. 2, sinusoid: adaptive solution vs a DOP853 solve of netpbc's own
     vector field at rtol = atol = 1e-12 (the arm vector field itself is checked against an
@@ -120,6 +122,7 @@ def test_adaptive_methods_meet_their_tolerance(method):
     assert np.all(np.asarray(tr.status) == 0)
 
 
+@pytest.mark.slow
 def test_adaptive_divergent_sample_is_flagged_alone():
     """A sample that blows up makes the shared-step solve fail; the batch is re-solved sample by
     sample, so the others keep exactly their own result."""
@@ -137,6 +140,7 @@ def test_adaptive_divergent_sample_is_flagged_alone():
     assert np.all(np.asarray(good.status) == 0)
 
 
+@pytest.mark.slow
 def test_adaptive_failure_stays_with_its_sample():
     """The shared solve fails on the budget; the per-sample re-solve (inside the same jitted
     program) flags the sample that needs more steps than ``max_steps``, the others keep their
@@ -156,6 +160,7 @@ def test_adaptive_failure_stays_with_its_sample():
     assert np.all(np.isnan(np.asarray(tr.q[3, -1])))
 
 
+@pytest.mark.slow
 def test_one_solve_and_per_block_diffrax_agree():
     """Diffrax over the whole horizon (dense output at the saved points, the explicit pairs'
     default) and restarted at every saved block give the same trajectory to the tolerance, and
@@ -182,6 +187,7 @@ def test_one_solve_and_per_block_diffrax_agree():
         np.testing.assert_allclose(np.asarray(tr.q[:3]), np.asarray(a.q[:3]), rtol=0, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_transition_matrix_equals_sparse_on_130_samples():
     net = point_mass_net("artificial_spring")
     q0, v0 = initial(130)
@@ -191,6 +197,7 @@ def test_transition_matrix_equals_sparse_on_130_samples():
         np.testing.assert_allclose(np.asarray(getattr(one, f), float), np.asarray(getattr(three, f), float), rtol=0, atol=1e-13)
 
 
+@pytest.mark.slow
 def test_divergent_sample_in_the_matmul_rollout_leaves_the_others_alone():
     """Columns of the transition-matrix product are samples: a diverging one is flagged (at the
     end of its saved block) and the others equal a batch without it (to BLAS round-off)."""

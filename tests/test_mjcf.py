@@ -173,6 +173,7 @@ def test_mjx_plant_agrees_with_model_plant():
     assert cert.all_hold, cert.summary()
 
 
+@pytest.mark.slow
 def test_ring_of_unequal_arms_tracks_certifies_and_follows_closed_form():
     m = npc.models.from_mjcf(TWO_LINK, body_mass=MASSES)  # inertias scale with the masses
     np.testing.assert_allclose(m.body_inertia[:, :, 2], MASSES / 12, rtol=1e-15)
@@ -223,6 +224,7 @@ def test_two_link_mjcf_equals_closed_form():
     assert np.all(ours[3] == 0)
 
 
+@pytest.mark.slow
 def test_three_link_equals_mujoco_c_api():
     m = npc.models.from_mjcf(THREE_LINK)
     mj = mujoco.MjModel.from_xml_path(THREE_LINK)
@@ -238,6 +240,7 @@ def test_three_link_equals_mujoco_c_api():
     np.testing.assert_allclose(dM, np.broadcast_to(np.diag([0.02, 0.01, 0.005]), dM.shape), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_slides_offsets_springs_equal_mujoco_c_api():
     m = npc.models.from_mjcf(TORTURE, actuation="generalized")
     mj = mujoco.MjModel.from_xml_string(TORTURE)
@@ -249,6 +252,7 @@ def test_slides_offsets_springs_equal_mujoco_c_api():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
 
 
+@pytest.mark.slow
 def test_mjx_backend_equals_closed_form():
     """MJX's own pipeline: full_m after the position stage, g and C w from qfrc_bias (JVP)."""
     m = npc.models.from_mjcf(TWO_LINK, backend="mjx")
@@ -266,6 +270,7 @@ def test_mjx_backend_equals_closed_form():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12, err_msg=name)
 
 
+@pytest.mark.slow
 def test_mass_spd_and_skew():
     report = npc.models.check_model(npc.models.from_mjcf(THREE_LINK), num_samples=64, rtol=1e-12)
     assert report.ok and report.min_eigenvalue > 0 and report.max_skew_residual < 1e-12

@@ -87,6 +87,7 @@ HAND = """
 """
 
 
+@pytest.mark.slow
 def test_mjx_backend_on_sibling_fingers_with_different_quats_equals_c_api():
     """MJX groups sibling bodies; their quats differ (the Panda hand), which numpy leaves broke
     ("numpy arg elements do not match"): backend="mjx" and plant_step against the C API."""
@@ -156,6 +157,7 @@ def mj_replay_errors(mj, traj, dt):
     return err, active
 
 
+@pytest.mark.slow
 def test_mjx_plant_with_joint_limits_equals_mj_step():
     """A batch through simulate(plant="mjx") on a limited arm with actuator ranges; every step
     equals MuJoCo's mj_step from the same state with the same held torque. The reference
@@ -179,6 +181,7 @@ def test_mjx_plant_with_joint_limits_equals_mj_step():
     assert 0.39 < q.max() < 0.45  # the shoulder stops at its limit (a soft constraint)
 
 
+@pytest.mark.slow
 def test_implicit_integrator_steps_as_implicitfast_in_mjx():
     """MJX has no "implicit": plant_step uses "implicitfast", equal to MuJoCo's implicitfast step,
     limits active or not (one warning says so)."""
@@ -221,6 +224,7 @@ IMPLICIT_CYLINDER_BOX = f"""
 """
 
 
+@pytest.mark.slow
 def test_what_only_mujoco_stepping_uses_does_not_stop_from_mjcf():
     with pytest.warns(UserWarning) as rec:
         m = npc.models.from_mjcf(IMPLICIT_CYLINDER_BOX)
@@ -359,6 +363,7 @@ def pinocchio_terms(urdf: str, Q):
     return [np.stack(Ms), np.stack(gs)], model
 
 
+@pytest.mark.slow
 def test_urdf_arm_equals_mjcf_by_hand_and_pinocchio(tmp_path):
     urdf = urdf_arm("package://arm_description/meshes/link1.stl", "meshes/missing_link2.stl")
     # missing meshes are refused by default, naming the file, the link and the fix

@@ -94,6 +94,7 @@ def heavy():
     return net, run(net), reference_solution(TRUE)
 
 
+@pytest.mark.slow
 def test_plant_equal_to_model_is_no_effect():
     """ModelError(plant=the network's model) is the network without it (unfused vs fused pass)."""
     base = run(network())
@@ -116,6 +117,7 @@ def test_plant_equal_to_model_is_no_effect():
     assert np.abs(np.asarray(dxt.v) - np.asarray(dx.v)).max() > 1e-2
 
 
+@pytest.mark.slow
 def test_heavier_arms_against_solve_ivp(heavy):
     net, traj, ref = heavy
     q = np.asarray(traj.q)
@@ -129,6 +131,7 @@ def test_heavier_arms_against_solve_ivp(heavy):
                                rtol=0, atol=2e-9)
 
 
+@pytest.mark.slow
 def test_certificate_says_what_is_not_covered(heavy):
     net, traj, ref = heavy
     cert = npc.certify(net, traj)
@@ -141,6 +144,7 @@ def test_certificate_says_what_is_not_covered(heavy):
     assert npc.certify(network(), run(network())).tracking_error is None  # no model error: not measured
 
 
+@pytest.mark.slow
 def test_composes_with_saturation_and_delay(heavy):
     """On EffectRK4 (the torque limit recorded, the delay buffer): clipped torques drive the true
     arms as in the hand-written loop; Delay(0) is the undelayed loop, a delay acts."""
@@ -159,6 +163,7 @@ def test_composes_with_saturation_and_delay(heavy):
 
 
 @pytest.mark.parametrize("method", ["tsit5", "rosw", "kvaerno5"])
+@pytest.mark.slow
 def test_every_stepper(heavy, method):
     net, _, ref = heavy
     t_final = 0.1
@@ -174,6 +179,7 @@ def _final(s, m2=None):
     return traj.q[-1], jnp.abs(traj.q[-1] - qd).max()
 
 
+@pytest.mark.slow
 def test_sweep_samples_plant_parameters():
     """The sweep samples ``mass_scale`` (per agent) and ``plant_m2`` (the true model's field)
     like gains: each row is the run of that plant with the law unchanged."""
@@ -195,6 +201,7 @@ def _point_masses(s):
                        npc.controllers.SlotineLiSync(**GAINS), reference=0.2, effects=(ModelError(mass_scale=s),))
 
 
+@pytest.mark.slow
 def test_grad_through_the_plant_against_central_differences():
     """``jax.grad`` of a rollout with respect to the plant's (traced, per agent) mass scale."""
     q0, v0 = np.array([[0.5], [-0.4]]), np.array([[0.0], [0.3]])
@@ -262,6 +269,7 @@ def test_validation_before_tracing():
         npc.simulate(network((ModelError(mass_scale=1.2),)), Q0, V0, t_final=0.1, method=npc.steppers.Plant("mjx"))
 
 
+@pytest.mark.slow
 def test_scenario_table_and_tuning_hooks():
     from netpbc.scenario_check import ScenarioError
     from tuning.robust import replace_plant, scale_plant

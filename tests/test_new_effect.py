@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.integrate import solve_ivp
 
 import netpbc as npc
@@ -41,6 +42,7 @@ def network(effects=()):
                        npc.reference.Constant(QD), effects=effects)
 
 
+@pytest.mark.slow
 def test_a_new_effect_is_one_class():
     Bm = incidence(N, npc.Graph.ring(N).edges)
     A = PI * np.eye(N) + DELTA * Bm @ Bm.T

@@ -91,6 +91,7 @@ def test_the_callers_ask_the_new_stepper_what_it_runs():
         npc.simulate(network((npc.effects.Delay(0.01),)), q0, None, t_final=0.1, dt=1e-3, method=Heun())
 
 
+@pytest.mark.slow
 def test_gradients_flow_through_the_new_stepper():
     q0 = np.linspace(-0.5, 0.5, N)[:, None]
 

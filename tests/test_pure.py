@@ -53,8 +53,8 @@ def _fd(f, x, h):
     return (f(x + h) - f(x - h)) / (2 * h)
 
 
-@pytest.mark.parametrize("B, method", [(1, "rk4")] + [pytest.param(*bm, marks=pytest.mark.slow)
-                                       for bm in ((300, "rk4"), (128, "tsit5-per-sample"))])
+@pytest.mark.parametrize("B, method", [(1, "rk4"), (300, "rk4"), (128, "tsit5-per-sample")])
+@pytest.mark.slow
 def test_grad_through_simulate_equals_finite_differences(B, method):
     """jax.jit(jax.grad) of a rollout cost of a ring of two-link arms w.r.t. the gain K, at batch
     sizes 1 and 300 (the plain call at 300 runs in two threads of 150, the second padded; a
@@ -74,6 +74,7 @@ def test_grad_through_simulate_equals_finite_differences(B, method):
     assert abs(float(g)) > 1e-4
 
 
+@pytest.mark.slow
 def test_jit_of_a_shared_step_adaptive_solve_with_a_failing_sample():
     """Under jit the re-solve of a failed shared-step solve is a lax.cond inside the program: the
     jitted call gives the plain call's numbers, the failing sample flagged alone."""
@@ -89,6 +90,7 @@ def test_jit_of_a_shared_step_adaptive_solve_with_a_failing_sample():
     np.testing.assert_array_equal(np.asarray(jitted.q), np.asarray(plain.q))
 
 
+@pytest.mark.slow
 def test_vmap_over_gains_masses_and_initial_states_equals_a_loop():
     """jax.vmap of simulate over gains, a model parameter (pendulum masses) and the initial
     state (and of its gradient) gives the numbers of one plain call per value."""
@@ -115,6 +117,7 @@ def test_vmap_over_gains_masses_and_initial_states_equals_a_loop():
 
 @pytest.mark.parametrize("stepper", [steppers.TransitionMatrix(), steppers.Exact(), steppers.RK4()],
                          ids=lambda s: s.name)
+@pytest.mark.slow
 def test_jit_and_grad_of_every_linear_stepper(stepper):
     """Point masses (affine closed loop) at a batch of 128: jit equals the plain call and grad
     w.r.t. a per-agent gain equals central differences, for each stepper."""
@@ -136,6 +139,7 @@ def test_jit_and_grad_of_every_linear_stepper(stepper):
         np.testing.assert_allclose(float(g[i]), _fd(lambda x: float(f(Pi0 + x * e / 1e-5)), 0.0, 1e-5), rtol=1e-7)
 
 
+@pytest.mark.slow
 def test_what_recompiles():
     """Values (gain values, masses, dt, q0, tolerances) reuse the compiled rollout; sizes (N,
     batch), the step count and the stepper recompile it."""
@@ -168,6 +172,7 @@ def test_what_recompiles():
         assert npc.trace_count() > before
 
 
+@pytest.mark.slow
 def test_threaded_executor_equals_one_call():
     """netpbc.executors.simulate_threaded: an odd batch over 2 threads (shares padded to one size)
     gives the plain call's trajectory, edge states and status bit for bit, in one compilation."""
@@ -191,6 +196,7 @@ def test_threaded_executor_equals_one_call():
         par.simulate_threaded(noisy, q0, v0, t_final=0.2, dt=1e-2, workers=2, key=jax.random.key(0))
 
 
+@pytest.mark.slow
 def test_sub_batches_give_the_one_call_numbers():
     """Execution(sub_batch=): the batch in sub-batches inside the one program (lax.map; the last one
     padded) gives the plain call's numbers, under grad too; simulate_threaded's default runs each

@@ -150,6 +150,7 @@ def _mjcf_states(n, seed, count=6):
 
 
 @pytest.mark.parametrize("name", ["chain7", "branch", "three_link_arm"])
+@pytest.mark.slow
 def test_mjcf_regressor_times_parameters_is_inverse_dynamics(name):
     """``Y theta = M a + C(q, v) w + g + D w`` (armature in ``M``; dampers in ``Y``, springs not)."""
     if name == "three_link_arm":
@@ -215,6 +216,7 @@ def test_mjcf_regressor_equals_pinocchio_joint_torque_regressor():
         np.testing.assert_allclose(ours @ np.asarray(model.inertial_parameters()), pin.rnea(pm, pd, q, v, a), atol=1e-10)
 
 
+@pytest.mark.slow
 def test_mjcf_with_inertial_parameters_is_the_model_with_other_masses():
     trb = _rigid_body_fixtures()
     xml = trb.MODELS["branch"]
@@ -248,6 +250,7 @@ def test_mjcf_with_inertial_parameters_is_the_model_with_other_masses():
         other.require_mjx()
 
 
+@pytest.mark.slow
 def test_mjcf_regressor_columns_are_jacobians_through_traced_theta():
     """``jacfwd`` of ``with_inertial_parameters(theta).inverse_dynamics`` (theta traced) is ``Y``; and
     ``grad`` of a scalar of ``Y`` in ``q`` against central differences; per-agent ``(N, p)``."""

@@ -151,6 +151,7 @@ def pinocchio_model(xml: str, gravity):
 
 
 @pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.slow
 def test_kernel_equals_mujoco_and_pinocchio(name):
     xml = MODELS[name]
     model = npc.models.from_mjcf(xml)
@@ -187,6 +188,7 @@ def test_kernel_equals_mujoco_and_pinocchio(name):
 
 
 @pytest.mark.parametrize("name", ["chain7", "branch"])
+@pytest.mark.slow
 def test_coriolis_is_christoffel_and_mdot_minus_2c_is_skew(name):
     model = npc.models.from_mjcf(MODELS[name])
     Q, V, _, W = (jnp.asarray(x) for x in states(model.dim, seed=7, count=8))
@@ -208,6 +210,7 @@ def test_coriolis_is_christoffel_and_mdot_minus_2c_is_skew(name):
     np.testing.assert_allclose(N, -np.swapaxes(N, 1, 2), atol=ATOL)
 
 
+@pytest.mark.slow
 def test_gradient_of_inverse_dynamics_matches_central_differences():
     model = npc.models.from_mjcf(MODELS["chain7"])
     Q, V, A, W = (jnp.asarray(x[0]) for x in states(7, seed=3, count=1))
@@ -227,6 +230,7 @@ def test_gradient_of_inverse_dynamics_matches_central_differences():
     np.testing.assert_allclose(gm, fd_m, rtol=1e-7, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_network_mixing_robot_models_uses_each_agents_dynamics():
     xmls = [chain7(1.0), chain7(1.3), chain7(0.8)]
     model = npc.models.from_mjcf(xmls)  # one model per agent

@@ -103,6 +103,7 @@ def _radau(q0, v0, arm=ARM):
     return ref.y.T
 
 
+@pytest.mark.slow
 def test_rosw_matches_radau_on_a_stiff_arm_ring_cost_does_not_grow_and_divergence_is_flagged(ring):
     """rtol = atol = 1e-10, outputs every 0.05 s (about 100 RK4 step limits): both samples agree
     with Radau (1e-12) to 1e-8; ten times lighter wrists (ten times the fastest rate, a tenth of
@@ -136,6 +137,7 @@ def test_rosw_matches_radau_on_a_stiff_arm_ring_cost_does_not_grow_and_divergenc
 
 
 # ---------------------------------------------------------------------- jit and grad
+@pytest.mark.slow
 def test_grad_through_adaptive_rosw_equals_central_differences():
     """jax.jit(jax.grad) of sum q(T)^2 w.r.t. K through the adaptive stepper (a checkpointed
     while loop inside each saved block; the shared-step variant, the other tests run per

@@ -206,6 +206,7 @@ USER_Q0 = np.array([0.1, -0.4, 0.7, 0.2])[:, None]
 USER_V0 = np.array([0.0, 0.3, -0.2, 0.1])[:, None]
 
 
+@pytest.mark.slow
 def test_user_law_by_class_path_loads_and_simulates_as_in_python(tmp_path):
     """`[laws.mine] class = "module:Class"` imports the class from the scenario's folder (not on
     sys.path) and builds the same network as Python does: equal gains, equal trajectory."""

@@ -111,6 +111,7 @@ PEND_Q0 = np.array([[[0.5], [-0.3], [1.0]], [[0.1], [0.2], [0.3]], [[-1.0], [0.4
 PEND_V0 = np.array([[[0.0], [0.5], [-0.5]], [[1.0], [0.0], [0.0]], [[0.2], [-0.2], [0.1]], [[0.0], [0.3], [0.0]]])
 
 
+@pytest.mark.slow
 def test_save_every_subsamples_the_full_run():
     """save_every = 10 keeps T = 200/10 + 1 points, equal to the full run's every 10th point."""
     net = pendulum_net()
@@ -215,6 +216,7 @@ def test_trace_count_reuse():
     assert npc.trace_count() == count + 1
 
 
+@pytest.mark.slow
 def test_float32_rollout():
     """With x64 disabled (jax.enable_x64(False) context) a rollout runs in float32, agrees with the
     float64 run to float32 accuracy, and certifies with the float32 defaults."""
@@ -237,6 +239,7 @@ def test_float32_rollout():
     assert bool(cert.holds)
 
 
+@pytest.mark.slow
 def test_grad_of_rollout_equals_finite_differences():
     """jax.grad of a rollout cost w.r.t. a scalar gain K and a per-agent gain Pi (N,) equals
     central finite differences of the same cost (float64, relative step 1e-5). One jitted

@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.integrate import solve_ivp
 
 import netpbc as npc
@@ -35,6 +36,7 @@ def stiff_case():
     return net, q0, v0
 
 
+@pytest.mark.slow
 def test_check_dt_sees_the_stiff_wrist_and_its_jacobian_is_the_dense_one():
     net, q0, v0 = stiff_case()
     x0, _ = prepare_state(net, q0, v0, None)
@@ -46,6 +48,7 @@ def test_check_dt_sees_the_stiff_wrist_and_its_jacobian_is_the_dense_one():
                                rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_kvaerno5_matches_radau_on_a_stiff_ring():
     """Kvaerno5 at rtol = atol = 1e-8 with outputs every 0.05 s over 0.3 s (far beyond RK4's step
     limit) agrees with Radau (1e-12) to 1e-6 in q and v."""
@@ -65,6 +68,7 @@ def test_kvaerno5_matches_radau_on_a_stiff_ring():
     np.testing.assert_allclose(Z, ref.y.T, rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_check_dt_on_a_ring_of_six_mjcf_arms():
     """max_stable_dt of six examples/three_link_arm.xml arms (state size 36) finishes (one batched
     JVP of the field, eigenvalues on the host) and its fastest rate equals that of a central

@@ -157,6 +157,7 @@ def traj8():
     return s, npc.simulate(NET, s.values["q0"], s.values["v0"], t_final=T, dt=DT, save_every=1, check_dt="off")
 
 
+@pytest.mark.slow
 def test_sweep_metrics_equal_simulate_and_certify(traj8):
     s, traj = traj8
     df = npc.sweep(NET, s, t_final=T, dt=DT, progress=False)
@@ -169,6 +170,7 @@ def test_sweep_metrics_equal_simulate_and_certify(traj8):
     assert df.certificate_holds.all() and np.isinf(df.failure_time).all()
 
 
+@pytest.mark.slow
 def test_per_sample_gains_and_masses_match_simulate_on_two_link_arms():
     """Gains and per-agent model parameters vary per sample (vmapped network leaves); the arm's
     configuration-dependent M exercises the running lambda_max(M) of the certified rate."""
@@ -334,6 +336,7 @@ chunk_size = 8
 """
 
 
+@pytest.mark.slow
 def test_dask_cluster_same_table_and_a_killed_worker_is_retried(dask_client, tmp_path):
     """One real LocalCluster (2 worker processes). A worker killed while it holds a chunk (its
     first task also compiles, so it is busy for seconds) costs nothing but time: the chunk is
@@ -415,6 +418,7 @@ def test_package_exports():
     assert "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
 
 
+@pytest.mark.slow
 def test_dask_and_networkx_are_not_core_dependencies(tmp_path, capsys, monkeypatch):
     """Dask is the extra ``netpbc[dask]`` and networkx is for the tests: importing every module
     of netpbc and tuning imports neither, and ``--scheduler`` without Dask names the extra."""

@@ -4,6 +4,7 @@ equilibrium holds, in both."""
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import netpbc as npc
 
@@ -12,6 +13,7 @@ def log_cosh(z, k, zd):
     return jnp.sum(k * jnp.log(jnp.cosh(z - zd)))
 
 
+@pytest.mark.slow
 def test_sweep_certifies_custom_potential_and_equilibrium_like_certify():
     net = npc.Network(npc.Graph.ring(4), npc.models.PointMass(1.0), npc.controllers.ArtificialSpring(potential=log_cosh),
                       npc.reference.Constant(0.3))
@@ -27,6 +29,7 @@ def test_sweep_certifies_custom_potential_and_equilibrium_like_certify():
     assert S[1, -1] < S[1, 0] and S[0, 0] == 0.0
 
 
+@pytest.mark.slow
 def test_certify_and_the_sweep_agree_on_an_arm_with_saturation():
     """One certificate maths (netpbc.certificate_math, netpbc.effects.certificate): on two-link
     arms (n = 2) under Saturation, certify on simulate(save_every=1) and the sweep's streaming
@@ -60,6 +63,7 @@ def test_certify_and_the_sweep_agree_on_an_arm_with_saturation():
     assert cert.max_violation[1] <= 0 and df.min_decay_rate[1] >= df.beta_tight[1]
 
 
+@pytest.mark.slow
 def test_sweep_and_certify_agree_on_which_switched_networks_stay_covered():
     """Switching: Prop. 1's storage does not depend on the graph (covered, the nominal rate),
     Cor. 1's jumps at a switch (no rate, "S non-increasing"); the sweep's monitor at every step

@@ -184,6 +184,7 @@ def test_paper_example_backstepping_via_cli(tmp_path, capsys):
     check_gradients_and_shrinking(SC.network("backstepping_sync"), QP, VP, PAPER_SHAPE, seed=3)
 
 
+@pytest.mark.slow
 def test_tune_result_api_no_recompile_save_load_and_dt4_check(tmp_path):
     net = SC.network("artificial_spring")
     res = tune(net, QP, VP, steps=6, **paper(heldout=(QH, VH)))
@@ -218,6 +219,7 @@ def test_tune_result_api_no_recompile_save_load_and_dt4_check(tmp_path):
     assert "dt/4 check FAILED" in res.message
 
 
+@pytest.mark.slow
 def test_lbfgs_minimises_a_quadratic_exactly_one_evaluation_per_step():
     """tuning.optim.lbfgs driven as tune drives it (update(grad, state, x, value=J) at every evaluated
     point, the move applied whatever it is): on an ill-conditioned quadratic it reaches the closed-form
@@ -244,6 +246,7 @@ def test_lbfgs_minimises_a_quadratic_exactly_one_evaluation_per_step():
     assert best == pytest.approx(-0.5 * b @ x_star, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_tune_lbfgs_bounds_checkpoint_resume_and_progress(tmp_path):
     """tune(optimizer="lbfgs") on the paper run's problem: the cost drops (below iRprop-'s after the
     same 8 steps to 0.5%: both near the interior minimum), every iterate inside its box, and an
@@ -271,6 +274,7 @@ def test_grad_matches_finite_differences_slotine_li():
     check_gradients_and_shrinking(SC.network("slotine_li_sync"), Q0, V0, SMALL, seed=2)
 
 
+@pytest.mark.slow
 def test_forward_and_reverse_mode_gradients_agree_and_auto_picks_by_size():
     """grad_mode: forward mode (jax.jacfwd, what "auto" uses for <= 4 scalar gains: cheaper to
     compile) and reverse mode give the same gradient to round-off; per-agent gains (6 x 3) go to
@@ -291,6 +295,7 @@ def test_forward_and_reverse_mode_gradients_agree_and_auto_picks_by_size():
         tune(net, Q0, V0, **SMALL, optimizer=Optimizer(grad_mode="adjoint"), progress=False)
 
 
+@pytest.mark.slow
 def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identically(tmp_path):
     """tune(multistart=Multistart(S)): the design (point 0 the network's gains, the rest inside [g0/R, g0 R] and the
     box) costs what tuning.cost gives each point alone, the optimiser starts from the cheapest
@@ -328,6 +333,7 @@ def test_start_design_costs_match_plain_rollouts_and_a_run_resumes_bit_identical
         tune(net, Q0, V0, checkpoint=path, **dict(kw, multistart=Multistart(5, start_range=5.0)))
 
 
+@pytest.mark.slow
 def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
     """tune(warmup=Warmup(horizon, steps)): the warm-up is a tune run on the short horizon (its row 0
     costs tuning.cost there), the main run starts from its best gains (row 0 costs tuning.cost of
@@ -462,6 +468,7 @@ def test_checkpoint_resume_is_bit_identical_and_other_problems_are_refused(tmp_p
         tune(net, QP, VP, checkpoint=tmp_path / "junk.npz", **kw)
 
 
+@pytest.mark.slow
 def test_tracking_storage_and_callable_objectives_match_their_formulas():
     net = SC.network("backstepping_sync")
     tau0 = 7.0

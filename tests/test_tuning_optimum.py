@@ -80,6 +80,7 @@ def tracking_errors(law: str, net: npc.Network, horizon: float):
 
 
 @pytest.mark.parametrize("law", LAW_NAMES)
+@pytest.mark.slow
 def test_cost_depends_on_every_gain_and_tuned_gains_track_heldout_over_5x_horizon(law, tuned):
     net, res = tuned(law)
     # the storage objective alone (no effort term) moves with every tunable gain
@@ -180,6 +181,7 @@ def test_no_minimiser_refused_before_tracing_and_box_minimum_warned(tuned):
         tuning.tune(net, Q0, V0, **SHAPE, steps=0, progress=False, rollout=NO_REFINE)
 
 
+@pytest.mark.slow
 def test_tuning_figure(tuned, tmp_path):
     """tuning.png: S/S(0) on a log axis before and after, torques with units, gains against bounds."""
     from tuning.plotting import plot_tuning
@@ -208,6 +210,7 @@ def test_tuning_figure(tuned, tmp_path):
 
 
 # ---------------------------------------------------------------------- robust tuning (item 3)
+@pytest.mark.slow
 def test_robust_cost_gradient_risk_and_heldout_draws(tuned, tmp_path):
     """Model draws (per-agent masses +-30% plus a payload up to 0.5 kg): the CVaR cost is the mean of
     the worst ceil(alpha D) per-draw costs, each the nominal cost of that draw's network; its gradient
@@ -267,6 +270,7 @@ def _fd_log_gains(net, q0, v0, kw, h=1e-4, rtol=1e-6):
     return J, g
 
 
+@pytest.mark.slow
 def test_two_link_arm_ring_gradient_and_tuning():
     """A ring of six unequal two-link arms (Spong's closed form, examples/arms_ring.toml) under Cor. 1,
     whose cascade storage goes through M(q): the gradient equals central differences at the file's

@@ -49,6 +49,7 @@ def runs():
     return free, limited
 
 
+@pytest.mark.slow
 def test_reported_torque_equals_simulate_and_survives_save_load(runs, tmp_path):
     free, limited = runs
     for res in (free, limited):
@@ -64,6 +65,7 @@ def test_reported_torque_equals_simulate_and_survives_save_load(runs, tmp_path):
     assert back.torque == limited.torque and back.torque_limit_holds == limited.torque_limit_holds
 
 
+@pytest.mark.slow
 def test_the_limit_holds_where_limit_free_tuning_breaks_it(runs):
     free, limited = runs
     p0 = free.peak_torque[0]
@@ -75,6 +77,7 @@ def test_the_limit_holds_where_limit_free_tuning_breaks_it(runs):
     assert limited.final_cost < limited.initial_cost  # and it still tuned
 
 
+@pytest.mark.slow
 def test_saturation_in_the_loop_clips_by_construction():
     limit = 40.0
     res = tune(NET, Q0, V0, **dict(RUN, steps=3), torque_limit=TorqueLimit(limit, mode="saturate"))
