@@ -9,7 +9,7 @@ imported, which is why the rendering runs here, in a process whose ``MUJOCO_GL``
 ``edges (E, 2)``, ``size = (height, width)``; ``OUT.npy`` gets the frames, ``(F, height, width, 3)``
 ``uint8``. Each agent is one copy of the model: its geoms (MuJoCo's dynamic geoms of the model's
 bodies) moved rigidly to its place on a circle, the model's "up" (against gravity) as ``z``; the
-ghost copies translucent grey; the graph's edges as thin capsules between the bases.
+ghost copies light grey and thinner; the graph's edges as thin capsules between the bases.
 """
 
 from __future__ import annotations
