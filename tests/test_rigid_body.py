@@ -61,8 +61,10 @@ CHAIN2 = _mjcf(
 )
 
 
-def chain7(scale: float = 1.0) -> str:
-    """A 7-joint chain; ``scale`` changes lengths, masses and one axis (same tree)."""
+def chain7(scale: float = 1.0, welded: bool = False) -> str:
+    """A 7-joint chain; ``scale`` changes lengths, masses and one axis (same tree); ``welded`` adds
+    jointless bodies: a pedestal welded to the world, a bracket on link 3 and a flange with a
+    camera welded below it on link 7 (the same hinge chain, other bodies)."""
     axes = ["0 0 1", "0 1 0", "0 0 1", f"0 {-scale:g} 0.3", "0 0 1", "1 0 0.2", "0 0 1"]
     quats = ["1 0 0 0", "0.9 0.1 0.3 0.2", "1 -1 0 0", "1 1 0 0", "0.8 0.2 0.1 0.4", "1 0 1 0", "1 0 0 0"]
     body, close = "", ""
@@ -73,8 +75,16 @@ def chain7(scale: float = 1.0) -> str:
         body += (f'<body pos="{pos}" quat="{quats[i]}"><joint axis="{axes[i]}" {jpos} armature="{0.01 * (i + 1):g}"{extra}/>'
                  + _inertial(round(scale * (2.0 - 0.2 * i), 6), pos=f"0.01 {0.02 * scale:g} 0.1",
                              diag=f"{0.02 * scale:g} 0.03 0.025"))
+        if welded and i == 3:
+            body += ('<body pos="0.05 -0.02 0.1" quat="0.9 0.3 0.1 0.2">'
+                     + _inertial(0.7, pos="0.02 0.01 0.03", diag="0.004 0.006 0.005") + "</body>")
+        if welded and i == 6:
+            body += ('<body pos="0 0 0.12" quat="1 0 0 1">' + _inertial(0.4, pos="0 0.01 0.02", diag="0.002 0.003 0.001")
+                     + '<body pos="0.03 0 0.05">' + _inertial(0.25, pos="0.01 0 0", quat="1 0 0 0", diag="0.001 0.001 0.002")
+                     + "</body></body>")
         close += "</body>"
-    return _mjcf(body + close)
+    pedestal = f'<body pos="0 0 -0.2">{_inertial(20.0)}</body>' if welded else ""
+    return _mjcf(pedestal + body + close)
 
 
 BRANCH = _mjcf(
@@ -136,6 +146,24 @@ def mujoco_terms(mj, Q, V, A, W):
         out["FD"].append(d.qacc.copy())
         d.qfrc_applied[:] = 0
     return {k: np.stack(x) for k, x in out.items()}
+
+
+def assert_each_agent_is_its_mjcf(net, xmls, Q, V, A, W):
+    """Agent ``i``'s inverse and forward dynamics in the network (``Q...: (N, n, B)``) equal MuJoCo's
+    C API on ``xmls[i]``; returns the inverse dynamics ``(N, n, B)``."""
+
+    @jax.jit
+    def per_agent(net, Q, V, A, W):
+        ID = agent_map(net, lambda m, q, v, a, w: m.inverse_dynamics(q, v, a, w), Q, V, A, W)
+        FD = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), Q, V, A)
+        return ID, FD
+
+    ID, FD = (np.asarray(x) for x in per_agent(net, *(jnp.asarray(x) for x in (Q, V, A, W))))
+    for i, xml in enumerate(xmls):
+        ref = mujoco_terms(mujoco.MjModel.from_xml_string(xml), Q[i].T, V[i].T, A[i].T, W[i].T)
+        np.testing.assert_allclose(ID[i].T, np.einsum("bij,bj->bi", ref["M"], A[i].T) + ref["Cw"] + ref["g"], atol=ATOL)
+        np.testing.assert_allclose(FD[i].T, ref["FD"], atol=1e-10)
+    return ID
 
 
 def pinocchio_model(xml: str, gravity):
@@ -239,19 +267,9 @@ def test_network_mixing_robot_models_uses_each_agents_dynamics():
     rng = np.random.default_rng(5)
     B = 4
     Q, V, A, W = (rng.uniform(-1, 1, (3, 7, B)) for _ in range(4))
-
-    @jax.jit
-    def per_agent(net, Q, V, A, W):
-        ID = agent_map(net, lambda m, q, v, a, w: m.inverse_dynamics(q, v, a, w), Q, V, A, W)
-        FD = agent_map(net, lambda m, q, v, u: m.forward_dynamics(q, v, u), Q, V, A)
-        return ID, FD
-
-    ID, FD = (np.asarray(x) for x in per_agent(net, *(jnp.asarray(x) for x in (Q, V, A, W))))
+    ID = assert_each_agent_is_its_mjcf(net, xmls, Q, V, A, W)
     for i, xml in enumerate(xmls):
-        mj = mujoco.MjModel.from_xml_string(xml)
-        ref = mujoco_terms(mj, Q[i].T, V[i].T, A[i].T, W[i].T)
-        np.testing.assert_allclose(ID[i].T, np.einsum("bij,bj->bi", ref["M"], A[i].T) + ref["Cw"] + ref["g"], atol=ATOL)
-        np.testing.assert_allclose(FD[i].T, ref["FD"], atol=1e-10)
+        ref = mujoco_terms(mujoco.MjModel.from_xml_string(xml), Q[i].T, V[i].T, A[i].T, W[i].T)
         one = model.agent(i)
         np.testing.assert_allclose(np.asarray(one.mass(jnp.asarray(Q[i, :, 0]))), ref["M"][0], atol=ATOL)
     # the agents really differ, and a mismatch of N or of topology is refused clearly
@@ -262,3 +280,48 @@ def test_network_mixing_robot_models_uses_each_agents_dynamics():
         npc.models.stack_mjcf([npc.models.from_mjcf(chain7()), npc.models.from_mjcf(BRANCH, warn_constraints=False)])
     with pytest.raises(npc.models.MJCFError, match="plant='mjx' needs one MJCF model"):
         npc.simulate(net, Q[..., 0], V[..., 0], t_final=0.002, dt=1e-3, plant="mjx", check_dt="off")
+
+
+@pytest.mark.slow
+def test_arms_differing_only_by_welded_bodies_stack_with_each_agents_dynamics():
+    """Issue 25 item 6: an arm and the same hinge chain with a pedestal welded to the world, a
+    bracket and a flange-and-camera (welded) stack into one network; each agent's M, C w, g,
+    forward dynamics equal MuJoCo's C API on its own (unmerged) MJCF; merging alone changes no
+    number of the welded arm, and arms whose joints differ are still refused."""
+    xmls = [chain7(1.0), chain7(1.3, welded=True), chain7(0.8)]
+    welded = npc.models.from_mjcf(xmls[1])
+    assert len(welded.body_names) == 11
+    merged = npc.models.merge_welded_bodies(welded)
+    assert len(merged.body_names) == 7 and merged.tree.body_link == tuple(range(7))
+    assert merged.body_names == ("b1", "b2", "b3", "b4", "b6", "b7", "b8")  # the bodies carrying the joints
+    np.testing.assert_allclose(float(merged.body_mass.sum()), float(welded.body_mass.sum()) - 20.0, rtol=1e-14)
+    rng = np.random.default_rng(11)
+    Q, V, A, W = (rng.uniform(-1, 1, (5, 7)) for _ in range(4))
+    mj = mujoco.MjModel.from_xml_string(xmls[1])
+    ref = mujoco_terms(mj, Q, V, A, W)
+    terms = jax.jit(jax.vmap(lambda m, q, v, a, w: (m.mass(q), m.coriolis_times(q, v, w), m.gravity(q),
+                                                    m.forward_dynamics(q, v, a)), in_axes=(None, 0, 0, 0, 0)))
+    for model in (welded, merged):
+        M, Cw, g, FD = (np.asarray(x) for x in terms(model, *(jnp.asarray(x) for x in (Q, V, A, W))))
+        np.testing.assert_allclose(M, ref["M"], atol=ATOL)
+        np.testing.assert_allclose(Cw, ref["Cw"], atol=ATOL)
+        np.testing.assert_allclose(g, ref["g"], atol=ATOL)
+        np.testing.assert_allclose(FD, ref["FD"], atol=1e-10)
+    # the regressor of the merged bodies still reproduces the inverse dynamics
+    th = merged.inertial_parameters()
+    Y = jax.vmap(merged.regressor)(*(jnp.asarray(x) for x in (Q, V, A, W)))
+    np.testing.assert_allclose(np.einsum("bij,j->bi", np.asarray(Y), np.asarray(th)),
+                               np.einsum("bij,bj->bi", ref["M"], A) + ref["Cw"] + ref["g"], atol=1e-10)
+
+    model = npc.models.from_mjcf(xmls)  # one model per agent, welded bodies merged
+    assert model.tree.num_models == 3 and len(model.body_names) == 7 and model.body_mass.shape == (3, 7)
+    net = npc.Network(npc.Graph.ring(3), model, npc.controllers.SlotineLiSync())
+    Qn, Vn, An, Wn = (rng.uniform(-1, 1, (3, 7, 3)) for _ in range(4))
+    assert_each_agent_is_its_mjcf(net, xmls, Qn, Vn, An, Wn)
+    # a rollout runs on the stacked arms
+    traj = npc.simulate(net, 0.1 * Qn[..., 0], np.zeros((3, 7)), num_steps=20, dt=1e-4, check_dt="off")
+    assert np.all(np.isfinite(np.asarray(traj.q)))
+    with pytest.raises(npc.models.MJCFError, match="kinematic trees differ"):
+        npc.models.stack_mjcf([npc.models.from_mjcf(chain7()), npc.models.from_mjcf(BRANCH, warn_constraints=False)])
+    with pytest.raises(npc.models.MJCFError, match="per-agent"):
+        npc.models.merge_welded_bodies(model)

@@ -11,6 +11,7 @@ from .lagrangian import LagrangianModel, from_lagrangian
 from .library import Pendulum, PointMass, TwoLinkArm
 from .mjcf import MJCFError, MJCFModel, from_mjcf, stack_mjcf
 from .urdf import from_urdf
+from .welded import merge_welded_bodies
 
 __all__ = [
     "Model",
@@ -25,6 +26,7 @@ __all__ = [
     "from_lagrangian",
     "from_mjcf",
     "from_urdf",
+    "merge_welded_bodies",
     "solve_spd",
     "stack_mjcf",
 ]

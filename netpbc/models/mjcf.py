@@ -246,10 +246,17 @@ def stack_mjcf(models: Any, names: Any = None) -> MJCFModel:
         ``tree`` geometry and ``mixed`` = the models' names. ``plant="mjx"`` refuses it (MJX
         steps one compiled model).
 
+    Models whose joints (count, types, tree) agree but whose bodies differ, because one has
+    extra welded (jointless) bodies or bodies welded to the world, are stacked after
+    :func:`~netpbc.models.merge_welded_bodies` (each link's bodies merged into one, as MuJoCo
+    and Pinocchio do; the dynamics are unchanged): ``body_mass``, ``body_inertia`` and the
+    inertial parameters then list one body per link, named after the first model's bodies that
+    carry the joints.
+
     Raises:
-        MJCFError: fewer than one model, models whose joint count, joint types, tree or body
-            count differ (both topologies are described), a model that needs the MJX backend,
-            or one that already has per-agent parameters.
+        MJCFError: fewer than one model, models whose joint count, joint types or tree differ,
+            or whose moving links differ (both topologies are described), a model that needs
+            the MJX backend, or one that already has per-agent parameters.
     """
     models = [m if isinstance(m, MJCFModel) else from_mjcf(m) for m in models]
     if not models:
@@ -261,6 +268,10 @@ def stack_mjcf(models: Any, names: Any = None) -> MJCFModel:
                             "(hinge and slide joints without tendons, gravcomp, fluid forces) can be mixed.")
         if m.num_agents_given() is not None:
             raise MJCFError(f"stack_mjcf: model {name!r} already has per-agent parameters; give one model per agent.")
+    if len({m.tree.topology() for m in models}) > 1 and len({m.tree.topology()[:2] for m in models}) == 1:
+        from .welded import merge_welded_bodies
+
+        models = [merge_welded_bodies(m) for m in models]  # same joints: only welded bodies differ
     try:
         tree = rigid_body.stack([m.tree for m in models], names)
     except ValueError as err:
