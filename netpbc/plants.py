@@ -37,7 +37,9 @@ wider than semi-implicit Euler's; with ``integrator="Euler"`` keep ``dt`` well i
 
 from __future__ import annotations
 
-from .controllers.base import agent_map
+import numpy as np
+
+from .controllers.base import model_map
 from .network import Network, State
 
 PLANTS = ("model", "mjx")
@@ -56,18 +58,31 @@ def check_plant(net: Network, plant: str) -> None:
                 f"plant = 'mjx' needs an MJCF model (netpbc.models.from_mjcf), but the network's model is "
                 f"{type(net.model).__name__}; use plant='model'."
             )
-        net.model.require_mjx("plant='mjx'")  # MJX's own refusal (collision pairs, ...), kept
-        if net.model.integrator not in MJX_INTEGRATORS:
-            raise ValueError(
-                f"plant = 'mjx': MJX cannot step integrator {net.model.integrator!r} of MJCF model "
-                f"{net.model.name!r}; set <option integrator=\"RK4\"/> (or Euler, implicitfast) in the MJCF."
-            )
+        for _, sub in net.model.plant_groups(net.num_agents):  # each robot kind's MJX model
+            sub.require_mjx("plant='mjx'")  # MJX's own refusal (collision pairs, ...), kept
+            if sub.integrator not in MJX_INTEGRATORS:
+                raise ValueError(
+                    f"plant = 'mjx': MJX cannot step integrator {sub.integrator!r} of MJCF model "
+                    f"{sub.name!r}; set <option integrator=\"RK4\"/> (or Euler, implicitfast) in the MJCF."
+                )
 
 
 def mjx_step(net: Network, t, x: State, dt) -> tuple[State, object]:
-    """One step of the MJX plant; returns ``(x(t + dt), tau(t, x))`` with ``tau: (N, n, B)``."""
+    """One step of the MJX plant; returns ``(x(t + dt), tau(t, x))`` with ``tau: (N, n, B)``.
+
+    The model's :meth:`~netpbc.models.MJCFModel.plant_groups` say which MJX model steps which
+    agents: one group for one MJCF model, one per robot kind for stacked models (each kind's
+    agents gathered, stepped by its own vmapped ``mjx.step`` and scattered back)."""
     tau, zeta_dot = net.controller.closed_loop(net, t, x.q, x.v, x.zeta)
-    q, v = agent_map(net, lambda m, q, v, u: m.plant_step(q, v, u, dt), x.q, x.v, tau)
+    step = lambda m, q, v, u: m.plant_step(q, v, u, dt)  # noqa: E731
+    q, v = x.q, x.v
+    for idx, sub in net.model.plant_groups(net.num_agents):
+        if idx is None:
+            q, v = model_map(sub, net.num_agents, step, x.q, x.v, tau)
+            continue
+        ia = np.asarray(idx)
+        qi, vi = model_map(sub, len(idx), step, x.q[ia], x.v[ia], tau[ia])
+        q, v = q.at[ia].set(qi), v.at[ia].set(vi)
     zeta = None if x.zeta is None else x.zeta + dt * zeta_dot
     return State(q, v, zeta), tau
 

@@ -24,6 +24,7 @@ import os
 import re
 import tempfile
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -166,6 +167,28 @@ def assert_each_agent_is_its_mjcf(net, xmls, Q, V, A, W):
     return ID
 
 
+def assert_mjx_plant_steps_each_agent_with_its_own_mjcf(net, xmls, Q, V, dt=1e-3):
+    """One ``plant="mjx"`` step of a network of stacked robots (``Q, V: (N, n, B)``) equals MuJoCo's
+    ``mj_step`` of each agent's own MJCF under the law's torque held as ``qfrc_applied``."""
+    from netpbc.plants import check_plant, mjx_step
+
+    check_plant(net, "mjx")
+    x = npc.State(jnp.asarray(Q), jnp.asarray(V), None)
+    x1, tau = jax.jit(mjx_step)(net, jnp.asarray(0.0), x, jnp.asarray(dt))
+    q1, v1, tau = (np.asarray(a) for a in (x1.q, x1.v, tau))
+    for i, xml in enumerate(xmls):
+        mj = mujoco.MjModel.from_xml_string(xml)
+        mj.opt.timestep = dt
+        mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+        d = mujoco.MjData(mj)
+        for b in range(Q.shape[-1]):
+            mujoco.mj_resetData(mj, d)
+            d.qpos[:], d.qvel[:], d.qfrc_applied[:] = Q[i, :, b], V[i, :, b], tau[i, :, b]
+            mujoco.mj_step(mj, d)
+            np.testing.assert_allclose(q1[i, :, b], d.qpos, atol=1e-10)
+            np.testing.assert_allclose(v1[i, :, b], d.qvel, atol=1e-8)
+
+
 def pinocchio_model(xml: str, gravity):
     """Pinocchio's model of ``xml`` (its MJCF parser keeps the default gravity: set MuJoCo's)."""
     with tempfile.NamedTemporaryFile("w", suffix=".xml", delete=False) as fh:
@@ -278,8 +301,6 @@ def test_network_mixing_robot_models_uses_each_agents_dynamics():
         npc.Network(npc.Graph.ring(4), model, npc.controllers.SlotineLiSync())
     with pytest.raises(npc.models.MJCFError, match="kinematic trees differ"):
         npc.models.stack_mjcf([npc.models.from_mjcf(chain7()), npc.models.from_mjcf(BRANCH, warn_constraints=False)])
-    with pytest.raises(npc.models.MJCFError, match="plant='mjx' needs one MJCF model"):
-        npc.simulate(net, Q[..., 0], V[..., 0], t_final=0.002, dt=1e-3, plant="mjx", check_dt="off")
 
 
 @pytest.mark.slow
@@ -288,7 +309,7 @@ def test_arms_differing_only_by_welded_bodies_stack_with_each_agents_dynamics():
     bracket and a flange-and-camera (welded) stack into one network; each agent's M, C w, g,
     forward dynamics equal MuJoCo's C API on its own (unmerged) MJCF; merging alone changes no
     number of the welded arm, and arms whose joints differ are still refused."""
-    xmls = [chain7(1.0), chain7(1.3, welded=True), chain7(0.8)]
+    xmls = [chain7(1.0), chain7(1.3, welded=True), chain7(1.0)]  # agents 0 and 2: one kind
     welded = npc.models.from_mjcf(xmls[1])
     assert len(welded.body_names) == 11
     merged = npc.models.merge_welded_bodies(welded)
@@ -318,9 +339,11 @@ def test_arms_differing_only_by_welded_bodies_stack_with_each_agents_dynamics():
     net = npc.Network(npc.Graph.ring(3), model, npc.controllers.SlotineLiSync())
     Qn, Vn, An, Wn = (rng.uniform(-1, 1, (3, 7, 3)) for _ in range(4))
     assert_each_agent_is_its_mjcf(net, xmls, Qn, Vn, An, Wn)
-    # a rollout runs on the stacked arms
-    traj = npc.simulate(net, 0.1 * Qn[..., 0], np.zeros((3, 7)), num_steps=20, dt=1e-4, check_dt="off")
-    assert np.all(np.isfinite(np.asarray(traj.q)))
+    # plant="mjx" steps each kind with its own MJCF (the welded arm with its unmerged bodies)
+    assert_mjx_plant_steps_each_agent_with_its_own_mjcf(net, xmls, 0.5 * Qn[..., :2], Vn[..., :2])
+    heavier = eqx.tree_at(lambda n: n.model, net, model.with_body_mass(1.1 * model.body_mass))
+    with pytest.raises(npc.models.MJCFError, match="welded bodies merged"):
+        npc.simulate(heavier, 0.1 * Qn[..., 0], np.zeros((3, 7)), num_steps=2, dt=1e-4, check_dt="off", plant="mjx")
     with pytest.raises(npc.models.MJCFError, match="kinematic trees differ"):
         npc.models.stack_mjcf([npc.models.from_mjcf(chain7()), npc.models.from_mjcf(BRANCH, warn_constraints=False)])
     with pytest.raises(npc.models.MJCFError, match="per-agent"):

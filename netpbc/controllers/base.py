@@ -477,7 +477,12 @@ def agent_map(net: "Network", fn, *arrays: jax.Array) -> jax.Array:
     The model is vmapped over agents (per-agent parameters) and the batch (last axis); ``fn``
     may return a tuple of ``(n,)`` arrays (each mapped alike).
     """
-    model = net.model.broadcast_agents(net.num_agents)
+    return model_map(net.model, net.num_agents, fn, *arrays)
+
+
+def model_map(model, N: int, fn, *arrays: jax.Array) -> jax.Array:
+    """:func:`agent_map` for a model of ``N`` agents outside a network (``arrays: (N, n, B)``)."""
+    model = model.broadcast_agents(N)
     k = len(arrays)
     over_batch = jax.vmap(fn, in_axes=(None,) + (-1,) * k, out_axes=-1)
     over_agents = jax.vmap(over_batch, in_axes=(model.agent_axes(),) + (0,) * k, out_axes=0)

@@ -243,8 +243,9 @@ def stack_mjcf(models: Any, names: Any = None) -> MJCFModel:
 
     Returns:
         An :class:`MJCFModel` with ``body_mass (N, nb)``, ``body_inertia (N, nb, 3)``, stacked
-        ``tree`` geometry and ``mixed`` = the models' names. ``plant="mjx"`` refuses it (MJX
-        steps one compiled model).
+        ``tree`` geometry, ``mixed`` = the models' names and ``kinds`` = their MJX models:
+        ``plant="mjx"`` steps each robot kind's agents with that kind's own ``mjx.Model``
+        (:meth:`MJCFModel.plant_groups`).
 
     Models whose joints (count, types, tree) agree but whose bodies differ, because one has
     extra welded (jointless) bodies or bodies welded to the world, are stacked after
@@ -293,7 +294,16 @@ def stack_mjcf(models: Any, names: Any = None) -> MJCFModel:
         has_passive=any(m.has_passive for m in models),
         num_constraints=max(m.num_constraints for m in models),
         mixed=tuple(names),
+        kinds=tuple(_kind(m) for m in models),
     )
+
+
+def _kind(m: MJCFModel) -> tuple:
+    """``(StaticMJX, integrator, masses, inertias)`` of one stacked agent (:attr:`MJCFModel.kinds`)."""
+    if m.mjx_model.model is None or m.mjx_model.model.nbody - 1 == len(m.body_names):
+        return (m.mjx_model, m.integrator, None, None)
+    mass = tuple(float(x) for x in np.asarray(m.body_mass))
+    return (m.mjx_model, m.integrator, mass, tuple(tuple(float(x) for x in r) for r in np.asarray(m.body_inertia)))
 
 
 class _Compiled(NamedTuple):

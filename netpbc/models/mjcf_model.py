@@ -68,7 +68,11 @@ class MJCFModel(Model):
         has_passive: the model has passive forces (damping, springs, gravcomp, fluid).
         num_constraints: MJX's constraint rows (limits, contacts, equality, friction loss).
         mixed: for models stacked by :func:`stack_mjcf`, each agent's model name (static);
-            empty for one model. ``plant="mjx"`` refuses a mixed model.
+            empty for one model.
+        kinds: for stacked models, each agent's own MJX model as ``(StaticMJX, integrator,
+            masses, inertias)`` (static; ``masses``/``inertias`` tuples of floats of the merged
+            bodies when welded bodies were merged, else None): ``plant="mjx"`` steps each robot
+            kind with its own model (:meth:`plant_groups`). Empty for one model.
     """
 
     body_mass: jax.Array
@@ -86,6 +90,7 @@ class MJCFModel(Model):
     has_passive: bool = eqx.field(static=True)
     num_constraints: int = eqx.field(static=True)
     mixed: tuple = eqx.field(static=True, default=())
+    kinds: tuple = eqx.field(static=True, default=())
 
     param_ndim: ClassVar[dict] = {"body_mass": 1, "body_inertia": 2}
     #: ``"tree"`` or ``"mjx"``: how the subclass computes ``M``, ``C w``, ``g`` (:func:`from_mjcf`)
@@ -134,6 +139,49 @@ class MJCFModel(Model):
             d = mjx.make_data(m, impl="jax").replace(qpos=q, qvel=v, qfrc_applied=tau)
             d = mjx.step(m, d)
         return d.qpos, d.qvel
+
+    def plant_groups(self, N: int) -> list:
+        """Which MJX model steps which agents under ``plant="mjx"``: ``[(agents, model)]``.
+
+        One MJCF model: ``[(None, self)]`` (every agent, one vmapped ``mjx.step``). Models
+        stacked by :func:`stack_mjcf`: one entry per robot kind, ``agents`` a tuple of agent
+        indices (static) and ``model`` those agents' model (parameters indexed, the kind's own
+        ``mjx.Model`` and integrator). A kind whose welded bodies were merged steps its own
+        MJCF's bodies with the MJCF's masses, so its agents' ``body_mass`` / ``body_inertia``
+        must be the merged MJCF values: with concrete masses that differ, :class:`MJCFError`
+        (checked by :func:`~netpbc.simulate` before tracing).
+        """
+        if not self.kinds:
+            return [(None, self)]
+        import dataclasses
+
+        groups: dict = {}
+        for i, kind in enumerate(self.kinds):
+            groups.setdefault(kind[:2], []).append(i)
+        full = self.broadcast_agents(N)
+        out = []
+        for (static, integrator), idx in groups.items():
+            ia = np.asarray(idx)
+            sub = jax.tree_util.tree_map(lambda x: x[ia], full)
+            mass, inertia = sub.body_mass, sub.body_inertia
+            merged = self.kinds[idx[0]][2:]
+            if merged[0] is not None:
+                if is_concrete(mass) and not (np.allclose(np.asarray(mass), np.asarray(merged[0])[None], rtol=1e-12, atol=0)
+                                              and np.allclose(np.asarray(inertia), np.asarray(merged[1])[None],
+                                                              rtol=1e-12, atol=1e-300)):
+                    raise MJCFError(
+                        f"plant='mjx': agents {list(idx)} ({self.mixed[idx[0]]!r}) had welded bodies merged to stack "
+                        "with the other robots, and MJX steps their own MJCF with its own masses, but their body_mass "
+                        "or body_inertia was changed after stacking; change the masses in the MJCF, or use "
+                        "plant='model' (netpbc's kernel runs the changed masses)."
+                    )
+                mj = static.model
+                mass = jnp.broadcast_to(jnp.asarray(np.asarray(mj.body_mass)[1:], mass.dtype), (len(idx), mj.nbody - 1))
+                inertia = jnp.broadcast_to(jnp.asarray(np.asarray(mj.body_inertia)[1:], mass.dtype), (len(idx), mj.nbody - 1, 3))
+            sub = dataclasses.replace(sub, mjx_model=static, integrator=integrator, name=self.mixed[idx[0]], mixed=(),
+                                      kinds=(), body_mass=mass, body_inertia=inertia)
+            out.append((tuple(idx), sub))
+        return out
 
     # ------------------------------------------------------------------ agents
     def mass_upper_bound(self):
