@@ -21,6 +21,7 @@ of benchmarks/RESULTS.md and ``benchmarks/_results/adaptive.json``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -81,7 +82,7 @@ def main() -> None:
         res = {}
         for label, net in (("nominal", nominal), ("adaptive", adaptive)):
             _, first, _ = bench.timed(npc.simulate, net, q0, None, **kw)
-            _, warm, cpu, reps = bench.best_of(lambda net=net: npc.simulate(net, q0, None, **kw), k=3)
+            _, warm, cpu, reps = bench.best_of(lambda net=net: npc.simulate(net, q0, None, **kw), k=7)
             res[label] = {"first_s": first, "warm_s": warm, "warm_cpu_s": cpu}
             print(f"{name}: {label:8s} first {first:7.2f} s, warm {warm:.4f} s (best of {reps})", flush=True)
         ratio = res["adaptive"]["warm_s"] / res["nominal"]["warm_s"]
@@ -94,12 +95,20 @@ def main() -> None:
         "## Adaptive laws: rollout cost against the nominal law (issue 27 item 6)",
         "",
         f"`python benchmarks/adaptive.py`: {bench.machine()}.",
-        "The machine was busy (other engineers' test runs and compiles at the same time): the load "
-        "average above is the measurement's context, the ratios are side by side in one process.",
+        ("The machine was busy (other jobs at the same time): the load average above is the measurement's "
+         "context, the ratios are side by side in one process." if os.getloadavg()[0] > 2.5 else
+         "A quiet machine; the ratios are side by side in one process."),
+        "",
+        "The adaptive law evaluates its errors and its regressor once per vector-field evaluation "
+        "(`Controller.computed_torque_and_agent_rate`) and forms `Y d` and `Y^T s` as fused product-sums; "
+        "before that (2026-12-22 05:14, busy machine) the rows read 2.86x and 3.72x. The two-link ring is "
+        "overhead-bound (about 45 us per field evaluation): the regressor and the `(N, p)` estimate add "
+        "a fixed number of small kernels, and its ratio moved between 1.7x and 2.8x over repeated runs "
+        "this morning.",
         "",
         f"Cor. 1 under `ModelError(mass_scale=1.3-1.6)`, RK4 `dt = 4e-3` for {T} s ({round(T / 4e-3)} steps, "
         f"saved every 25), B = {B} initial conditions, `check_dt=\"off\"`; nominal `SlotineLiSync` "
-        "against `AdaptiveSlotineLiSync` (`theta_hat (B, N, p)` integrated with the state). Warm: best of 3; "
+        "against `AdaptiveSlotineLiSync` (`theta_hat (B, N, p)` integrated with the state). Warm: best of 7; "
         f"first: trace + compile + run. Target: adaptive / nominal <= {TARGET:g}x warm.",
         "",
         bench.table(["ring", "nominal warm (s)", "adaptive warm (s)", "adaptive / nominal", f"<= {TARGET:g}x",

@@ -30,10 +30,9 @@ class AdaptiveBacksteppingSync(AdaptiveSlotineLiSync):
     name = "adaptive_backstepping_sync"
     title = "Adaptive Prop. 2: backstepping synchronization, estimated parameters"
 
-    def computed_torque(self, net, t, q, v, zeta):
-        a_r, w, f, _ = super().computed_torque(net, t, q, v, zeta)  # adaptive Cor. 1: -K s + Y (theta_hat - theta_0)
-        _, Aqt, _, _, _ = self._errors(net, t, q, v)
-        return a_r, w, f - Aqt, None
+    def feedback(self, Aqt, s):
+        """Prop. 2's ``-K s - (A (x) I) q~``, ``(N, n, B)`` (the estimate's torque is added to it)."""
+        return super().feedback(Aqt, s) - Aqt
 
     def law_storage(self, net, t, q, v, zeta):
         """Prop. 2's ``1/2 q~^T (A (x) I) q~ + 1/2 s^T M s`` with the plant's mass matrix, ``(B,)``."""

@@ -200,19 +200,28 @@ class AdaptiveSlotineLiSync(SlotineLiSync):
     def estimate_torque(self, net, Y) -> jax.Array:
         """``Y (theta_hat - theta_0)``, ``(N, n, B)``: the torque the estimate adds to the nominal law."""
         d = self.theta_hat - _agent_parameters(net.model, net.num_agents)[..., None]
-        return jnp.einsum("inpb,ipb->inb", Y, d)
+        return (Y * d[:, None]).sum(2)  # Y d
+
+    def feedback(self, Aqt, s) -> jax.Array:
+        """The law's feedback without the estimate, ``-K s`` (Cor. 1), ``(N, n, B)``."""
+        return -apply_node(self.K, s)
+
+    def computed_torque_and_agent_rate(self, net, t, q, v, zeta):
+        """The torque terms and ``theta_hat' = -Gamma Y^T s`` (``(N, p, B)``) from one evaluation of
+        the errors and the regressor (the vector field asks for both)."""
+        Aqt, vr, s, vr_dot, Y = self._adaptive_terms(net, t, q, v)
+        f = self.feedback(Aqt, s)
+        if Y is None:
+            return (vr_dot, vr, f, None), None
+        rate = -apply_gamma(self.Gamma, (Y * s[:, :, None]).sum(1))  # Y^T s: a fused product-sum, not a batched dot
+        return (vr_dot, vr, f + self.estimate_torque(net, Y), None), rate
 
     def computed_torque(self, net, t, q, v, zeta):
-        _, vr, s, vr_dot, Y = self._adaptive_terms(net, t, q, v)
-        f = -apply_node(self.K, s)
-        return vr_dot, vr, (f if Y is None else f + self.estimate_torque(net, Y)), None
+        return self.computed_torque_and_agent_rate(net, t, q, v, zeta)[0]
 
     def agent_state_rate(self, net, t, q, v, zeta):
-        """``theta_hat' = -Gamma Y^T s``, ``(N, p, B)``."""
-        _, _, s, _, Y = self._adaptive_terms(net, t, q, v)
-        if Y is None:
-            return None
-        return -apply_gamma(self.Gamma, jnp.einsum("inpb,inb->ipb", Y, s))
+        """``theta_hat' = -Gamma Y^T s``, ``(N, p, B)``; None when no estimate is bound."""
+        return self.computed_torque_and_agent_rate(net, t, q, v, zeta)[1]
 
     # ------------------------------------------------------------------ storage
     def parameter_storage(self, net) -> jax.Array:

@@ -227,6 +227,12 @@ class Controller(eqx.Module):
         the closed loop; None for laws without one."""
         return None
 
+    def computed_torque_and_agent_rate(self, net: "Network", t, q, v, zeta):
+        """``(computed_torque(...), agent_state_rate(...))`` from one evaluation: a law with an
+        agent state overrides it to share the work of the two (errors, regressor). Default: the
+        two methods."""
+        return self.computed_torque(net, t, q, v, zeta), self.agent_state_rate(net, t, q, v, zeta)
+
     def computed_torque(self, net: "Network", t, q, v, zeta):
         """``(a_r, w, f, dzeta/dt)`` when the law is ``tau = M a_r + C(q, v) w + g - f_p(q, w) + f``
         (``a_r, w, f: (N, n, B)``; ``f_p`` the model's passive force, compensated at the

@@ -130,6 +130,15 @@ def agent_rate(net, t, x, gate=None):
     return lnet.controller.agent_state_rate(lnet, t, x.q, x.v, x.zeta)
 
 
+def law_terms_and_rate(net, t, x, views=None, gate=None):
+    """``(law_terms(...), agent_rate(...))`` at ``(t, x)``; without a communication effect the law
+    evaluates both at once (:meth:`Controller.computed_torque_and_agent_rate`), sharing its work."""
+    if x.xi is None or communicates(net):
+        return law_terms(net, t, x.q, x.v, x.zeta, views, gate), agent_rate(net, t, x, gate)
+    lnet = law_network(net, t, gate)
+    return lnet.controller.computed_torque_and_agent_rate(lnet, t, x.q, x.v, x.zeta)
+
+
 def law_terms(net, t, q, v, zeta, views=None, gate=None):
     """The law's ``computed_torque`` terms ``(a_r, w, f, dzeta/dt)`` for the ``N`` agents (None for
     a law without them), with switching and the received neighbour values ``views``."""
@@ -181,11 +190,12 @@ def _actuate(net, t, q, v, tau, a=None):
     return tau_s, a
 
 
-def law_output(net, t, x, views=None, gate=None, asked: bool = False):
+def law_output(net, t, x, views=None, gate=None, asked: bool = False, terms=None):
     """The applied torque ``(N, n, B)`` (after every effect on the actuators) and ``dzeta/dt`` of
-    the law at ``(t, x)``; with ``asked``, also the law's own torque before them (the monitors)."""
+    the law at ``(t, x)``; with ``asked``, also the law's own torque before them (the monitors).
+    ``terms``: the law's :func:`law_terms` at ``(t, x)`` when the caller has them."""
     net = bind(net, x)
-    ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate)
+    ct = law_terms(net, t, x.q, x.v, x.zeta, views, gate) if terms is None else terms
     if ct is None:
         lnet = law_network(net, t, gate)
         tau, zeta_dot = lnet.controller.closed_loop(lnet, t, x.q, x.v, x.zeta)
@@ -208,16 +218,16 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
         return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot), tau
     # a closed_loop law, or a plant other than the law's model: the law's applied torque, then the
     # plant's forward dynamics; else the fused computed-torque pass over the network's model
-    ct = None if replaces_plant(net) else law_terms(net, t, x.q, x.v, x.zeta, views, gate)
-    if ct is None:
-        tau, zeta_dot = law_output(net, t, x, views, gate)
-        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot, agent_rate(net, t, x, gate)), tau
+    ct, xi_dot = law_terms_and_rate(net, t, x, views, gate)
+    if ct is None or replaces_plant(net):
+        tau, zeta_dot = law_output(net, t, x, views, gate, terms=ct)
+        return State(x.v, plant_acceleration(net, x.q, x.v, tau), zeta_dot, xi_dot), tau
     a_r, w, f, zeta_dot = ct
     f = compensated_feedback(net, x.q, w, f)
     tau, a = agent_map(net, lambda m, q, v, a_r, w, f: m.computed_torque_dynamics(q, v, a_r, w, f),
                        x.q, x.v, a_r, w, f)
     tau, a = _actuate(net, t, x.q, x.v, tau, a)
-    return State(x.v, a, zeta_dot, agent_rate(net, t, x, gate)), tau
+    return State(x.v, a, zeta_dot, xi_dot), tau
 
 
 def storage_parts(net, t, x, gate=None):
