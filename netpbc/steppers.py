@@ -255,13 +255,16 @@ class FixedStep(Stepper):
             x_new, status, tfail = guard(tj, dt, x, x_new, status, tfail)
             return (x_new, aux, status, tfail, j + 1), None
 
-        # the first step is peeled off the loop: it also gives tau(t, x) at the block's start
-        x1, tau, aux = self.step_aux(net, aux, t, x, dt)
-        x1, status, tfail = guard(t, dt, x, x1, status, tfail)
         if block == 1:  # the sweep's per-step blocks: no inner loop
+            x1, tau, aux = self.step_aux(net, aux, t, x, dt)
+            x1, status, tfail = guard(t, dt, x, x1, status, tfail)
             return x1, tau, aux, status, tfail
-        carry = (x1, aux, status, tfail, jnp.ones((), jnp.int32))
-        (x, aux, status, tfail, _), _ = jax.lax.scan(one, carry, None, length=block - 1)
+        # tau(t, x) at the block's start from a step whose new state is discarded: XLA's dead-code
+        # elimination keeps only what tau needs (the law's first evaluation), so the step itself
+        # (RK4's other stages, MJX's mjx.step) is compiled once, in the loop, not twice
+        _, tau, _ = self.step_aux(net, aux, t, x, dt)
+        carry = (x, aux, status, tfail, jnp.zeros((), jnp.int32))
+        (x, aux, status, tfail, _), _ = jax.lax.scan(one, carry, None, length=block)
         return x, tau, aux, status, tfail
 
 
