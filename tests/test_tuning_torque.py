@@ -186,3 +186,19 @@ def test_cli_torque_limit_reaches_tune(monkeypatch, tmp_path):
     with pytest.raises(Stop):
         paper_tuning_line(SC, out=tmp_path, quiet=True, torque_limit=90.0)
     assert seen["torque_limit"] == 90.0 and seen["torque_ratio"] is None
+
+
+def test_tune_compiles_one_gradient_program_for_a_new_problem():
+    """The effort normaliser's reference rollout and the optimiser's steps share one compiled
+    ``value_and_grad`` program (an omitted keyword used to be a second jit cache entry: the whole
+    rollout's gradient compiled twice, about 35 s each on a ring of 7-joint arms). A shape no
+    other test uses, inertia-scaled damping (its gain a pytree of its own)."""
+    arm = npc.models.TwoLinkArm(m1=np.array([1.0, 1.2, 0.9]))
+    net = npc.Network(npc.Graph.ring(3), arm, npc.controllers.SlotineLiSync(Pi=2.0, Delta=1.0, K=npc.gains.InertiaScaled(6.0)),
+                      npc.reference.Sinusoid(0.4, 1.0))
+    q0 = np.random.default_rng(3).uniform(-0.3, 0.3, (3, 3, 2))
+    n = tuning.trace_count()
+    res = tune(net, q0, np.zeros_like(q0), t_final=0.037, dt=1e-3, steps=3, progress=False,
+               rollout=tuning.Rollout(refine=False))
+    assert res.num_steps == 3 and np.isfinite(res.final_cost)
+    assert tuning.trace_count() == n + 1

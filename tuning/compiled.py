@@ -191,7 +191,8 @@ def reference_tau0(net, params, q0, v0, zeta0, dt, num_steps: int, save_every: i
     def ref_effort():
         return _value_and_grad(ref_gains, ref, q0, v0, zeta0, jnp.asarray(dt, dtype), jnp.asarray(1.0, dtype),
                                jnp.asarray(0.0, dtype), num_steps=num_steps, save_every=save_every,
-                               objective=objective, forward=forward)[2][0]
+                               objective=objective, forward=forward, torque=None)[2][0]  # tune's exact call
+                               # signature (an omitted keyword is another jit cache entry: a second compile)
 
     return float(_effort_scale(ref, q0, v0, zeta0, dt, num_steps, save_every, evaluate=ref_effort))
 
@@ -233,7 +234,7 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
     if tau0 is None:
         tau0 = reference_tau0(net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, rob["forward"])
     J, g, _ = _value_and_grad(gains, net, q0, v0, zeta0, dt_arr, jnp.asarray(tau0, dtype), jnp.asarray(w, dtype),
-                              num_steps=num_steps, save_every=save_every, objective=objective, **rob)
+                              num_steps=num_steps, save_every=save_every, objective=objective, torque=None, **rob)
     return float(J), {k: np.asarray(g[k]) * np.asarray(gains[k]) for k in params}
 
 
