@@ -306,9 +306,10 @@ def test_network_mixing_robot_models_uses_each_agents_dynamics():
 @pytest.mark.slow
 def test_arms_differing_only_by_welded_bodies_stack_with_each_agents_dynamics():
     """Issue 25 item 6: an arm and the same hinge chain with a pedestal welded to the world, a
-    bracket and a flange-and-camera (welded) stack into one network; each agent's M, C w, g,
-    forward dynamics equal MuJoCo's C API on its own (unmerged) MJCF; merging alone changes no
-    number of the welded arm, and arms whose joints differ are still refused."""
+    bracket and a flange-and-camera (welded) stack into one network; each agent's inverse and
+    forward dynamics (the welded arm's after merging) equal MuJoCo's C API on its own unmerged
+    MJCF, as does the merged regressor; plant="mjx" steps each kind with its own MJCF; arms whose
+    joints differ are still refused."""
     xmls = [chain7(1.0), chain7(1.3, welded=True), chain7(1.0)]  # agents 0 and 2: one kind
     welded = npc.models.from_mjcf(xmls[1])
     assert len(welded.body_names) == 11
@@ -318,17 +319,9 @@ def test_arms_differing_only_by_welded_bodies_stack_with_each_agents_dynamics():
     np.testing.assert_allclose(float(merged.body_mass.sum()), float(welded.body_mass.sum()) - 20.0, rtol=1e-14)
     rng = np.random.default_rng(11)
     Q, V, A, W = (rng.uniform(-1, 1, (5, 7)) for _ in range(4))
-    mj = mujoco.MjModel.from_xml_string(xmls[1])
-    ref = mujoco_terms(mj, Q, V, A, W)
-    terms = jax.jit(jax.vmap(lambda m, q, v, a, w: (m.mass(q), m.coriolis_times(q, v, w), m.gravity(q),
-                                                    m.forward_dynamics(q, v, a)), in_axes=(None, 0, 0, 0, 0)))
-    for model in (welded, merged):
-        M, Cw, g, FD = (np.asarray(x) for x in terms(model, *(jnp.asarray(x) for x in (Q, V, A, W))))
-        np.testing.assert_allclose(M, ref["M"], atol=ATOL)
-        np.testing.assert_allclose(Cw, ref["Cw"], atol=ATOL)
-        np.testing.assert_allclose(g, ref["g"], atol=ATOL)
-        np.testing.assert_allclose(FD, ref["FD"], atol=1e-10)
-    # the regressor of the merged bodies still reproduces the inverse dynamics
+    ref = mujoco_terms(mujoco.MjModel.from_xml_string(xmls[1]), Q, V, A, W)
+    # the merged model's M, C w, g and forward dynamics: agent 1 of the stacked ring below; its
+    # regressor (merged bodies) still reproduces the unmerged MJCF's inverse dynamics
     th = merged.inertial_parameters()
     Y = jax.vmap(merged.regressor)(*(jnp.asarray(x) for x in (Q, V, A, W)))
     np.testing.assert_allclose(np.einsum("bij,j->bi", np.asarray(Y), np.asarray(th)),
