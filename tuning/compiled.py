@@ -102,9 +102,20 @@ def _design_costs(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps,
     return jax.vmap(lambda g: J(g)[0])(gains)
 
 
-@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward"))
 def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
                     draws=None, apply_draw=None, k_risk=None, forward=False, torque=None):
+    """:func:`_value_and_grad_jit` called with every argument by keyword, so that callers who omit a
+    default (``torque=None``, ``draws=None``) share its one compiled program (jit keys its cache on
+    the keywords given: an omitted one used to compile the whole gradient rollout a second time)."""
+    return _value_and_grad_jit(gains=gains, net=net, q0=q0, v0=v0, zeta0=zeta0, dt=dt, tau0=tau0,
+                               effort_weight=effort_weight, num_steps=num_steps, save_every=save_every,
+                               objective=objective, draws=draws, apply_draw=apply_draw, k_risk=k_risk,
+                               forward=bool(forward), torque=torque)
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward"))
+def _value_and_grad_jit(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
+                        draws=None, apply_draw=None, k_risk=None, forward=False, torque=None):
     """``(J, dJ/dgains, (effort, S0, status, J_d, (peak, ms)))`` for gains ``{name: array}``; everything but sizes traced.
 
     ``forward``: the gradient by forward mode (``jax.jacfwd``: every scalar gain's tangent in one
@@ -191,8 +202,7 @@ def reference_tau0(net, params, q0, v0, zeta0, dt, num_steps: int, save_every: i
     def ref_effort():
         return _value_and_grad(ref_gains, ref, q0, v0, zeta0, jnp.asarray(dt, dtype), jnp.asarray(1.0, dtype),
                                jnp.asarray(0.0, dtype), num_steps=num_steps, save_every=save_every,
-                               objective=objective, forward=forward, torque=None)[2][0]  # tune's exact call
-                               # signature (an omitted keyword is another jit cache entry: a second compile)
+                               objective=objective, forward=forward)[2][0]
 
     return float(_effort_scale(ref, q0, v0, zeta0, dt, num_steps, save_every, evaluate=ref_effort))
 
@@ -234,7 +244,7 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
     if tau0 is None:
         tau0 = reference_tau0(net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, rob["forward"])
     J, g, _ = _value_and_grad(gains, net, q0, v0, zeta0, dt_arr, jnp.asarray(tau0, dtype), jnp.asarray(w, dtype),
-                              num_steps=num_steps, save_every=save_every, objective=objective, torque=None, **rob)
+                              num_steps=num_steps, save_every=save_every, objective=objective, **rob)
     return float(J), {k: np.asarray(g[k]) * np.asarray(gains[k]) for k in params}
 
 

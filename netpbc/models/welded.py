@@ -28,7 +28,7 @@ from .rigid_body import RigidBodyTree
 
 def has_welded_bodies(tree: RigidBodyTree) -> bool:
     """Whether some link carries several bodies or some body is welded to the world (static)."""
-    links = [l for l in tree.body_link]
+    links = list(tree.body_link)
     return any(l < 0 for l in links) or len(set(links)) != len(links)
 
 
