@@ -91,6 +91,17 @@ def _iiwa():
     return npc.models.from_mjcf(rigid_body.iiwa14(), warn_constraints=False)
 
 
+def test_the_example_iiwa14_file_is_the_benchmarks_arm():
+    """examples/iiwa14_like.xml (what the notebooks load) is benchmarks/rigid_body.py's iiwa14():
+    every leaf of the two models (body masses, inertias, frames, joint axes) is equal."""
+    example = npc.models.from_mjcf(Path(__file__).resolve().parent.parent / "examples" / "iiwa14_like.xml",
+                                   warn_constraints=False)
+    leaves = [jax.tree.leaves(m) for m in (example, _iiwa())]
+    assert len(leaves[0]) == len(leaves[1]) and example.dim == 7
+    for a, b in zip(*leaves):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 @pytest.mark.slow
 def test_check_dt_accepts_1e3_at_k12_on_a_ring_of_7_joint_arms_where_K12_is_refused():
     """A ring of six iiwa14-like arms: InertiaScaled(12) has fastest rate 12 at the equilibrium
@@ -151,6 +162,33 @@ def test_tuning_gradient_in_k_matches_central_differences_and_tune_moves_k():
     res = tuning.tune(base, q0, v0, steps=2, progress=False, **{k: v for k, v in kw.items() if k != "tau0"})
     assert np.all(np.isfinite(np.asarray(res.gains["K"])))
     assert getattr(res.network.controller.K, "inertia_scaled", False)
+
+
+@pytest.mark.slow
+def test_tuning_gradient_on_a_ring_of_iiwa14_like_arms_matches_central_differences():
+    """Issue 25 item 3 on a small ring: three iiwa14-like arms (7 joints, the Menagerie inertials, the
+    recursive kernel) under Cor. 1 with ``K = InertiaScaled(12)`` at dt = 1e-3, the benchmark's
+    problem (benchmarks/tuning_arms.py) on a 20-step horizon. ``tuning.cost_and_grad`` (what ``tune``
+    steps with: forward mode for three scalar gains) w.r.t. every log-gain against central
+    differences of the same compiled cost (h = 1e-4: truncation ~1e-8 relative)."""
+    import tuning
+
+    net = npc.Network(npc.Graph.ring(3), _iiwa(),
+                      npc.controllers.SlotineLiSync(Pi=2.0, Delta=1.0, K=InertiaScaled(12.0)),
+                      npc.reference.Sinusoid(0.5, 1.0))
+    rng = np.random.default_rng(0)
+    q0, v0 = rng.uniform(-0.3, 0.3, (1, 3, 7)), rng.uniform(-0.2, 0.2, (1, 3, 7))
+    kw = dict(t_final=0.02, dt=1e-3, effort_weight=0.05, tau0=10.0)
+    assert tuning.compiled.use_forward("auto", dict(net.controller.gains))
+    J, g = tuning.cost_and_grad(net, q0, v0, **kw)
+    assert set(g) == {"Pi", "K", "Delta"} and np.isfinite(J)
+    h = 1e-4
+    for k, gk in g.items():
+        up, dn = (tuning.cost_and_grad(net.replace(**{k: net.controller.gains[k] * np.exp(s * h)}), q0, v0, **kw)[0]
+                  for s in (1, -1))
+        assert float(gk) == pytest.approx((up - dn) / (2 * h), rel=1e-6), k
+        assert abs(float(gk)) > 1e-3 * J, k  # every gain acts on this horizon
+    assert getattr(net.replace(K=13.0).controller.K, "inertia_scaled", False)  # a perturbed k keeps the form
 
 
 def test_bad_k_is_refused_with_a_clear_message():
