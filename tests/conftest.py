@@ -7,9 +7,12 @@ pytest-xdist worker: JAX writes an entry without a lock, and a worker must never
 half-written file; ``main`` without xdist), or under ``$NETPBC_CACHE_DIR`` when set.
 ``NETPBC_COMPILATION_CACHE=0`` (or the older ``NETPBC_TEST_NO_JAX_CACHE=1``) turns it off.
 
-``NETPBC_TEST_FAST_COMPILE=1`` compiles with LLVM's optimisations off (``FAST_COMPILE`` appended to
-``XLA_FLAGS``, inherited by the notebook kernels and the command-line subprocesses): about 28 % less
-CPU time on the compile-bound gradient tests, slower compiled code on the long rollouts.
+The suite compiles with LLVM's optimisations off (``FAST_COMPILE`` appended to ``XLA_FLAGS``,
+inherited by the command-line subprocesses; ``NETPBC_TEST_FAST_COMPILE=0`` turns it off): most tests
+are compile-bound (10-30 % less CPU time on the gradient and MJCF tests; the full suite 19.5 -> 18.0
+min on 2 cores, side by side on one machine), and what they check does not depend on it (XLA
+keeps IEEE semantics at every optimisation level). The notebook kernels run without it
+(tests/test_notebooks.py): their long rollouts ran 30-50 % slower with it.
 
 A worker compiles thousands of programs (every jitted rollout, every eager operation on a new shape),
 and XLA keeps each one's machine code in memory maps of its own (about three per program) for as long
@@ -29,7 +32,7 @@ from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-if os.environ.get("NETPBC_TEST_FAST_COMPILE", "") in ("1", "true", "yes") and \
+if os.environ.get("NETPBC_TEST_FAST_COMPILE", "1").strip().lower() not in ("0", "false", "no", "off") and \
         "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 

@@ -6,10 +6,12 @@ runs the full ones). They share this worker's compilation cache (tests/conftest.
 """
 
 import json
+import os
 from pathlib import Path
 
 import jax
 import pytest
+from conftest import FAST_COMPILE
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
 
@@ -27,6 +29,10 @@ def test_runs_top_to_bottom(path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel uses its inline backend, as in Jupyter
     monkeypatch.setenv("NETPBC_NOTEBOOK_FAST", "1")
+    # the kernel compiles with XLA's optimisations on (conftest.py's FAST_COMPILE off): a notebook's long
+    # rollouts ran 30-50 % slower with them off, more than their compiles saved
+    flags = os.environ.get("XLA_FLAGS", "").replace(FAST_COMPILE, "").strip()
+    monkeypatch.setenv("XLA_FLAGS", flags) if flags else monkeypatch.delenv("XLA_FLAGS", raising=False)
     if jax.config.jax_compilation_cache_dir:  # the worker's own cache: a kernel runs while its worker waits
         monkeypatch.setenv("NETPBC_CACHE_DIR", jax.config.jax_compilation_cache_dir)
     else:  # the suite's cache is off: so is the notebook's (never the user's ~/.cache from a test)
