@@ -394,6 +394,9 @@ def diffrax_method(case: Case, solver_name: str, mode: str):
 
 
 # ---------------------------------------------------------------------- netpbc
+_STEPPERS = {"tsit5": "Tsit5", "dopri5": "Dopri5", "dopri8": "Dopri8"}  # method name -> netpbc.steppers / diffrax class
+
+
 def netpbc_method(case: Case, method: str, feats: dict, workers=None):
     import numpy as np
 
@@ -406,8 +409,9 @@ def netpbc_method(case: Case, method: str, feats: dict, workers=None):
             dt, se, extra = setting, int(round(H / setting)), {}
         elif method == "exact":
             dt, se, extra = H, 1, {}
-        else:
-            dt, se, extra = H, 1, dict(rtol=setting, atol=setting)
+        else:  # an adaptive pair at this tolerance: its stepper object (the name alone means rtol = atol = 1e-10)
+            return npc.simulate(case.net, case.q0, case.v0, case.t_final, H, zeta0=case.zeta0, save_every=1,
+                                method=getattr(npc.steppers, _STEPPERS[method])(rtol=setting, atol=setting), **kw)
         return npc.simulate(case.net, case.q0, case.v0, case.t_final, dt, zeta0=case.zeta0, save_every=se,
                             method=method, **extra, **kw)
 
@@ -777,7 +781,6 @@ def profile_arms(case: Case, results, log, B: int = 1000) -> dict:
         import diffrax
 
         from netpbc.simulation import prepare_state
-        from netpbc.steppers import diffrax_solver
 
         x0, _ = prepare_state(net, case.q0[:B], case.v0[:B], None)
         for r in results:
@@ -785,7 +788,7 @@ def profile_arms(case: Case, results, log, B: int = 1000) -> dict:
                 meth = r["label"].split('"')[1]
                 tol = r["setting_value"]
                 term = diffrax.ODETerm(lambda t, y, a: net.vector_field(t, y)[0])
-                sol = diffrax.diffeqsolve(term, diffrax_solver(meth), 0.0, H * (case.T - 1), H, x0,
+                sol = diffrax.diffeqsolve(term, getattr(diffrax, _STEPPERS[meth])(), 0.0, H * (case.T - 1), H, x0,
                                           stepsize_controller=diffrax.PIDController(rtol=tol, atol=tol),
                                           max_steps=100000, throw=False)
                 r["steps"] = int(np.asarray(sol.stats["num_steps"]))
@@ -992,7 +995,9 @@ def markdown(crs, feats, args, seconds):
             if "vs_scipy" in s:
                 parts.append(f"{s['vs_scipy']:,.0f}x the best scipy loop (target >= 200x: {bench.verdict(s['vs_scipy'] >= 200)})")
             if "vs_diffrax" in s:
-                parts.append(f"{s['vs_diffrax']:.2f}x the best diffrax variant (target >= 1.5x: {bench.verdict(s['vs_diffrax'] >= 1.5)})")
+                goal = 2.0 if cr["case"] == "arms" else 1.5  # issue 25 item 7 raised the arms' target to 2x
+                parts.append(f"{s['vs_diffrax']:.2f}x the best diffrax variant (target >= {goal:g}x: "
+                             f"{bench.verdict(s['vs_diffrax'] >= goal)})")
             lines += ["; ".join(parts) + ".", ""]
     return "\n".join(lines)
 
