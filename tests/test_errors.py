@@ -209,8 +209,8 @@ class PendulumNp:
         return self.m * self.g * self.l * np.sin(q)
 
 
-@pytest.mark.parametrize("law", list(SINGLE))
-def test_single_agent_no_edges_tracks(law):
+@pytest.mark.parametrize("law", [pytest.param(k, marks=pytest.mark.slow) if SINGLE[k][1] == "arm" else k for k in SINGLE])
+def test_single_agent_no_edges_tracks(law):  # the arm (about 5 s of compile) is marked slow
     """One node and no edges is a valid network for Prop. 1 and both sync laws (Theorems 1 and 2):
     the agent tracks a sinusoid (error / 1000 in 4 s) and the rollout matches the numpy reference
     (DOP853)."""

@@ -374,6 +374,7 @@ def test_warmup_on_a_shorter_horizon_then_the_full_one_and_resume(tmp_path):
         assert np.array_equal(back.warmup.gains[k], warm.gains[k])
 
 
+@pytest.mark.slow
 def test_bounds_respected_and_nonfinite_steps_rejected_halved_recorded_and_stopped():
     net = SC.network("artificial_spring")
     opt = optax.chain(optax.scale_by_sign(), optax.scale(-0.5))  # big steps

@@ -188,6 +188,7 @@ def test_cli_torque_limit_reaches_tune(monkeypatch, tmp_path):
     assert seen["torque_limit"] == 90.0 and seen["torque_ratio"] is None
 
 
+@pytest.mark.slow
 def test_tune_compiles_one_gradient_program_for_a_new_problem():
     """The effort normaliser's reference rollout and the optimiser's steps share one compiled
     ``value_and_grad`` program (an omitted keyword used to be a second jit cache entry: the whole
