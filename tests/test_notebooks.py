@@ -32,7 +32,10 @@ def test_runs_top_to_bottom(path, monkeypatch):
     # the kernel compiles with XLA's optimisations on (conftest.py's FAST_COMPILE off): a notebook's long
     # rollouts ran 30-50 % slower with them off, more than their compiles saved
     flags = os.environ.get("XLA_FLAGS", "").replace(FAST_COMPILE, "").strip()
-    monkeypatch.setenv("XLA_FLAGS", flags) if flags else monkeypatch.delenv("XLA_FLAGS", raising=False)
+    if flags:
+        monkeypatch.setenv("XLA_FLAGS", flags)
+    else:
+        monkeypatch.delenv("XLA_FLAGS", raising=False)
     if jax.config.jax_compilation_cache_dir:  # the worker's own cache: a kernel runs while its worker waits
         monkeypatch.setenv("NETPBC_CACHE_DIR", jax.config.jax_compilation_cache_dir)
     else:  # the suite's cache is off: so is the notebook's (never the user's ~/.cache from a test)
