@@ -9,10 +9,11 @@ half-written file; ``main`` without xdist), or under ``$NETPBC_CACHE_DIR`` when 
 
 The suite compiles with LLVM's optimisations off (``FAST_COMPILE`` appended to ``XLA_FLAGS``,
 inherited by the command-line subprocesses; ``NETPBC_TEST_FAST_COMPILE=0`` turns it off): most tests
-are compile-bound (10-30 % less CPU time on the gradient and MJCF tests; the full suite 19.5 -> 18.0
-min on 2 cores, side by side on one machine), and what they check does not depend on it (XLA
-keeps IEEE semantics at every optimisation level). The notebook kernels run without it
-(tests/test_notebooks.py): their long rollouts ran 30-50 % slower with it.
+are compile-bound (10-30 % less CPU time on the gradient and MJCF tests; the full suite 17.5-18.0 min
+on a clean clone with it against 19.6 without, 2 cores), and what they check does not depend on it
+(XLA keeps IEEE semantics at every optimisation level). The notebook kernels run as a user's would,
+with the optimisations on (tests/test_notebooks.py): with the flags their compile-bound cells ran
+faster and their long rollouts slower, about even in all (notebook 06: 154 s against 157 s).
 
 A worker compiles thousands of programs (every jitted rollout, every eager operation on a new shape),
 and XLA keeps each one's machine code in memory maps of its own (about three per program) for as long

@@ -29,8 +29,8 @@ def test_runs_top_to_bottom(path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel uses its inline backend, as in Jupyter
     monkeypatch.setenv("NETPBC_NOTEBOOK_FAST", "1")
-    # the kernel compiles with XLA's optimisations on (conftest.py's FAST_COMPILE off): a notebook's long
-    # rollouts ran 30-50 % slower with them off, more than their compiles saved
+    # the kernel runs as a user's would, XLA's optimisations on (conftest.py's FAST_COMPILE off): with the
+    # flags a notebook's compiles were faster and its long rollouts slower, about even in all
     flags = os.environ.get("XLA_FLAGS", "").replace(FAST_COMPILE, "").strip()
     if flags:
         monkeypatch.setenv("XLA_FLAGS", flags)
