@@ -406,14 +406,13 @@ def netpbc_method(case: Case, method: str, feats: dict, workers=None):
 
     def run(setting, idx=None):
         if method == "rk4":
-            dt, se, extra = setting, int(round(H / setting)), {}
+            dt, se, stepper = setting, int(round(H / setting)), method
         elif method == "exact":
-            dt, se, extra = H, 1, {}
+            dt, se, stepper = H, 1, method
         else:  # an adaptive pair at this tolerance: its stepper object (the name alone means rtol = atol = 1e-10)
-            return npc.simulate(case.net, case.q0, case.v0, case.t_final, H, zeta0=case.zeta0, save_every=1,
-                                method=getattr(npc.steppers, _STEPPERS[method])(rtol=setting, atol=setting), **kw)
+            dt, se, stepper = H, 1, getattr(npc.steppers, _STEPPERS[method])(rtol=setting, atol=setting)
         return npc.simulate(case.net, case.q0, case.v0, case.t_final, dt, zeta0=case.zeta0, save_every=se,
-                            method=method, **extra, **kw)
+                            method=stepper, **kw)
 
     def to_np(traj):
         t = np.asarray(traj.t)
