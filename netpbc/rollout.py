@@ -101,8 +101,8 @@ def _observe_solved(stepper, net, x0, t0, dt, num_blocks, block, observe, acc0, 
     return out + (None,) if with_aux else out
 
 
-def _save(net: Network, acc, k, t, x, tau, status):
-    return acc, (x, tau, net.storage(t, x), status)
+def _save(acc, k, t, x, tau, status):
+    return acc, (x, tau, status)
 
 
 def pad_batch(a: jax.Array, pad: int) -> jax.Array:
@@ -149,14 +149,19 @@ def trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int
 
 
 def _trajectory(stepper: Stepper, net: Network, x0: State, t0, dt, num_steps: int, save_every: int):
-    xT, tT, status, tfail, _, (xs, taus, Ss, sts), auxT = drive(
-        stepper, net, x0, t0, dt, num_steps // save_every, save_every, partial(_save, net), with_aux=True)
+    num_blocks = num_steps // save_every
+    xT, tT, status, tfail, _, (xs, taus, sts), auxT = drive(
+        stepper, net, x0, t0, dt, num_blocks, save_every, _save, with_aux=True)
     tauT = stepper.final_torque(net, auxT, tT, xT, dt)
     monitors = None if auxT is None else stepper.monitors(auxT)
-    ST = net.storage(tT, xT)
     cat = lambda a, b: jnp.concatenate([a, b[None]], axis=0)  # noqa: E731
     xs = jax.tree_util.tree_map(cat, xs, xT)
-    taus, Ss, sts = cat(taus, tauT), cat(Ss, ST), cat(sts, status)
+    taus, sts = cat(taus, tauT), cat(sts, status)
+    # the storage at every saved point after the rollout, one point at a time (lax.map): one
+    # copy of it in the program (not one in the loop and one for the last point); the times
+    # are the driver's, t0 + k dt with the step index k
+    ks = jnp.arange(num_blocks + 1, dtype=jnp.int32) * save_every
+    Ss = jax.lax.map(lambda a: net.storage(*a), (t0 + ks.astype(dt.dtype) * dt, xs))
     # NaN after a failure: the frozen state is not a solution
     failed = sts != 0  # (T, B): status as it was when the point was saved
     nanify = lambda a: jnp.where(failed.reshape(failed.shape[:1] + (1,) * (a.ndim - 2) + failed.shape[1:]), jnp.nan, a)  # noqa: E731

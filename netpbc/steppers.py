@@ -41,43 +41,14 @@ import jax
 import jax.numpy as jnp
 
 from .reference import Constant
+# the one RK4 tableau (unrolled, or its stages as one loop for large fields), re-exported here
+from .rk4 import STAGE_LOOP_EQNS, field_size, rk4_increment, rk4_step, rk4_tableau, zeros_like  # noqa: F401
 from .state import State
 
 DIVERGENCE_BOUND = 1e10
 
 
 # ---------------------------------------------------------------------- shared pieces
-def _axpy(a, x: State, y: State) -> State:
-    """``y + a x`` over the state pytree."""
-    return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
-
-
-def rk4_tableau(f, x: State, dt) -> tuple[State, jax.Array]:
-    """The classical Runge-Kutta increment ``dt/6 (k1 + 2 k2 + 2 k3 + k4)`` and the torque of stage 1.
-
-    ``f(c, y) -> (dy/dt, tau)`` is the field at the stage time ``t + c dt`` (``c`` a Python float:
-    0, 1/2, 1/2, 1); every fixed-step stepper (:class:`RK4`, :class:`netpbc.effects.EffectRK4`,
-    the transition matrix of :mod:`netpbc.linear`) uses this one tableau.
-    """
-    k1, tau = f(0.0, x)
-    k2, _ = f(0.5, _axpy(0.5 * dt, k1, x))
-    k3, _ = f(0.5, _axpy(0.5 * dt, k2, x))
-    k4, _ = f(1.0, _axpy(dt, k3, x))
-    incr = jax.tree_util.tree_map(lambda a, b, c, d: (dt / 6.0) * (a + 2 * b + 2 * c + d), k1, k2, k3, k4)
-    return incr, tau
-
-
-def rk4_increment(net, t, x: State, dt) -> tuple[State, jax.Array]:
-    """:func:`rk4_tableau` of the network's closed loop from ``(t, x)``: ``(increment, tau(t, x))``."""
-    return rk4_tableau(lambda c, y: net.vector_field(t if c == 0.0 else t + c * dt, y), x, dt)
-
-
-def rk4_step(net, t, x: State, dt) -> tuple[State, jax.Array]:
-    """One classical Runge-Kutta step of the closed loop; returns ``(x(t+dt), tau(t, x))``."""
-    incr, tau = rk4_increment(net, t, x, dt)
-    return jax.tree_util.tree_map(jnp.add, x, incr), tau
-
-
 def sample_max(x) -> jax.Array:
     """``max |state|`` per sample (last axis), ``(B,)``; NaN if any entry is NaN."""
     maxes = [jnp.max(jnp.abs(leaf.reshape(-1, leaf.shape[-1])), axis=0) for leaf in jax.tree_util.tree_leaves(x)
@@ -247,35 +218,42 @@ class FixedStep(Stepper):
         # are recomputed (memory O(T + block), about 3 forward passes plus one backward)
         # The step index rides in the carry, not as the scan's xs: a slice of an index array
         # would be fused into (and recomputed by) every elementwise kernel that uses t_j.
+        # tau(t, x) at the block's start is the first step's, kept in the carry: the step (the
+        # field, MJX's mjx.step) is traced and compiled once, in the loop
         @jax.checkpoint
         def one(carry, _):
-            x, aux, status, tfail, j = carry
+            x, aux, status, tfail, j, tau0 = carry
             tj = t + j.astype(dt.dtype) * dt
-            x_new, _, aux = self.step_aux(net, aux, tj, x, dt)
+            x_new, tau, aux = self.step_aux(net, aux, tj, x, dt)
             x_new, status, tfail = guard(tj, dt, x, x_new, status, tfail)
-            return (x_new, aux, status, tfail, j + 1), None
+            tau0 = None if tau is None else jnp.where(j == 0, tau, tau0)
+            return (x_new, aux, status, tfail, j + 1, tau0), None
 
         if block == 1:  # the sweep's per-step blocks: no inner loop
             x1, tau, aux = self.step_aux(net, aux, t, x, dt)
             x1, status, tfail = guard(t, dt, x, x1, status, tfail)
             return x1, tau, aux, status, tfail
-        # tau(t, x) at the block's start from a step whose new state is discarded: XLA's dead-code
-        # elimination keeps only what tau needs (the law's first evaluation), so the step itself
-        # (RK4's other stages, MJX's mjx.step) is compiled once, in the loop, not twice
-        _, tau, _ = self.step_aux(net, aux, t, x, dt)
-        carry = (x, aux, status, tfail, jnp.zeros((), jnp.int32))
-        (x, aux, status, tfail, _), _ = jax.lax.scan(one, carry, None, length=block)
+        tau0 = zeros_like(jax.eval_shape(lambda: self.step_aux(net, aux, t, x, dt)[1]))
+        carry = (x, aux, status, tfail, jnp.zeros((), jnp.int32), tau0)
+        (x, aux, status, tfail, _, tau), _ = jax.lax.scan(one, carry, None, length=block)
         return x, tau, aux, status, tfail
 
 
 class RK4(FixedStep):
-    """Classical fourth-order Runge-Kutta on the model's ODE, step ``dt``; ``tau`` from stage 1."""
+    """Classical fourth-order Runge-Kutta on the model's ODE, step ``dt``; ``tau`` from stage 1.
+
+    ``stage_loop`` (static): the four stages as one loop (the field compiled once a step, not
+    four times: :func:`rk4_tableau`), True or False; None (the default) chooses it for a field of
+    more than :data:`STAGE_LOOP_EQNS` equations (MJCF arms), so light models keep the unrolled
+    stages XLA fuses across. The same numbers either way.
+    """
 
     rk4_region: ClassVar[bool] = True
     hosts_carried_effects: ClassVar[bool] = True
+    stage_loop: bool | None = eqx.field(static=True, default=None)
 
     def step(self, net, aux, t, x, dt):
-        return rk4_step(net, t, x, dt)
+        return rk4_step(net, t, x, dt, self.stage_loop)
 
 
 class Plant(FixedStep):

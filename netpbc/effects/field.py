@@ -208,7 +208,19 @@ def law_output(net, t, x, views=None, gate=None, asked: bool = False, terms=None
 
 def vector_field(net, t, x, views=None, held=None, gate=None):
     """``(dx/dt, tau)`` of a network with effects; ``held = (tau, dzeta/dt)`` under sampled data,
-    ``gate (E,)`` the edge weights held over the step (Switching)."""
+    ``gate (E,)`` the edge weights held over the step (Switching).
+
+    One jitted function of its arguments (``t`` as an array, so a Python float is traced, not
+    a new program): a rollout calls it four times a RK4 step, twice a block (the block's first
+    torque), in the certificate and in the step-size check, and every call with the same shapes
+    and static structure reuses one trace (a 7-joint arm ring's field costs 0.2-0.3 s to trace)
+    instead of tracing it again. XLA inlines the call: the compiled program is the same.
+    """
+    return _vector_field(net, jnp.asarray(t), x, views, held, gate)
+
+
+@eqx.filter_jit
+def _vector_field(net, t, x, views, held, gate):
     net = bind(net, x)
     if held is not None:
         if x.xi is not None:

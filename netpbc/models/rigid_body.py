@@ -83,24 +83,30 @@ from .base import solve_spd
 # (..., 3) vectors and (..., 3, 3) matrices; leading axes broadcast.
 
 
+def _ix(x, k, axis: int = -1, keep: bool = False):
+    """``x[..., k]`` along ``axis`` (negative: from the end) by one slice: the same program as basic
+    indexing, cheaper to trace (these helpers are traced thousands of times per rollout)."""
+    return jax.lax.index_in_dim(x, k, axis=axis % x.ndim, keepdims=keep)
+
+
 def _cross(a, b):
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    a0, a1, a2 = (_ix(a, k) for k in range(3))
+    b0, b1, b2 = (_ix(b, k) for k in range(3))
     return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
 def _mv(R, x):
     """``R x``."""
-    return R[..., :, 0] * x[..., None, 0] + R[..., :, 1] * x[..., None, 1] + R[..., :, 2] * x[..., None, 2]
+    return _ix(R, 0) * _ix(x, 0, keep=True) + _ix(R, 1) * _ix(x, 1, keep=True) + _ix(R, 2) * _ix(x, 2, keep=True)
 
 
 def _mm(A, B):
     """``A B``."""
-    return sum(A[..., :, k, None] * B[..., None, k, :] for k in range(3))
+    return sum(_ix(A, k, keep=True) * _ix(B, k, axis=-2, keep=True) for k in range(3))
 
 
 def _dot(a, b):
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+    return _ix(a, 0) * _ix(b, 0) + _ix(a, 1) * _ix(b, 1) + _ix(a, 2) * _ix(b, 2)
 
 
 def _outer(a, b):
@@ -108,8 +114,6 @@ def _outer(a, b):
 
 
 _EYE3 = np.eye(3)
-
-
 
 
 # ---------------------------------------------------------------------- the tree
