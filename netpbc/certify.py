@@ -243,14 +243,15 @@ def _scan(net: Network, t, q, v, zeta, tau, S, rtol: float, floor: float, xi=Non
     def at(k):
         x = State(q[k], v[k], None if zeta is None else zeta[k], None if xi is None else xi[k])
         dx, _ = net.vector_field(t[k], x)
-        dSdt = jax.jvp(lambda tt, xx: net.storage(tt, xx), (t[k], x), (jnp.ones_like(t[k]), dx))[1]
+        Sn, dSdt = jax.jvp(lambda tt, xx: net.storage(tt, xx), (t[k], x), (jnp.ones_like(t[k]), dx))
         lam = agent_map(net, lambda m, qq: cm.mass_lambda(m, qq, exact=True), x.q)  # (N, B)
-        return x, dSdt, net.storage_rate(t[k], x), net.storage(t[k], x), lam
+        return x, dSdt, net.storage_rate(t[k], x), Sn, lam
 
+    # the field, the storage and its JVP are traced and compiled once, in the scan's body: the
+    # network's storage at t_0 (Sn0, the mismatch's scale) is the body's at k = 0, carried out
     x0 = State(q[0], v[0], None if zeta is None else zeta[0], None if xi is None else xi[0])
-    Sn0 = net.storage(t[0], x0)  # (the field and its JVP are traced once, in the scan's body)
     c0 = (cm.accumulate_init(S[0]), cm.rate_fit_init(S[0]), fxc.monitor_init(net, t[0], x0, tau[0], S[0]),
-          jnp.full((q.shape[1], q.shape[-1]), -jnp.inf, q.dtype), jnp.zeros_like(Sn0), Sn0)
+          jnp.full((q.shape[1], q.shape[-1]), -jnp.inf, q.dtype), jnp.zeros_like(S[0]), jnp.zeros_like(S[0]))
 
     def step(c, k):
         acc, fit, mon, lmax, mism, Sn0 = c
@@ -259,6 +260,7 @@ def _scan(net: Network, t, q, v, zeta, tau, S, rtol: float, floor: float, xi=Non
         fit = cm.rate_fit_update(fit, e[k], S[k], floor)
         mon = fxc.monitor_update(mon, net, t[k], x, tau[k])
         lmax = jnp.maximum(lmax, jnp.where(jnp.isfinite(lam), lam, -jnp.inf))
+        Sn0 = jnp.where(k == 0, Sn, Sn0)
         return (acc, fit, mon, lmax, jnp.maximum(mism, jnp.abs(S[k] - Sn)), Sn0), None
 
     (acc, fit, mon, lmax, mism, Sn0), _ = jax.lax.scan(step, c0, jnp.arange(t.shape[0], dtype=jnp.int32))

@@ -54,6 +54,7 @@ def test_saved_torque_and_storage_are_the_laws_at_the_saved_states():
         np.testing.assert_allclose(np.asarray(r.storage)[:, k], S, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_stage_loop_gradient_equals_the_unrolled_gradient():
     """Reverse mode through the stage loop (inside the per-step remat) is the unrolled stages'."""
     net = _arm_ring(N=2)
