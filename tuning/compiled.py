@@ -7,6 +7,7 @@ objective and the risk level are static. :func:`trace_count` counts the compilat
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import Any, Callable
 
@@ -36,7 +37,7 @@ from .optim import irprop_minus, lbfgs
 from .options import GRAD_MODES, OPTIMIZERS, robust_args
 
 __all__ = ["FORWARD_MAX_PARAMS", "GRAD_MODES", "OPTIMIZERS", "cost_and_grad", "default_optimizer", "trace_count",
-           "use_forward"]
+           "tuning_threads", "use_forward"]
 
 _TRACES = {"value_and_grad": 0}
 
@@ -68,27 +69,31 @@ def use_forward(grad_mode: str, gains: dict) -> bool:
 
 
 def _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk,
-             torque=None):
+             torque=None, total=None, per_draw=False):
     """``J(gains) -> (cost, (effort, S0, status, J_d, (peak, ms)))``: what :func:`_value_and_grad` differentiates.
 
     ``torque``: None, or ``{"threshold": (N, n), "weight": scalar}``: the cost adds
-    ``weight * mean_b`` :func:`~tuning.objectives.torque_penalty` (``TorqueLimit(mode="penalty")``).
+    ``weight * sum_b`` :func:`~tuning.objectives.torque_penalty` (``TorqueLimit(mode="penalty")``).
     ``(peak, ms)``: :func:`~tuning.objectives.torque_stats` of the rollout (``(N, n)`` each; with draws,
     a leading draw axis).
+    ``total``: these samples are a share of a batch of ``total`` (the means divide by it, so the
+    shares' costs add up to the batch's: :func:`_value_and_grad`'s threads); ``per_draw``: with
+    draws, the cost is the per-draw costs ``J_d (D,)`` (the risk measure is taken after the shares
+    are added up).
     """
     def one(g, nw):
         obj, eff, S0, status, traj = rollout_terms(nw.replace(**g), q0, v0, zeta0, dt, num_steps, save_every, objective)
-        val = combine(obj, eff, tau0, effort_weight)
+        val = combine(obj, eff, tau0, effort_weight, total)
         if torque is not None:
             val = val + torque["weight"] * jnp.sum(torque_penalty(traj.tau, traj.t, torque["threshold"]))
-        return val, (eff, S0, status, torque_stats(traj.tau, traj.t))
+        return val, (eff, S0, status, torque_stats(traj.tau, traj.t, total))
 
     def J(g):
         if draws is None:
             val, (eff, S0, status, stats) = one(g, net)
             return val, (eff, S0, status, val[None], stats)
         Jd, (eff, S0, status, stats) = jax.vmap(lambda d: one(g, apply_draw(net, d)))(draws)
-        return _robust.risk_measure(Jd, k_risk), (eff, S0, status, Jd, stats)
+        return (Jd if per_draw else _robust.risk_measure(Jd, k_risk)), (eff, S0, status, Jd, stats)
 
     return J
 
@@ -103,19 +108,93 @@ def _design_costs(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps,
 
 
 def _value_and_grad(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
-                    draws=None, apply_draw=None, k_risk=None, forward=False, torque=None):
-    """:func:`_value_and_grad_jit` called with every argument by keyword, so that callers who omit a
+                    draws=None, apply_draw=None, k_risk=None, forward=False, torque=None, threads=1):
+    """``(J, dJ/dgains, (effort, S0, status, J_d, (peak, ms)))`` (:func:`_value_and_grad_jit`),
+    the batch ``q0 (B, N, n)`` split into ``threads`` equal shares (:func:`tuning_threads`), each
+    share one thread running the one compiled program, the shares' costs and gradients added up.
+
+    Every argument reaches :func:`_value_and_grad_jit` by keyword, so that callers who omit a
     default (``torque=None``, ``draws=None``) share its one compiled program (jit keys its cache on
-    the keywords given: an omitted one used to compile the whole gradient rollout a second time)."""
-    return _value_and_grad_jit(gains=gains, net=net, q0=q0, v0=v0, zeta0=zeta0, dt=dt, tau0=tau0,
-                               effort_weight=effort_weight, num_steps=num_steps, save_every=save_every,
-                               objective=objective, draws=draws, apply_draw=apply_draw, k_risk=k_risk,
-                               forward=bool(forward), torque=torque)
+    the keywords given: an omitted one used to compile the whole gradient rollout a second time).
+    """
+    kw = dict(gains=gains, net=net, dt=dt, tau0=tau0, effort_weight=effort_weight, num_steps=num_steps,
+              save_every=save_every, objective=objective, draws=draws, apply_draw=apply_draw, k_risk=k_risk,
+              forward=bool(forward), torque=torque)
+    B = int(np.shape(q0)[0])
+    if threads <= 1 or B % threads:
+        return _value_and_grad_jit(q0=q0, v0=v0, zeta0=zeta0, total=None, per_draw=False, **kw)
+    import concurrent.futures as cf
+
+    size = B // threads
+    per_draw = draws is not None
+    part = lambda a, i: None if a is None else a[i * size:(i + 1) * size]  # noqa: E731
+
+    def one(i):
+        return jax.block_until_ready(_value_and_grad_jit(q0=part(q0, i), v0=part(v0, i), zeta0=part(zeta0, i),
+                                                         total=B, per_draw=per_draw, **kw))
+
+    with cf.ThreadPoolExecutor(max_workers=threads, thread_name_prefix="tuning-share") as pool:
+        outs = list(pool.map(one, range(threads)))
+    return _join_shares(outs, per_draw, k_risk)
 
 
-@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward"))
+def _join_shares(outs, per_draw: bool, k_risk):
+    """The batch's ``(J, grad, aux)`` from its shares' (each computed with the batch's divisor):
+    costs, gradients and mean-square torques add up, peaks take the max, per-sample values join
+    along the sample axis. With draws the shares give per-draw costs ``J_d`` and their Jacobians
+    (forward mode); the risk measure and its gradient (the chain rule through
+    :func:`tuning.robust.risk_measure`) are taken on their sums."""
+    vals, grads, auxs = zip(*outs)
+    add = lambda *xs: functools.reduce(jnp.add, xs)  # noqa: E731
+    val = add(*vals)
+    grad = jax.tree_util.tree_map(add, *grads)
+    eff, S0, status = (jnp.concatenate([a[i] for a in auxs], axis=-1) for i in range(3))
+    peak = functools.reduce(jnp.maximum, [a[4][0] for a in auxs])
+    ms = add(*[a[4][1] for a in auxs])
+    if not per_draw:
+        return val, grad, (eff, S0, status, val[None], (peak, ms))
+    Jd = val
+    J, w = jax.value_and_grad(lambda j: _robust.risk_measure(j, k_risk))(Jd)  # w: dJ/dJ_d, (D,)
+    grad = jax.tree_util.tree_map(lambda g: jnp.tensordot(w, g, axes=1), grad)
+    return J, grad, (eff, S0, status, Jd, (peak, ms))
+
+
+def tuning_threads(net, q0, draws=None, forward: bool = True, threads: int | None = None) -> int:
+    """How many threads share a tuning batch ``q0 (B, N, n)`` (:func:`_value_and_grad`).
+
+    ``threads`` 1: one; ``n``: ``n`` when it divides ``B`` (equal shares: one compiled program
+    serves them all), else one. None (the default, :class:`tuning.Rollout`'s ``threads``): on a
+    single-device CPU backend, the most of :func:`netpbc.parallel.default_workers` that divides
+    ``B``, when each share pays for its thread: the agents' field is large (more than
+    :data:`netpbc.rk4.STAGE_LOOP_EQNS` equations: arms, whose every sample is milliseconds a step)
+    or the share holds :data:`netpbc.parallel.MIN_SHARE` samples. With draws only in forward mode
+    (the per-draw Jacobians are then free). The numbers are the one-thread call's to round-off.
+    """
+    B = int(np.shape(q0)[0])
+    if draws is not None and not forward:
+        return 1
+    if threads is not None:
+        return int(threads) if 1 <= int(threads) <= B and B % int(threads) == 0 else 1
+    if jax.default_backend() != "cpu" or jax.local_device_count() > 1:
+        return 1
+    from netpbc.parallel import MIN_SHARE, default_workers
+    from netpbc.rk4 import STAGE_LOOP_EQNS, field_size
+    from netpbc.simulation import prepare_state
+
+    k = max((d for d in range(1, min(default_workers(), B) + 1) if B % d == 0), default=1)
+    if k < 2:
+        return 1
+    if B // k >= MIN_SHARE:
+        return k
+    x, _ = prepare_state(net, np.asarray(q0)[:1], np.zeros_like(np.asarray(q0)[:1]), None)
+    return k if field_size(net, 0.0, x) > STAGE_LOOP_EQNS else 1
+
+
+@partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward", "total",
+                                   "per_draw"))
 def _value_and_grad_jit(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective,
-                        draws=None, apply_draw=None, k_risk=None, forward=False, torque=None):
+                        draws=None, apply_draw=None, k_risk=None, forward=False, torque=None, total=None,
+                        per_draw=False):
     """``(J, dJ/dgains, (effort, S0, status, J_d, (peak, ms)))`` for gains ``{name: array}``; everything but sizes traced.
 
     ``forward``: the gradient by forward mode (``jax.jacfwd``: every scalar gain's tangent in one
@@ -125,10 +204,12 @@ def _value_and_grad_jit(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_
     (:func:`tuning.robust.risk_measure`, the mean of the ``k_risk`` largest) of the per-draw costs
     ``J_d``, all draws vmapped in this one program; the aux values then carry the draw axis first.
     ``torque``: the torque-limit penalty's ``{"threshold", "weight"}`` (:func:`_cost_fn`) or None.
+    ``total``, ``per_draw`` (static): a share of a batch of ``total`` samples (:func:`_cost_fn`);
+    ``per_draw`` (forward mode only) returns ``J_d (D,)`` and its Jacobian ``(D, *gain shape)``.
     """
     _TRACES["value_and_grad"] += 1
     J = _cost_fn(net, q0, v0, zeta0, dt, tau0, effort_weight, num_steps, save_every, objective, draws, apply_draw, k_risk,
-                 torque)
+                 torque, total, per_draw)
     if forward:
         def J_and_aux(g):  # jacfwd's aux must also carry the value, which jacfwd does not return
             val, aux = J(g)
@@ -136,6 +217,8 @@ def _value_and_grad_jit(gains, net, q0, v0, zeta0, dt, tau0, effort_weight, num_
 
         grad, (val, aux) = jax.jacfwd(J_and_aux, has_aux=True)(gains)
         return val, grad, aux
+    if per_draw:
+        raise ValueError("per_draw needs forward mode (the per-draw Jacobians); tuning_threads gives 1 thread otherwise.")
     (val, aux), grad = jax.value_and_grad(J, has_aux=True)(gains)
     return val, grad, aux
 
@@ -192,9 +275,11 @@ def default_optimizer(learning_rate: float = 0.2, stochastic: bool = False, kind
     return _DEFAULT_OPTIMIZERS[key]
 
 
-def reference_tau0(net, params, q0, v0, zeta0, dt, num_steps: int, save_every: int, objective, forward: bool) -> float:
+def reference_tau0(net, params, q0, v0, zeta0, dt, num_steps: int, save_every: int, objective, forward: bool,
+                   threads: int = 1) -> float:
     """The default effort normaliser (:func:`tuning.effort_scale`) through the compiled rollout
-    (the reference gains' effort, one ``value_and_grad`` program of the problem's shape)."""
+    (the reference gains' effort, one ``value_and_grad`` program of the problem's shape, in the
+    tuning's ``threads`` shares: the program its steps run)."""
     dtype = q0.dtype
     ref = reference_network(net)
     ref_gains = {k: jnp.asarray(ref.controller.gains[k], dtype) for k in params}
@@ -202,7 +287,7 @@ def reference_tau0(net, params, q0, v0, zeta0, dt, num_steps: int, save_every: i
     def ref_effort():
         return _value_and_grad(ref_gains, ref, q0, v0, zeta0, jnp.asarray(dt, dtype), jnp.asarray(1.0, dtype),
                                jnp.asarray(0.0, dtype), num_steps=num_steps, save_every=save_every,
-                               objective=objective, forward=forward)[2][0]
+                               objective=objective, forward=forward, threads=threads)[2][0]
 
     return float(_effort_scale(ref, q0, v0, zeta0, dt, num_steps, save_every, evaluate=ref_effort))
 
@@ -223,7 +308,7 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
                   dt: float = 1e-3, objective: str | Callable = "storage", effort_weight: float = DEFAULT_EFFORT_WEIGHT, *,
                   tau0: Any = None, zeta0: Any = None, save_every: int = 1, draws: Any = None, risk: str = "mean",
                   alpha: float = 0.2, apply_draw: Callable | None = None,
-                  grad_mode: str = "auto") -> tuple[float, dict[str, np.ndarray]]:
+                  grad_mode: str = "auto", threads: int | None = None) -> tuple[float, dict[str, np.ndarray]]:
     """``(J, {gain: dJ/d log gain})``: :func:`tuning.cost` and its gradient w.r.t. the log-gains.
 
     The compiled ``jax.value_and_grad`` rollout that :func:`tune` steps with (gains traced: one
@@ -231,7 +316,8 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
     ``params`` (default all gains) selects the gradient's entries. With ``draws`` (model draws,
     :func:`tuning.sample_models`): the robust cost, ``risk`` of the per-draw costs
     (:mod:`tuning.robust`), as :func:`tune` minimises it. ``grad_mode``: ``"auto"``, ``"forward"``
-    or ``"reverse"`` (:func:`use_forward`).
+    or ``"reverse"`` (:func:`use_forward`). ``threads``: the batch in that many equal shares, one
+    thread each (None: every core when it pays, :func:`tuning_threads`; 1: one thread).
     """
     params, objective, w, num_steps, save_every = _check_problem(net, params, objective, effort_weight, t_final, dt,
                                                                  save_every)
@@ -240,9 +326,11 @@ def cost_and_grad(net: Network, q0: Any, v0: Any, params: tuple[str, ...] | None
     dtype = q0.dtype
     gains = {k: jnp.asarray(net.controller.gains[k], dtype) for k in params}
     rob["forward"] = use_forward(grad_mode, gains)
+    rob["threads"] = tuning_threads(net, q0, rob.get("draws"), rob["forward"], threads)
     dt_arr = jnp.asarray(dt, dtype)
     if tau0 is None:
-        tau0 = reference_tau0(net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, rob["forward"])
+        tau0 = reference_tau0(net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, rob["forward"],
+                              rob["threads"])
     J, g, _ = _value_and_grad(gains, net, q0, v0, zeta0, dt_arr, jnp.asarray(tau0, dtype), jnp.asarray(w, dtype),
                               num_steps=num_steps, save_every=save_every, objective=objective, **rob)
     return float(J), {k: np.asarray(g[k]) * np.asarray(gains[k]) for k in params}

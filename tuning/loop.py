@@ -37,7 +37,7 @@ from netpbc.network import Network
 from . import bounds as _bounds
 from . import robust as _robust
 from .compiled import _check_problem, _design_costs, _proposer, _value_and_grad, default_optimizer, reference_tau0, \
-    use_forward
+    tuning_threads, use_forward
 from .multistart import choose_start
 from .objectives import check_initial_storage, digest, flatten_batch
 from .objectives import DEFAULT_EFFORT_WEIGHT
@@ -202,10 +202,11 @@ def tune(
         return {k: p[0] for k, p in pairs.items()}, {k: p[1] for k, p in pairs.items()}
 
     fwd_mode = use_forward(opt.grad_mode, initial_gains)
+    threads = tuning_threads(net, q0, rob.get("draws"), fwd_mode, ro.threads)  # the executor: once per run
 
     # ------------------------------------------------------------ tau0 (fixed, gain-independent)
     tau0_val = float(ro.tau0) if ro.tau0 is not None else reference_tau0(
-        net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, fwd_mode)
+        net, params, q0, v0, zeta0, dt, num_steps, save_every, objective, fwd_mode, threads)
     tau0_arr = jnp.asarray(tau0_val, dtype)
     torque = None if tlim is None or not tlim.penalised else {
         "threshold": jnp.full((net.num_agents, net.dim), jnp.inf, dtype), "weight": jnp.asarray(tlim.weight, dtype)}
@@ -213,7 +214,7 @@ def tune(
     def vg(gains, qa=q0, va=v0, za=zeta0, robust=rob):
         return _value_and_grad({k: jnp.asarray(v, dtype) for k, v in gains.items()}, net, qa, va, za, dt_arr,
                                tau0_arr, w_arr, num_steps=num_steps, save_every=save_every, objective=objective,
-                               forward=fwd_mode, torque=torque, **robust)
+                               forward=fwd_mode, torque=torque, threads=threads, **robust)
 
     if tlim is not None and limit is None:  # TorqueLimit(ratio=...): measured at the starting gains (no penalty: inf)
         peak0 = float(np.max(np.asarray(vg(initial_gains)[2][4][0])))

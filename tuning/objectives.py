@@ -219,17 +219,19 @@ def terms_from_trajectory(net: Network, traj: Trajectory, objective: Any):
     return obj, effort
 
 
-def torque_stats(tau: jax.Array, t: jax.Array) -> tuple[jax.Array, jax.Array]:
+def torque_stats(tau: jax.Array, t: jax.Array, total: int | None = None) -> tuple[jax.Array, jax.Array]:
     """``(peak (N, n), mean square (N, n))`` of torques ``tau (B, T, N, n)`` saved at times ``t (T,)``.
 
     ``peak_ik = max_{b, t} |tau_bik(t)|`` (N m or N); ``ms_ik = mean_b (1/T) int tau_bik^2 dt``
     (trapezoid rule, (N m)^2 or N^2). The RMS torque of a result is ``sqrt(mean_ik ms_ik)``: over
-    samples, time, agents and dofs. Works traced or eager.
+    samples, time, agents and dofs. Works traced or eager. ``total``: the mean's divisor (a share
+    of a batch of ``total`` samples: the shares' ``ms`` add up, their peaks combine by ``max``).
     """
     h = t[1] - t[0]
     T = t[-1] - t[0]
     peak = jnp.max(jnp.abs(tau), axis=(0, 1))
-    ms = jnp.mean(trapezoid_mean(jnp.moveaxis(tau**2, 1, -1), h, T), axis=0)
+    per_sample = trapezoid_mean(jnp.moveaxis(tau**2, 1, -1), h, T)
+    ms = jnp.mean(per_sample, axis=0) if total is None else jnp.sum(per_sample, axis=0) / total
     return peak, ms
 
 
@@ -258,9 +260,12 @@ def rollout_terms(net: Network, q0, v0, zeta0, dt, num_steps: int, save_every: i
     return obj, effort, S0, traj.status, traj
 
 
-def combine(obj, effort, tau0, effort_weight):
-    """``mean(J_obj) + effort_weight * mean(effort) / tau0^2``."""
-    return jnp.mean(obj) + effort_weight * jnp.mean(effort) / (tau0 * tau0)
+def combine(obj, effort, tau0, effort_weight, total: int | None = None):
+    """``mean(J_obj) + effort_weight * mean(effort) / tau0^2``; ``total``: the means' divisor
+    (a share of a batch of ``total`` samples, whose shares' costs then add up to the batch's)."""
+    if total is None:
+        return jnp.mean(obj) + effort_weight * jnp.mean(effort) / (tau0 * tau0)
+    return jnp.sum(obj) / total + effort_weight * (jnp.sum(effort) / total) / (tau0 * tau0)
 
 
 # ---------------------------------------------------------------------- reference gains, tau0

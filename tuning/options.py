@@ -175,6 +175,10 @@ class Rollout:
             :func:`tuning.effort_scale`).
         refine: re-simulate the initial and the tuned networks with ``dt/4`` at the end.
         refine_rtol: tolerance of that check (relative cost difference).
+        threads: the training batch in that many equal shares, one thread each, running the one
+            compiled gradient program, the shares' costs and gradients added up (the one-thread
+            numbers to round-off). None (default): every core when each share pays for its
+            thread (arms, or large batches: :func:`tuning.compiled.tuning_threads`); 1: one thread.
     """
 
     zeta0: Any = None
@@ -182,9 +186,12 @@ class Rollout:
     tau0: float | None = None
     refine: bool = True
     refine_rtol: float = 0.01
+    threads: int | None = None
 
     def __post_init__(self):
         _int("Rollout", "save_every", self.save_every, 1)
+        if self.threads is not None:
+            _int("Rollout", "threads", self.threads, 1)
         if self.tau0 is not None:
             try:
                 ok = np.ndim(self.tau0) == 0 and not isinstance(self.tau0, bool) and 0 < float(self.tau0) < math.inf
