@@ -20,8 +20,14 @@ def _axpy(a, x: State, y: State) -> State:
 
 
 #: A field whose jaxpr has more equations than this (a MJCF arm's: about 1,800; point masses:
-#: 50-80) is traced and compiled once per RK4 step, its four stages a loop (:func:`rk4_tableau`).
+#: 50-80) is traced and compiled once per RK4 step, its four stages a loop (:func:`rk4_tableau`),
+#: when the program's batch has at most :data:`STAGE_LOOP_MAX_BATCH` samples.
 STAGE_LOOP_EQNS = 400
+#: The largest batch (samples in one program, a thread's share or a sub-batch) whose RK4 stages
+#: loop by default. Ring of six iiwa14-like arms, 1 s, one thread, warm, loop against unrolled
+#: stages: 0.90x the time at B = 1, 1.05x at B = 16, 1.21x at B = 64 (the loop's stages do not
+#: fuse across), for 3.3-4.7 s less compile each: compile dominates small batches, the run large ones.
+STAGE_LOOP_MAX_BATCH = 16
 
 
 def rk4_tableau(f, x: State, dt, loop: bool = False) -> tuple[State, jax.Array]:
@@ -33,8 +39,8 @@ def rk4_tableau(f, x: State, dt, loop: bool = False) -> tuple[State, jax.Array]:
 
     ``loop``: the four stages as one ``lax.scan`` over ``(c_i, b_i)`` (then ``c`` is a traced
     scalar), so the compiled step holds one copy of the field instead of four: a step of a ring of
-    six 7-joint arms compiles in about 2.7 s instead of 6.7 and runs at the same speed within a
-    few per cent (benchmarks/inertia_scaled.py). The same arithmetic in the same order
+    six 7-joint arms compiles in about 2.7 s instead of 6.7; it runs 10 % faster for one sample and
+    5-21 % slower for 16-64 (:data:`STAGE_LOOP_MAX_BATCH`). The same arithmetic in the same order
     (``k_1 + 2 k_2 + 2 k_3 + k_4``, stage inputs ``y + (c dt) k``), so the same numbers
     (tests/test_stage_loop.py).
     """
@@ -91,11 +97,17 @@ def field_size(net, t, x: State) -> int:
     return _eqn_count(jax.make_jaxpr(lambda y: net.vector_field(t, y))(x).jaxpr)
 
 
+def loops_stages(net, t, x: State) -> bool:
+    """The default of ``RK4(stage_loop=None)``: a batch of at most :data:`STAGE_LOOP_MAX_BATCH`
+    samples (``x.q: (N, n, B)``) whose field has more than :data:`STAGE_LOOP_EQNS` equations."""
+    return x.q.shape[-1] <= STAGE_LOOP_MAX_BATCH and field_size(net, t, x) > STAGE_LOOP_EQNS
+
+
 def rk4_increment(net, t, x: State, dt, loop: bool | None = None) -> tuple[State, jax.Array]:
     """:func:`rk4_tableau` of the network's closed loop from ``(t, x)``: ``(increment, tau(t, x))``;
-    ``loop`` None: the stage loop when the field is larger than :data:`STAGE_LOOP_EQNS` equations."""
+    ``loop`` None: :func:`loops_stages` decides."""
     if loop is None:
-        loop = field_size(net, t, x) > STAGE_LOOP_EQNS
+        loop = loops_stages(net, t, x)
     return rk4_tableau(lambda c, y: net.vector_field(t if isinstance(c, float) and c == 0.0 else t + c * dt, y), x, dt, loop)
 
 

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 
 from .reference import Constant
 # the one RK4 tableau (unrolled, or its stages as one loop for large fields), re-exported here
-from .rk4 import STAGE_LOOP_EQNS, field_size, rk4_increment, rk4_step, rk4_tableau, zeros_like  # noqa: F401
+from .rk4 import STAGE_LOOP_EQNS, field_size, loops_stages, rk4_increment, rk4_step, rk4_tableau, zeros_like  # noqa: F401
 from .state import State
 
 DIVERGENCE_BOUND = 1e10
@@ -244,8 +244,10 @@ class RK4(FixedStep):
 
     ``stage_loop`` (static): the four stages as one loop (the field compiled once a step, not
     four times: :func:`rk4_tableau`), True or False; None (the default) chooses it for a field of
-    more than :data:`STAGE_LOOP_EQNS` equations (MJCF arms), so light models keep the unrolled
-    stages XLA fuses across. The same numbers either way.
+    more than :data:`STAGE_LOOP_EQNS` equations (MJCF arms) in a batch of at most
+    :data:`netpbc.rk4.STAGE_LOOP_MAX_BATCH` samples (:func:`netpbc.rk4.loops_stages`), where
+    compile time dominates; light models and large batches keep the unrolled stages XLA fuses
+    across. The same numbers either way.
     """
 
     rk4_region: ClassVar[bool] = True

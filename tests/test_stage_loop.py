@@ -1,7 +1,7 @@
-"""RK4's four stages as one loop (``RK4(stage_loop=True)``, chosen by default for large fields) and
-the rollout's one copy of the field: the same numbers as the unrolled stages, and the saved
-torque and storage equal to the law's and the storage function's own evaluations at the saved
-states (what the rollout now takes from its first step and computes after the loop)."""
+"""RK4's four stages as one loop (``RK4(stage_loop=True)``, chosen by default for large fields in
+small batches) and the rollout's one copy of the field: the same numbers as the unrolled stages,
+and the saved torque and storage equal to the law's and the storage function's own evaluations at
+the saved states (what the rollout now takes from its first step and computes after the loop)."""
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import netpbc as npc
-from netpbc import steppers
+from netpbc import rk4, steppers
 from netpbc.state import State
 
 
@@ -71,7 +71,7 @@ def test_stage_loop_gradient_equals_the_unrolled_gradient():
     np.testing.assert_allclose(g_loop, g_flat, rtol=1e-11)
 
 
-def test_the_default_loops_the_stages_of_large_fields_only():
+def test_the_default_loops_the_stages_of_large_fields_in_small_batches():
     """``RK4()`` asks the field's size: point masses (tens of equations) keep the unrolled stages,
     a 7-joint MJCF arm (well over a thousand) gets the loop."""
     pm = npc.Network(npc.Graph.ring(4), npc.models.PointMass(mass=np.ones(4)), npc.controllers.ArtificialSpring(), 0.3)
@@ -86,3 +86,6 @@ def test_the_default_loops_the_stages_of_large_fields_only():
     net = npc.Network(npc.Graph.ring(2), arm, npc.controllers.SlotineLiSync(K=npc.gains.InertiaScaled(12.0)), 0.2)
     xa = State(jnp.zeros((2, 7, 1)), jnp.zeros((2, 7, 1)), None)
     assert steppers.field_size(net, 0.0, xa) > steppers.STAGE_LOOP_EQNS
+    assert steppers.loops_stages(net, 0.0, xa) and not steppers.loops_stages(pm, 0.0, x)
+    big = rk4.STAGE_LOOP_MAX_BATCH + 1  # a large batch: the run dominates, the stages stay unrolled
+    assert not steppers.loops_stages(net, 0.0, State(jnp.zeros((2, 7, big)), jnp.zeros((2, 7, big)), None))
