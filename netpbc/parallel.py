@@ -79,7 +79,8 @@ class Execution:
         threads: how many threads of this process share a concrete batch on one CPU device (each
             running the one compiled rollout on its share; the numbers of one call). None
             (default): :func:`default_workers` when the batch has at least :data:`MIN_SHARE`
-            samples per thread, else one; 1: never split (one thread); ``n``: ``n`` threads (at
+            samples per thread, or at least two samples whose field is large (arms:
+            :func:`heavy_samples`), else one; 1: never split (one thread); ``n``: ``n`` threads (at
             most one per sample). Traced calls, several devices, shared-step solves and
             ``cores_busy`` run on one thread whatever it says.
     """
@@ -194,8 +195,23 @@ def thread_count(execution: Execution, stepper, net, x0, t0, dt) -> int:
         return 1
     if execution.threads is None:
         w = default_workers()
+        if w > 1 and B < 2 * MIN_SHARE and heavy_samples(net, x0, t0):
+            return min(w, B)
         return max(1, min(w, B // MIN_SHARE))
     return min(int(execution.threads), B)
+
+
+def heavy_samples(net, x0, t0) -> bool:
+    """Whether each sample's rollout pays for a thread of its own: the closed loop's field has more
+    than :data:`netpbc.rk4.STAGE_LOOP_EQNS` equations (arms: about 1,800 for a 7-joint MJCF arm;
+    point masses 50-80, whose batches split from :data:`MIN_SHARE` samples a thread). On a ring of
+    six iiwa14-like arms (benchmarks/arm_threads.py) two threads ran 4 and 64 samples 1.3-1.6x
+    faster over two runs, the same numbers. One sample's field is traced for it (cached: a repeated call is
+    nearly free)."""
+    from .rk4 import STAGE_LOOP_EQNS, field_size
+
+    one = jax.tree_util.tree_map(lambda a: a[..., :1], x0)
+    return field_size(net, t0, one) > STAGE_LOOP_EQNS
 
 
 def _take(a, ids):

@@ -179,3 +179,30 @@ def test_process_workers_inherit_the_compilation_cache_setting(tmp_path, monkeyp
         pool_on.simulate(spring_net(), q0, v0, **KW)
     assert compile_cache.cache_entries(tmp_path / "cache") > 0
     assert not (tmp_path / "from_env").exists()
+
+
+def test_arm_batches_split_from_two_samples(monkeypatch):
+    """Arms (a field of thousands of equations: every sample is milliseconds a step) split from two
+    samples; point masses below MIN_SHARE samples a thread do not; the opt-out holds."""
+    import sys
+    from pathlib import Path
+
+    from netpbc.simulation import prepare_state
+
+    monkeypatch.setattr(par, "default_workers", lambda: 2)
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import rigid_body as rb
+
+    arm = npc.models.from_mjcf(rb.iiwa14(), warn_constraints=False)
+    arms = npc.Network(npc.Graph.ring(2), arm, npc.controllers.SlotineLiSync(K=npc.gains.InertiaScaled(12.0)), 0.2)
+    t0, dt = jnp.asarray(0.0), jnp.asarray(1e-3)
+    x3, _ = prepare_state(arms, np.zeros((3, 2, 7)), np.zeros((3, 2, 7)), None)
+    assert par.heavy_samples(arms, x3, t0)
+    assert par.thread_count(Execution(), npc.steppers.RK4(), arms, x3, t0, dt) == 2
+    assert par.thread_count(Execution(threads=1), npc.steppers.RK4(), arms, x3, t0, dt) == 1
+    x1, _ = prepare_state(arms, np.zeros((1, 2, 7)), np.zeros((1, 2, 7)), None)
+    assert par.thread_count(Execution(), npc.steppers.RK4(), arms, x1, t0, dt) == 1
+    net = spring_net()
+    x4, _ = prepare_state(net, *states(4), None)
+    assert not par.heavy_samples(net, x4, t0)
+    assert par.thread_count(Execution(), npc.steppers.RK4(), net, x4, t0, dt) == 1
