@@ -206,8 +206,8 @@ def heavy_samples(net, x0, t0) -> bool:
     than :data:`netpbc.rk4.STAGE_LOOP_EQNS` equations (arms: about 1,800 for a 7-joint MJCF arm;
     point masses 50-80, whose batches split from :data:`MIN_SHARE` samples a thread). On a ring of
     six iiwa14-like arms (benchmarks/arm_threads.py) two threads ran 4 and 64 samples 1.3-1.6x
-    faster over two runs, the same numbers. One sample's field is traced for it (cached: a repeated call is
-    nearly free)."""
+    faster over two runs, the same numbers. One sample's field is traced for it (cached: a
+    repeated call is nearly free)."""
     from .rk4 import STAGE_LOOP_EQNS, field_size
 
     one = jax.tree_util.tree_map(lambda a: a[..., :1], x0)

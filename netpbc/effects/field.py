@@ -211,10 +211,10 @@ def vector_field(net, t, x, views=None, held=None, gate=None):
     ``gate (E,)`` the edge weights held over the step (Switching).
 
     One jitted function of its arguments (``t`` as an array, so a Python float is traced, not
-    a new program): a rollout calls it four times a RK4 step, twice a block (the block's first
-    torque), in the certificate and in the step-size check, and every call with the same shapes
-    and static structure reuses one trace (a 7-joint arm ring's field costs 0.2-0.3 s to trace)
-    instead of tracing it again. XLA inlines the call: the compiled program is the same.
+    a new program): a rollout calls it four times a RK4 step and once more for the last saved
+    point's torque, the certificate and the step-size check call it too, and every call with the
+    same shapes and static structure reuses one trace (a 7-joint arm ring's field costs 0.2-0.3 s
+    to trace) instead of tracing it again. XLA inlines the call: the compiled program is the same.
     """
     return _vector_field(net, jnp.asarray(t), x, views, held, gate)
 
