@@ -165,8 +165,8 @@ def tuning_threads(net, q0, draws=None, forward: bool = True, threads: int | Non
     ``threads`` 1: one; ``n``: ``n`` when it divides ``B`` (equal shares: one compiled program
     serves them all), else one. None (the default, :class:`tuning.Rollout`'s ``threads``): on a
     single-device CPU backend, the most of :func:`netpbc.parallel.default_workers` that divides
-    ``B``, when each share pays for its thread: the agents' field is large (more than
-    :data:`netpbc.rk4.STAGE_LOOP_EQNS` equations: arms, whose every sample is milliseconds a step)
+    ``B``, when each share pays for its thread: the agents' field is large
+    (:func:`netpbc.parallel.heavy_samples`: arms, whose every sample is milliseconds a step)
     or the share holds :data:`netpbc.parallel.MIN_SHARE` samples. With draws only in forward mode
     (the per-draw Jacobians are then free). The numbers are the one-thread call's to round-off.
     """
@@ -177,8 +177,7 @@ def tuning_threads(net, q0, draws=None, forward: bool = True, threads: int | Non
         return int(threads) if 1 <= int(threads) <= B and B % int(threads) == 0 else 1
     if jax.default_backend() != "cpu" or jax.local_device_count() > 1:
         return 1
-    from netpbc.parallel import MIN_SHARE, default_workers
-    from netpbc.rk4 import STAGE_LOOP_EQNS, field_size
+    from netpbc.parallel import MIN_SHARE, default_workers, heavy_samples
     from netpbc.simulation import prepare_state
 
     k = max((d for d in range(1, min(default_workers(), B) + 1) if B % d == 0), default=1)
@@ -187,7 +186,7 @@ def tuning_threads(net, q0, draws=None, forward: bool = True, threads: int | Non
     if B // k >= MIN_SHARE:
         return k
     x, _ = prepare_state(net, np.asarray(q0)[:1], np.zeros_like(np.asarray(q0)[:1]), None)
-    return k if field_size(net, 0.0, x) > STAGE_LOOP_EQNS else 1
+    return k if heavy_samples(net, x, 0.0) else 1
 
 
 @partial(jax.jit, static_argnames=("num_steps", "save_every", "objective", "apply_draw", "k_risk", "forward", "total",
